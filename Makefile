@@ -1,0 +1,29 @@
+PY      ?= python3.11
+VENV    := .venv
+VPY     := $(VENV)/bin/python
+STAMP   := $(VENV)/.stack-installed
+OUT     ?= out
+
+.PHONY: venv test demo bench clean
+
+venv: $(STAMP)
+
+# The venv is rebuilt only when the pinned stack changes; a second run reuses it.
+$(STAMP): requirements/stack.txt requirements/lava.txt pyproject.toml
+	test -x $(VPY) || $(PY) -m venv $(VENV)
+	$(VPY) -m pip install -q -r requirements/stack.txt
+	$(VPY) -m pip install -q --no-deps --ignore-requires-python -r requirements/lava.txt
+	$(VPY) -m pip install -q --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+test: venv
+	$(VPY) -m pytest -q
+
+demo: venv
+	$(VPY) -m eevact.demo --out $(OUT)/demo
+
+bench: venv
+	$(VPY) benchmarks/bench.py --out benchmarks/results
+
+clean:
+	rm -rf $(VENV) $(OUT)

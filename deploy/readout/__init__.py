@@ -1,0 +1,1 @@
+"""Per-class-decay LI early-recognition readout: Lava Process and ProcessModels."""

@@ -1,0 +1,5 @@
+import sys
+
+from eevact.cli import main
+
+sys.exit(main())
