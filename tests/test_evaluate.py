@@ -1,0 +1,268 @@
+"""Early-recognition metrics, SynOps counting and the report files, on hand-computed cases."""
+import json
+
+import pytest
+import torch
+from torch import nn
+
+from eevact.errors import InputError
+from eevact.train.evaluate import (cumulative_mean, early_recognition_report, readout_scores,
+                                   topk_over_time, write_report)
+from eevact.train.network import PRESETS, TwoStreamNet
+from eevact.train.synops import (conv_fanout, dense_fanout, layer_call_ops, model_synops,
+                                 split_macs_acs)
+
+
+# --- SynOps ----------------------------------------------------------------------------
+
+def brute_force_conv_ops(x, weight, stride, padding):
+    """Counts (non-zero input, non-zero weight) pairs by walking every output and tap."""
+    cout, cin, kh, kw = weight.shape
+    _, h, w = x.shape
+    oh = (h + 2 * padding - kh) // stride + 1
+    ow = (w + 2 * padding - kw) // stride + 1
+    n = 0
+    for o in range(cout):
+        for oy in range(oh):
+            for ox in range(ow):
+                for i in range(cin):
+                    for ky in range(kh):
+                        for kx in range(kw):
+                            y, xx = oy * stride + ky - padding, ox * stride + kx - padding
+                            if 0 <= y < h and 0 <= xx < w and weight[o, i, ky, kx] != 0 and x[i, y, xx] != 0:
+                                n += 1
+    return n
+
+
+def test_conv_fanout_hand_example_plus_kernel():
+    # plus-shaped kernel, stride 1, padding 1 on 3×3: a corner input meets taps
+    # (1,1), (1,0), (0,1) [(0,0) is zero] → 3; an edge input 4; the centre all 5.
+    w = torch.tensor([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=torch.float32).view(1, 1, 3, 3)
+    f = conv_fanout(w, (1, 3, 3), stride=1, padding=1)
+    assert f[0].tolist() == [[3, 4, 3], [4, 5, 4], [3, 4, 3]]
+    x = torch.zeros(2, 1, 1, 3, 3)          # (T, B, C, H, W)
+    x[0, 0, 0, 0, 0] = 1                    # spikes: corner + centre = 3 + 5 ACs
+    x[0, 0, 0, 1, 1] = 1
+    x[1, 0, 0, 0, 1] = 2                    # a count of 2 at an edge: 4 MACs
+    ops, binary = layer_call_ops(x, f)
+    assert ops[:, 0].tolist() == [8, 4] and binary[:, 0].tolist() == [True, False]
+    macs, acs = split_macs_acs(ops, binary)
+    assert macs.tolist() == [4] and acs.tolist() == [8]
+
+
+def test_conv_fanout_stride_two_padding_hand_example():
+    # 4×4 input, 3×3 all-non-zero kernel, stride 2, padding 1 → 2×2 output. Output row 0
+    # reads input rows 0-1, output row 1 rows 1-3: rows are read [1, 2, 1, 1] times.
+    w = torch.ones(1, 1, 3, 3)
+    f = conv_fanout(w, (1, 4, 4), stride=2, padding=1)
+    per_axis = torch.tensor([1.0, 2.0, 1.0, 1.0])
+    assert torch.equal(f[0], per_axis[:, None] * per_axis[None, :])
+    # all inputs on: 4 + 6 + 6 + 9 valid taps over the four outputs = 25
+    assert float(f.sum()) == 25
+
+
+def test_conv_fanout_matches_brute_force_on_sparse_random_case():
+    g = torch.Generator().manual_seed(0)
+    w = torch.randint(-2, 3, (3, 2, 3, 3), generator=g).float() * (torch.rand(3, 2, 3, 3, generator=g) < 0.6)
+    x = (torch.rand(2, 5, 7, generator=g) < 0.4).float()
+    for stride in (1, 2):
+        f = conv_fanout(w, (2, 5, 7), stride=stride, padding=1)
+        ops, _ = layer_call_ops(x.view(1, 1, 2, 5, 7), f)
+        assert float(ops) == brute_force_conv_ops(x, w, stride, 1)
+    # working through time in chunks changes nothing
+    xs = (torch.rand(7, 3, 2, 5, 7, generator=g) < 0.4).float() * torch.randint(1, 3, (7, 3, 1, 1, 1), generator=g)
+    whole, chunked = layer_call_ops(xs, f), layer_call_ops(xs, f, chunk=2)
+    assert torch.equal(whole[0], chunked[0]) and torch.equal(whole[1], chunked[1])
+    assert whole[1].any() and not whole[1].all()
+
+
+def test_dense_synops_hand_example_with_lengths():
+    w = torch.tensor([[1.0, 0, 2, 0], [0, 0, 3, 1], [4, 0, 0, 1]])
+    f = dense_fanout(w)
+    assert f.tolist() == [2, 0, 2, 2]           # non-zeros per column
+    x = torch.tensor([[[1.0, 1, 0, 1], [-1, 0, 3, 0]],      # t = 0: 2+0+2 = 4 ACs | 2+2 = 4 MACs
+                      [[0.0, 0, 1, 0], [1, 1, 1, 1]]])     # t = 1: 2 ACs | 6 ACs (b=1 ended)
+    ops, binary = layer_call_ops(x, f)
+    assert ops.tolist() == [[4, 4], [2, 6]]
+    assert binary.tolist() == [[True, False], [True, True]]
+    macs, acs = split_macs_acs(ops, binary, lengths=torch.tensor([2, 1]))
+    assert macs.tolist() == [0, 4] and acs.tolist() == [6, 0]
+
+
+def test_model_synops_equals_layerwise_brute_force():
+    torch.manual_seed(0)
+    config = PRESETS["tiny"].replace(input_size=(8, 8), common=2, ventral=(3, 4, 4, 4), dorsal=(2, 2, 2, 2),
+                                     fusion=5, n_classes=3, theta=0.2)
+    model = TwoStreamNet(config).eval()
+    with torch.no_grad():
+        model.ventral[0].conv.weight[0, 0] = 0      # some zero weights must not count
+    x = torch.randint(0, 3, (3, 2, 2, 8, 8)).float()
+    with torch.no_grad():
+        _, inputs = model(x, record=True)
+    lengths = torch.tensor([3, 2])
+    ops = model_synops(model, inputs, lengths)
+    expected_macs, expected_acs = torch.zeros(2), torch.zeros(2)
+    for name, inp in inputs.items():
+        layer = model.get_submodule(name)
+        for b in range(2):
+            for t in range(int(lengths[b])):
+                xi = inp[t, b]
+                if isinstance(layer, nn.Conv2d):
+                    n = brute_force_conv_ops(xi, layer.weight, layer.stride[0], layer.padding[0])
+                else:
+                    n = int(((xi != 0).float() @ (layer.weight != 0).float().T).sum())
+                binary = bool(((xi == 0) | (xi == 1)).all())
+                (expected_acs if binary else expected_macs)[b] += n
+    assert ops["macs"].tolist() == expected_macs.tolist()
+    assert ops["acs"].tolist() == expected_acs.tolist()
+    assert float(ops["macs"].sum()) > 0 and float(ops["acs"].sum()) > 0
+    assert ops["layers"]["common.conv"]["acs"].sum() + ops["layers"]["common.conv"]["macs"].sum() > 0
+
+
+# --- Top-k over time --------------------------------------------------------------------
+
+def test_cumulative_mean_and_readouts():
+    v = torch.tensor([1.0, 3.0, 5.0, -1.0]).view(4, 1, 1)
+    assert cumulative_mean(v).flatten().tolist() == [1.0, 2.0, 3.0, 2.0]
+    assert torch.equal(readout_scores(v, "last"), v)
+    with pytest.raises(InputError, match="readout"):
+        readout_scores(v, "max")
+
+
+def test_topk_over_time_hand_example():
+    # 3 classes, 2 samples. Sample 0 (label 0) is seen for 3 steps; sample 1 (label 2)
+    # only for 1 step, so its t = 0 output stands for t = 1, 2.
+    scores = torch.tensor([
+        [[0.0, 0.0, 0.0], [0.1, 0.2, 0.9]],    # t=0: s0 all tied → wrong at k=1, 2
+        [[0.5, 0.7, 0.1], [9.0, 9.0, 0.0]],    # t=1: s0 label second; s1 row is padding
+        [[0.8, 0.7, 0.1], [9.0, 9.0, 0.0]],    # t=2: s0 label first
+    ])
+    labels = torch.tensor([0, 2])
+    lengths = torch.tensor([3, 1])
+    acc = topk_over_time(scores, labels, lengths, ks=(1, 2, 5))
+    assert acc[1].tolist() == [0.5, 0.5, 1.0]
+    assert acc[2].tolist() == [0.5, 1.0, 1.0]
+    assert acc[5].tolist() == [1.0, 1.0, 1.0]     # k ≥ n: always correct
+
+
+def test_topk_rejects_bad_shapes():
+    with pytest.raises(InputError, match="scores"):
+        topk_over_time(torch.zeros(3, 2), torch.zeros(2), torch.ones(2))
+    with pytest.raises(InputError, match="lengths"):
+        topk_over_time(torch.zeros(3, 2, 4), torch.zeros(2), torch.tensor([1, 4]))
+
+
+def test_early_recognition_report_table_and_files(tmp_path):
+    t, dt = 12, 0.1
+    scores = torch.zeros(t, 2, 3)
+    # sample 0 (label 1): correct from step 4 on; sample 1 (label 0), 10 steps long: correct
+    # at steps 2-5 only, then class 2 wins (so its held output from step 9 on is wrong).
+    scores[4:, 0, 1] = 1.0
+    scores[2:6, 1, 0] = 1.0
+    scores[6:, 1, 2] = 1.0
+    report = early_recognition_report(scores, torch.tensor([1, 0]), torch.tensor([12, 10]), dt_s=dt,
+                                      ks=(1, 5), params=123, synops={"macs": torch.tensor(2.0), "acs": 5.0},
+                                      class_names=["a", "b", "c"], info={"model": "m.pt"})
+    assert report["observation_times_s"] == pytest.approx([0.1 * (k + 1) for k in range(12)])
+    assert report["topk"]["1"] == [0, 0, 0.5, 0.5, 1, 1, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5]
+    # 0.3 s is output step 2, 0.6 s step 5, 1.0 s step 9; 1.5 s and 2.0 s lie beyond 1.2 s
+    assert report["table"] == {"0.3": {"1": 0.5, "5": 1.0}, "0.6": {"1": 1.0, "5": 1.0},
+                               "1.0": {"1": 0.5, "5": 1.0}}
+    assert report["final"] == {"1": 0.5, "5": 1.0}
+    assert report["synops"] == {"macs": 2.0, "acs": 5.0} and report["params"] == 123
+    assert report["n_samples"] == 2 and report["backend"] == "float"
+    json_path, png_path = write_report(report, tmp_path / "eval")
+    assert json.loads(json_path.read_text()) == report
+    assert png_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in (tmp_path / "eval").iterdir()) == ["accuracy_over_time.png", "eval.json"]
+
+
+# --- whole-dataset float evaluation ------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def data_and_model(tmp_path_factory):
+    import numpy as np
+
+    from eevact.train.network import save_checkpoint
+    from eevact.train.synth import CLASS_NAMES, generate
+
+    root = tmp_path_factory.mktemp("evaluate")
+    data = generate(root / "data", seed=1, n_subjects=2, test_subjects=1, repeats=1,
+                    duration_us=(120_000, 200_000), frame_size=16)
+    torch.manual_seed(0)
+    # a low threshold keeps an untrained net (eval-mode BN) spiking, so every layer has SynOps
+    config = PRESETS["tiny"].replace(n_classes=12, input_size=(16, 16), common=2, ventral=(4, 4, 6, 6),
+                                     dorsal=(2, 3, 3, 2), fusion=16, theta=0.1)
+    model = TwoStreamNet(config)
+    meta = json.loads((data / "dataset.json").read_text())
+    path = save_checkpoint(root / "model.pt", model, config, list(CLASS_NAMES), meta["encoding"], {})
+    lengths = []
+    for line in (data / "index.csv").read_text().splitlines()[1:]:
+        rel, _, _, split = line.split(",")
+        if split == "test":
+            t = np.load(data / rel)["t"]
+            lengths.append(-(-(int(t[-1]) - int(t[0]) + 1) // meta["encoding"]["bin_us"]))
+    return data, path, lengths
+
+
+def test_float_scores_batched_equals_one_by_one(data_and_model):
+    from eevact.train.dataset import EventDataset
+    from eevact.train.events import Encoding
+    from eevact.train.evaluate import float_scores
+    from eevact.train.network import load_checkpoint
+
+    data, path, expected_lengths = data_and_model
+    model, checkpoint = load_checkpoint(path)
+    dataset = EventDataset(data, "test", Encoding.from_dict(checkpoint["encoding"]))
+    scores, labels, lengths, synops = float_scores(model, dataset, batch_size=5, progress=False)
+    assert lengths.tolist() == expected_lengths
+    assert labels.tolist() == dataset.labels
+    assert scores.shape == (max(expected_lengths), len(dataset), 12)
+    macs = acs = 0.0
+    with torch.no_grad():
+        for i in range(len(dataset)):
+            frames, label = dataset[i]
+            v, inputs = model(frames[:, None].float(), record=True)
+            assert torch.allclose(scores[: lengths[i], i], cumulative_mean(v)[:, 0], atol=1e-5)
+            ops = model_synops(model, inputs)         # one recording: no padding, no mask
+            macs += float(ops["macs"].sum())
+            acs += float(ops["acs"].sum())
+    assert synops["macs"] == pytest.approx(macs / len(dataset))
+    assert synops["acs"] == pytest.approx(acs / len(dataset))
+    assert synops["macs"] > 0 and synops["acs"] > 0
+    assert sum(layer["acs"] + layer["macs"] for layer in synops["layers"].values()) == pytest.approx(
+        synops["macs"] + synops["acs"])
+
+
+def test_run_float_evaluation_writes_report(data_and_model, tmp_path):
+    from eevact.train.evaluate import run_float_evaluation
+    from eevact.train.network import count_parameters, load_checkpoint
+
+    data, path, lengths = data_and_model
+    report = run_float_evaluation(path, data, tmp_path / "eval", batch_size=4, progress=False)
+    on_disk = json.loads((tmp_path / "eval" / "eval.json").read_text())
+    assert on_disk == report
+    assert (tmp_path / "eval" / "accuracy_over_time.png").read_bytes()[:4] == b"\x89PNG"
+    assert report["n_samples"] == 12 and report["backend"] == "float" and report["readout"] == "mean"
+    assert len(report["observation_times_s"]) == max(lengths)
+    assert report["observation_times_s"][0] == pytest.approx(0.002)
+    # recordings of 0.12-0.2 s: none of the table's observation times lies within them
+    assert report["table"] == {}
+    assert report["params"] == count_parameters(load_checkpoint(path)[0])
+    assert set(report["topk"]) == {"1", "5"} and all(0 <= a <= 1 for a in report["topk"]["5"])
+    assert all(a5 >= a1 for a1, a5 in zip(report["topk"]["1"], report["topk"]["5"]))
+
+
+def test_run_float_evaluation_rejects_other_classes(data_and_model, tmp_path):
+    from eevact.train.evaluate import run_float_evaluation
+
+    data, path, _ = data_and_model
+    checkpoint = torch.load(path, weights_only=True)
+    checkpoint["class_names"] = [f"class {i}" for i in range(12)]
+    other = tmp_path / "other.pt"
+    torch.save(checkpoint, other)
+    with pytest.raises(InputError, match="trained on"):
+        run_float_evaluation(other, data, tmp_path / "eval", progress=False)
+    with pytest.raises(InputError, match="does not exist"):
+        run_float_evaluation(tmp_path / "none.pt", data, tmp_path / "eval", progress=False)
+    assert not (tmp_path / "eval").exists()

@@ -1,0 +1,376 @@
+"""The float two-stream (and single-stream) PLIF network, its presets and checkpoint I/O.
+
+Architecture (paper, section "Trainable two-stream architecture")::
+
+    counts (T, B, 2, H, W)
+      └─ common: ConvPLIF, stride ``common_stride`` (paper 1; tiny 2, which quarters the work)
+           ├─ ventral: ConvPLIF × 4, stride 2 each, growing width
+           └─ dorsal:  ConvPLIF × 4, strides 2, 1, 2, 1, slower growth, last width = common
+         concat(flatten(ventral_out), flatten(dorsal_out))   (each flatten in (C, H, W) C order)
+      └─ fusion: DensePLIF
+      └─ readout: Readout (Linear + per-class LI) → membranes v (T, B, n_classes)
+
+Every ConvPLIF computes ``x[t] = BN(Conv(s[t]))`` for all time steps at once (time and
+batch folded into one axis) and only the PLIF dynamics loop over T. The attribute names are
+a contract with ``eevact.quantize`` (docs/design.md): do not rename them.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from eevact.atomic import atomic_path
+from eevact.errors import InputError
+from eevact.train.neurons import LI, PLIF
+
+#: The ``format`` field of a model checkpoint.
+CHECKPOINT_FORMAT = "eevact-model/1"
+#: Stride of every ventral layer; dorsal strides cycle DORSAL_STRIDES.
+VENTRAL_STRIDE = 2
+DORSAL_STRIDES = (2, 1)
+
+
+@dataclass
+class NetworkConfig:
+    """Shape and neuron hyper-parameters of a :class:`TwoStreamNet`.
+
+    ``input_size`` is ``(H, W)`` of the encoded frames; ``common``, ``ventral``, ``dorsal``
+    are channel widths; ``fusion`` the number of PLIF neurons of the fusion dense layer;
+    ``alpha_init`` the initial PLIF decay per step, ``theta`` the PLIF threshold,
+    ``readout_alpha_init`` the initial decay of the per-class LI readout; ``dropout`` the
+    probability of the time-shared dropout after each spiking layer (training only);
+    ``common_stride`` the stride of the common layer.
+    """
+    n_classes: int = 10
+    input_size: tuple[int, int] = (32, 32)
+    in_channels: int = 2
+    common: int = 8
+    ventral: tuple[int, ...] = (16, 24, 32, 48)
+    dorsal: tuple[int, ...] = (8, 12, 12, 8)
+    kernel: int = 3
+    fusion: int = 64
+    dropout: float = 0.1
+    two_stream: bool = True
+    alpha_init: float = 0.7
+    theta: float = 1.0
+    readout_alpha_init: float = 0.9
+    common_stride: int = 1
+
+    def __post_init__(self):
+        self.input_size = tuple(self.input_size)
+        self.ventral = tuple(self.ventral)
+        self.dorsal = tuple(self.dorsal)
+        self.validate()
+
+    def validate(self) -> None:
+        """Raises :class:`InputError` naming the first bad field."""
+        def positive_int(name, value):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputError(f"network config: {name} must be a positive integer, got {value!r}")
+
+        positive_int("n_classes", self.n_classes)
+        positive_int("in_channels", self.in_channels)
+        positive_int("common", self.common)
+        positive_int("fusion", self.fusion)
+        positive_int("kernel", self.kernel)
+        positive_int("common_stride", self.common_stride)
+        if self.kernel % 2 == 0:
+            raise InputError(f"network config: kernel must be odd (padding k//2 keeps the size), got {self.kernel}")
+        if len(self.input_size) != 2:
+            raise InputError(f"network config: input_size must be (H, W), got {self.input_size!r}")
+        for i, n in enumerate(self.input_size):
+            positive_int(f"input_size[{i}]", n)
+        if not self.ventral:
+            raise InputError("network config: ventral needs at least one layer width")
+        if self.two_stream and not self.dorsal:
+            raise InputError("network config: dorsal needs at least one layer width when two_stream is true")
+        for name in ("ventral", "dorsal"):
+            for i, w in enumerate(getattr(self, name)):
+                positive_int(f"{name}[{i}]", w)
+        if not isinstance(self.two_stream, bool):
+            raise InputError(f"network config: two_stream must be true or false, got {self.two_stream!r}")
+        if not (isinstance(self.dropout, (int, float)) and 0.0 <= self.dropout < 1.0):
+            raise InputError(f"network config: dropout must be in [0, 1), got {self.dropout!r}")
+        for name in ("alpha_init", "readout_alpha_init"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 < value < 1.0):
+                raise InputError(f"network config: {name} must lie strictly between 0 and 1, got {value!r}")
+        if not (isinstance(self.theta, (int, float)) and self.theta > 0):
+            raise InputError(f"network config: theta must be positive, got {self.theta!r}")
+
+    @property
+    def ventral_strides(self) -> tuple[int, ...]:
+        return (VENTRAL_STRIDE,) * len(self.ventral)
+
+    @property
+    def dorsal_strides(self) -> tuple[int, ...]:
+        return tuple(DORSAL_STRIDES[i % len(DORSAL_STRIDES)] for i in range(len(self.dorsal)))
+
+    def stream_output_shape(self, widths: tuple[int, ...], strides: tuple[int, ...]) -> tuple[int, int, int]:
+        """``(C, H, W)`` after the common layer and a stream of the given widths and strides."""
+        h, w = (conv_out_size(n, self.kernel, self.common_stride) for n in self.input_size)
+        for s in strides:
+            h, w = conv_out_size(h, self.kernel, s), conv_out_size(w, self.kernel, s)
+        return (widths[-1], h, w)
+
+    @property
+    def fusion_in_features(self) -> int:
+        n = math.prod(self.stream_output_shape(self.ventral, self.ventral_strides))
+        if self.two_stream:
+            n += math.prod(self.stream_output_shape(self.dorsal, self.dorsal_strides))
+        return n
+
+    def to_dict(self) -> dict:
+        """Plain types only (lists for tuples), as stored in ``model.pt``."""
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "NetworkConfig":
+        if not isinstance(data, dict):
+            raise InputError(f"network config must be a table/dict, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputError(f"network config: unknown field(s) {', '.join(unknown)} "
+                             f"(known: {', '.join(sorted(known))})")
+        return cls(**data)
+
+    def replace(self, **changes) -> "NetworkConfig":
+        """A copy with some fields changed (validated; unknown fields raise InputError)."""
+        return NetworkConfig.from_dict({**self.to_dict(), **changes})
+
+
+def conv_out_size(n: int, kernel: int, stride: int) -> int:
+    """Output length of a convolution with padding ``kernel // 2`` (odd kernel)."""
+    pad = kernel // 2
+    return (n + 2 * pad - kernel) // stride + 1
+
+
+#: ``tiny`` trains on the synthetic benchmark (32×32 frames) in minutes on 2 CPU cores;
+#: ``paper`` is the "Two-Path PLIF" row of the paper's table (100×100 input, 50 classes,
+#: ≈ 1.31 M parameters; here 1,317,798, see tests/test_network.py).
+PRESETS: dict[str, NetworkConfig] = {
+    "tiny": NetworkConfig(n_classes=10, input_size=(32, 32), common=8, ventral=(16, 24, 32, 48),
+                          dorsal=(8, 12, 12, 8), fusion=64, dropout=0.1, common_stride=2),
+    "paper": NetworkConfig(n_classes=50, input_size=(100, 100), common=16, ventral=(32, 64, 128, 256),
+                           dorsal=(16, 32, 32, 16), fusion=40, dropout=0.2),
+}
+
+
+def preset_config(name: str) -> NetworkConfig:
+    if name not in PRESETS:
+        raise InputError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
+    return dataclasses.replace(PRESETS[name])
+
+
+class SequenceDropout(nn.Module):
+    """Dropout whose mask is drawn once per sequence and shared by all time steps.
+
+    A fresh mask per step would only add noise to spike trains; a fixed mask drops whole
+    neurons for a sample, which is what regularises an SNN (SpikingJelly's ``Dropout``).
+    Kept values are scaled by ``1/(1 − p)``; identity in eval mode.
+    """
+
+    def __init__(self, p: float):
+        super().__init__()
+        self.p = float(p)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        keep = torch.empty_like(x[0]).bernoulli_(1 - self.p) / (1 - self.p)
+        return x * keep
+
+
+class ConvPLIF(nn.Module):
+    """``s[t] = PLIF(BN(Conv(s_in[t])))``, then dropout; ``(T, B, C, H, W)`` → ``(T, B, C', H', W')``."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int,
+                 alpha_init: float, theta: float, dropout: float):
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, out_channels, kernel, stride=stride,
+                              padding=kernel // 2, bias=False)
+        self.bn = nn.BatchNorm2d(out_channels)
+        self.plif = PLIF(alpha_init, theta)
+        self.dropout = SequenceDropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        t, b = x.shape[:2]
+        # channels-last makes oneDNN's conv backward 2-4x faster for these narrow layers;
+        # the layout carries through BN, PLIF and dropout into the next layer (values unchanged).
+        frames = x.flatten(0, 1).contiguous(memory_format=torch.channels_last)
+        current = self.bn(self.conv(frames)).unflatten(0, (t, b))
+        return self.dropout(self.plif(current))
+
+
+class DensePLIF(nn.Module):
+    """``s[t] = PLIF(Linear(s_in[t]))``, then dropout; ``(T, B, n_in)`` → ``(T, B, n_out)``."""
+
+    def __init__(self, in_features: int, out_features: int, alpha_init: float, theta: float,
+                 dropout: float):
+        super().__init__()
+        self.linear = nn.Linear(in_features, out_features)
+        self.plif = PLIF(alpha_init, theta)
+        self.dropout = SequenceDropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.dropout(self.plif(self.linear(x)))
+
+
+class Readout(nn.Module):
+    """``v[t] = α_c·v[t−1] + (1 − α_c)·Linear(s[t])`` per class; ``(T, B, n_in)`` → ``(T, B, n)``."""
+
+    def __init__(self, in_features: int, n_classes: int, alpha_init: float):
+        super().__init__()
+        self.linear = nn.Linear(in_features, n_classes)
+        self.li = LI(n_classes, alpha_init)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.li(self.linear(x))
+
+
+class TwoStreamNet(nn.Module):
+    """The spiking two-stream network; ``two_stream=False`` gives the single-stream variant.
+
+    ``forward(x)`` maps float event counts ``(T, B, 2, H, W)`` to readout membranes
+    ``(T, B, n_classes)``. ``forward(x, record=True)`` returns ``(v, inputs)`` where
+    ``inputs`` maps each synapse layer's module name (``"common.conv"``,
+    ``"ventral.0.conv"``, …, ``"fusion.linear"``, ``"readout.linear"``) to the tensor that
+    layer received, ``(T, B, ...)``: what SynOps counting needs (:mod:`eevact.train.synops`).
+    Recording only keeps references to tensors the forward pass computes anyway; to avoid
+    holding all of them at once, pass a callable instead: ``forward(x, record=fn)`` calls
+    ``fn(name, input)`` for each layer as it runs and returns ``v`` alone.
+    """
+
+    def __init__(self, config: NetworkConfig):
+        super().__init__()
+        self.config = config
+        c = config
+
+        def conv_plif(cin, cout, stride):
+            return ConvPLIF(cin, cout, c.kernel, stride, c.alpha_init, c.theta, c.dropout)
+
+        def stream(widths, strides):
+            chans = (c.common,) + tuple(widths)
+            return nn.ModuleList(conv_plif(chans[i], chans[i + 1], strides[i]) for i in range(len(widths)))
+
+        self.common = conv_plif(c.in_channels, c.common, c.common_stride)
+        self.ventral = stream(c.ventral, c.ventral_strides)
+        self.dorsal = stream(c.dorsal, c.dorsal_strides) if c.two_stream else nn.ModuleList()
+        self.fusion = DensePLIF(c.fusion_in_features, c.fusion, c.alpha_init, c.theta, c.dropout)
+        self.readout = Readout(c.fusion, c.n_classes, c.readout_alpha_init)
+
+    def forward(self, x: torch.Tensor, record: bool | Callable[[str, torch.Tensor], None] = False):
+        inputs: dict[str, torch.Tensor] = {}
+
+        def run(name: str, layer: nn.Module, s: torch.Tensor) -> torch.Tensor:
+            if callable(record):
+                record(name, s)
+            elif record:
+                inputs[name] = s
+            return layer(s)
+
+        x = x.float()
+        s = run("common.conv", self.common, x)
+        flat = []
+        for stream_name in ("ventral", "dorsal"):
+            h = s
+            for i, layer in enumerate(getattr(self, stream_name)):
+                h = run(f"{stream_name}.{i}.conv", layer, h)
+            if len(getattr(self, stream_name)):
+                flat.append(h.flatten(2))
+        v = run("readout.linear", self.readout, run("fusion.linear", self.fusion, torch.cat(flat, dim=2)))
+        return (v, inputs) if record is True else v
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters (weights, biases, BN affine, decays); buffers excluded."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def plain(value):
+    """``value`` as only what ``torch.load(weights_only=True)`` accepts: dicts with string
+    keys, lists, str, int, float, bool, None and tensors (subclasses such as
+    ``torch.__version__``, numpy scalars and paths become the plain type; tuples lists)."""
+    if value is None or isinstance(value, torch.Tensor):
+        return value
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, str):
+        return str(value)
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        return float(value)
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    raise TypeError(f"cannot store {type(value).__name__} in a checkpoint")
+
+
+def save_checkpoint(path: str | Path, model: TwoStreamNet, config: NetworkConfig, class_names: list[str],
+                    encoding: dict, metadata: dict) -> Path:
+    """Writes ``model.pt`` atomically: ``{"format", "config", "state_dict", "class_names",
+    "encoding", "metadata"}``, plain types and tensors only (``weights_only=True`` loads it)."""
+    path = Path(path)
+    checkpoint = {
+        "format": CHECKPOINT_FORMAT,
+        "config": config.to_dict(),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "class_names": [str(n) for n in class_names],
+        "encoding": plain(dict(encoding)),
+        "metadata": plain(dict(metadata)),
+    }
+    with atomic_path(path) as tmp:
+        torch.save(checkpoint, tmp)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> tuple[TwoStreamNet, dict]:
+    """Loads ``model.pt`` into a :class:`TwoStreamNet` in eval mode; returns ``(model, checkpoint)``.
+
+    Raises :class:`InputError` naming the path for a missing, unreadable, corrupt or
+    foreign file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"model checkpoint {path} does not exist")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a damaged file
+        raise InputError(f"model checkpoint {path} cannot be read ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else 'corrupt file'})") from exc
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
+        found = checkpoint.get("format") if isinstance(checkpoint, dict) else type(checkpoint).__name__
+        raise InputError(f"model checkpoint {path} has unknown format {found!r} (expected {CHECKPOINT_FORMAT!r})")
+    missing = [k for k in ("config", "state_dict", "class_names", "encoding", "metadata") if k not in checkpoint]
+    if missing:
+        raise InputError(f"model checkpoint {path} lacks {', '.join(missing)}")
+    try:
+        config = NetworkConfig.from_dict(checkpoint["config"])
+    except InputError as exc:
+        raise InputError(f"model checkpoint {path}: {exc}") from exc
+    model = TwoStreamNet(config)
+    try:
+        model.load_state_dict(checkpoint["state_dict"])
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        raise InputError(f"model checkpoint {path}: weights do not match its config "
+                         f"({str(exc).splitlines()[0]})") from exc
+    model.eval()
+    return model, checkpoint
