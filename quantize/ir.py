@@ -57,7 +57,9 @@ class Conv:
 
     ``weight``: int, ``(out, in, kh, kw)``, each in [-128, 127] (8-bit mantissa). No
     exponent: Lava's stock Conv ignores ``weight_exp``, so a conv layer's scale lives in
-    its neuron. Output: signed 24-bit, saturated (as ``PyConvModelFixed`` clamps it).
+    its neuron. Output: wrapped to signed 24 bits, ``((a + 2²³) mod 2²⁴) − 2²³`` (Lava's
+    ``signed_clamp`` in ``lava/proc/conv/utils.py`` is a modulo wrap, not a saturation);
+    the quantizer keeps sums inside 24 bits so that the wrap never fires in practice.
     ``in_shape``/``out_shape``: ``(C, H, W)``.
     """
     weight: np.ndarray
@@ -222,6 +224,54 @@ class IntNetwork:
             elif len(preds) != 1:
                 raise ValueError(f"node {name!r} of type {type(node).__name__} has {len(preds)} inputs")
             _check_ranges(name, node)
+        self._check_shapes()
+
+    def output_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Each node's output shape, derived from the graph (raises ValueError on a mismatch)."""
+        out: dict[str, tuple[int, ...]] = {}
+        for name in self.topological_order():
+            node = self.nodes[name]
+            ins = [out[p] for p in self.predecessors(name)]
+            if isinstance(node, Input):
+                out[name] = tuple(node.shape)
+            elif isinstance(node, Conv):
+                _expect(name, "input", ins[0], tuple(node.in_shape))
+                _expect(name, "weight", node.weight.shape[:2], (node.out_shape[0], node.in_shape[0]))
+                out[name] = tuple(node.out_shape)
+            elif isinstance(node, Dense):
+                _expect(name, "input width", ins[0], (node.weight.shape[1],))
+                out[name] = (node.weight.shape[0],)
+            elif isinstance(node, Flatten):
+                _expect(name, "input", ins[0], tuple(node.in_shape))
+                out[name] = (int(np.prod(node.in_shape)),)
+            elif isinstance(node, Concat):
+                if any(len(s) != 1 for s in ins):
+                    raise ValueError(f"concat {name!r} needs flat inputs, got {ins}")
+                out[name] = (sum(s[0] for s in ins),)
+            elif isinstance(node, LIF):
+                _expect(name, "input", ins[0], tuple(node.shape))
+                bias = np.asarray(node.bias_mant)
+                if bias.size != 1 and bias.shape not in (tuple(node.shape), tuple(node.shape[:1])):
+                    raise ValueError(f"node {name!r}: bias_mant shape {bias.shape} fits neither "
+                                     f"{tuple(node.shape)} nor per-channel {tuple(node.shape[:1])}")
+                out[name] = tuple(node.shape)
+            elif isinstance(node, LIReadout):
+                _expect(name, "input", ins[0], (node.n_classes,))
+                _expect(name, "dv", np.shape(node.dv), (node.n_classes,))
+                _expect(name, "bias", np.shape(node.bias), (node.n_classes,))
+                out[name] = (node.n_classes,)
+        return out
+
+    def _check_shapes(self) -> None:
+        self.output_shapes()
+        if len(self.class_names) != self.nodes[self.output_name].n_classes:
+            raise ValueError(f"{len(self.class_names)} class names for "
+                             f"{self.nodes[self.output_name].n_classes} readout classes")
+
+
+def _expect(name: str, what: str, got, want) -> None:
+    if tuple(got) != tuple(want):
+        raise ValueError(f"node {name!r}: {what} shape {tuple(got)} does not match {tuple(want)}")
 
 
 def _in_range(name: str, what: str, value, lo: int, hi: int) -> None:

@@ -1,0 +1,85 @@
+"""``export-lava`` (also ``eevact export-lava``): quantize ``model.pt`` and write the artifact."""
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+from datetime import datetime, timezone
+from pathlib import Path
+
+DESCRIPTION = ("Quantize a trained float model (model.pt) to Loihi 2 style integers and write "
+               "the HDF5 export artifact that the Lava graph builder and the integer reference "
+               "read (format: docs/artifact-format.md).")
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("model", metavar="MODEL", help="trained checkpoint (model.pt)")
+    parser.add_argument("--out", required=True, metavar="FILE", help="artifact to write (.h5)")
+    parser.add_argument("--early-threshold", type=float, default=None, metavar="X",
+                        help="early-recognition trigger level on the readout membrane, in float "
+                             "membrane units (default: off, the largest representable level)")
+    parser.add_argument("--mean-threshold", type=float, default=None, metavar="Y",
+                        help="trigger level on the running mean of the readout membrane, in float "
+                             "membrane units (default: off)")
+    parser.add_argument("--report-json", default=None, metavar="PATH",
+                        help="also write the per-layer quantization report as JSON")
+    parser.set_defaults(func=export_lava)
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("export-lava", help="quantize model.pt and write the Lava export artifact",
+                                   description=DESCRIPTION)
+    _add_arguments(parser)
+
+
+def build_export_parser(prog: str = "export-lava") -> argparse.ArgumentParser:
+    """The parser of the stand-alone ``export-lava`` console script (``func`` set)."""
+    parser = argparse.ArgumentParser(prog=prog, description=DESCRIPTION)
+    _add_arguments(parser)
+    return parser
+
+
+def _command(args: argparse.Namespace) -> str:
+    argv = ["export-lava", str(args.model), "--out", str(args.out)]
+    for flag, value in (("--early-threshold", args.early_threshold),
+                        ("--mean-threshold", args.mean_threshold), ("--report-json", args.report_json)):
+        if value is not None:
+            argv += [flag, str(value)]
+    return shlex.join(argv)
+
+
+def summary(net, report, out) -> str:
+    """A few lines: nodes, integer parameters, saturations and warnings, output path."""
+    from eevact.quantize.ir import LIF, LIReadout, SYNAPSES
+    weights = sum(n.weight.size for n in net.nodes.values() if isinstance(n, SYNAPSES))
+    biases = sum(n.bias_mant.size if isinstance(n, LIF) else n.bias.size
+                 for n in net.nodes.values() if isinstance(n, (LIF, LIReadout)))
+    lines = [f"{len(net.nodes)} nodes, {len(net.edges)} edges, {weights:,} integer weights, "
+             f"{biases:,} biases, {len(net.class_names)} classes, dt {net.dt_us} us",
+             f"weights clipped: {report.weights_clipped}, biases saturated: {report.biases_saturated}"]
+    lines += [f"warning: {w}" for w in report.warnings]
+    lines.append(f"wrote {out}")
+    return "\n".join(lines)
+
+
+def export_lava(args: argparse.Namespace) -> int:
+    from eevact import __version__
+    from eevact.atomic import write_text
+    from eevact.deploy.artifact import write_artifact
+    from eevact.errors import InputError
+    from eevact.quantize.convert import quantize_checkpoint
+
+    for flag, target in (("--out", args.out), ("--report-json", args.report_json)):
+        if target is not None and Path(target).is_dir():
+            raise InputError(f"{flag} {target} is a directory, expected a file path")
+    provenance = {"command": _command(args),
+                  "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                  "created_by": f"eevact {__version__} export-lava"}
+    net, report = quantize_checkpoint(args.model, early_threshold=args.early_threshold,
+                                      mean_threshold=args.mean_threshold, provenance=provenance)
+    report_dict = report.to_dict()
+    write_artifact(args.out, net, report=report_dict)
+    if args.report_json:
+        write_text(args.report_json, json.dumps(report_dict, indent=2) + "\n")
+    print(summary(net, report, args.out))
+    return 0

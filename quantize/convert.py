@@ -1,0 +1,547 @@
+"""Float model → integer network: BN folding, per-layer scales, mantissas, decays, thresholds.
+
+The float semantics matched (eval mode; ``docs/design.md``): a conv layer computes
+``x = BN(Conv(s))``, the fusion layer ``x = Linear(s)``, and their PLIF neurons
+
+    v' = α·v + (1 − α)·x,   s = (v' ≥ θ),   v = 0 where s;
+
+the readout ``v_c = α_c·v_c + (1 − α_c)·(W e + b)_c``; the prediction is the argmax of the
+mean membrane. The integer semantics are Lava's stock LIF (``eevact.quantize.ir.LIF``) with
+``du = 4095``, so ``u = a << 6`` is this step's synaptic input and
+
+    v = sign(v)·((|v|·(4096 − dv)) >> 12) + (a << 6) + (bias_mant << bias_exp),   s = v > vth << 6.
+
+Matching the two with a state scale ``s_l`` per layer (``v_int ≈ s_l·v_float``)::
+
+    W_int    = rint(W·(1 − α)·s_l / 64)          8-bit mantissa, [−128, 127]
+    bias     = rint((1 − α)·b·s_l)               = bias_mant << bias_exp (13-bit, 3-bit)
+    vth      = rint(s_l·θ / 64)                  17-bit unsigned
+    dv       = clip(rint((1 − α)·4096), 0, 4095) 12-bit;  du = 4095
+
+where BN (running statistics) is folded first: ``W ← W·γ/√(σ²+ε)``,
+``b ← β + (b_conv − μ)·γ/√(σ²+ε)``. Spikes are 0/1 in both domains, so each layer's scale is
+independent of its predecessor's; the first conv sees graded event counts, which scale
+identically (an integer count multiplies an integer weight).
+
+Scale choice. ``s_l = 64·127 / P(|W·(1 − α)|)`` with ``P`` the ``weight_percentile``-th
+percentile, so the largest (P = 100, the default) weight lands exactly on 127: 8 bits are the
+scarcest resource, and with the maximum no weight is clipped, so there is no systematic
+error on the strongest synapses, which in a spiking layer decide most spikes. A lower
+percentile trades clipping of the few largest weights for finer steps on the rest; clipped
+weights are counted. The scale is capped so ``vth`` fits 17 bits (``s_l ≤ 64·(2¹⁷−1)/θ``);
+when the cap binds the largest mantissa is below 127 and the report says so. One scale per
+layer, not per channel: Lava's LIF threshold is a scalar.
+
+Dense layers use ``weight_exp = 0``: the 8-bit mantissa, not the 24-bit state, limits the
+precision, so a positive exponent would only coarsen the mantissa, and a negative one floors
+the weighted sum (an extra rounding per step) while the scale can carry the same factor
+exactly. Conv layers have no exponent at all (Lava's Conv ignores ``weight_exp``).
+
+Rounding is numpy's ``rint`` (half to even) everywhere. ``>`` (Lava) versus ``≥`` (float) at
+the threshold is a quantization decision; both integer interpreters agree on ``>``.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from eevact import __version__
+from eevact.errors import InputError
+from eevact.quantize.ir import (ACT_SHIFT, BIAS_EXP_BITS, BIAS_MANT_BITS, DECAY_BITS, STATE_BITS,
+                                VTH_BITS, VTH_SHIFT, WEIGHT_BITS, Concat, Conv, Dense, Flatten,
+                                Input, IntNetwork, LIF, LIReadout)
+from eevact.train.events import Encoding
+from eevact.train.network import ConvPLIF, DensePLIF, Readout, SequenceDropout, load_checkpoint
+from eevact.train.neurons import LI, PLIF
+
+W_MAX = 2 ** (WEIGHT_BITS - 1) - 1                  # 127
+W_MIN = -(2 ** (WEIGHT_BITS - 1))                   # -128
+DECAY_ONE = 2 ** DECAY_BITS                         # 4096 = a decay factor of 1
+DV_MAX = DECAY_ONE - 1                              # 4095
+VTH_MAX = 2 ** VTH_BITS - 1                         # 131071
+STATE_MAX = 2 ** (STATE_BITS - 1) - 1               # 8388607
+BIAS_MANT_MIN = -(2 ** (BIAS_MANT_BITS - 1))        # -4096
+BIAS_MANT_MAX = 2 ** (BIAS_MANT_BITS - 1) - 1       # 4095
+BIAS_EXP_MAX = 2 ** BIAS_EXP_BITS - 1               # 7
+#: ``du = 4095`` makes Lava's current decay total: ``u`` is exactly this step's ``a << 6``.
+DU_FULL = DECAY_ONE - 1
+#: The largest |a| whose ``a << 6`` cannot wrap Lava's 24-bit current ``u``.
+A_SAFE_MAX = STATE_MAX >> ACT_SHIFT
+
+
+@dataclass
+class LayerReport:
+    """How one layer quantized. Errors are in float units of the layer.
+
+    ``weight_rel_error_*``: ``|W_int·64/s − W·(1−α)|`` over the layer's largest
+    ``|W·(1−α)|``; ``threshold_rel_error``: ``|vth·64/s − θ| / θ``; ``bias_max_error``:
+    largest ``|bias_int/s − (1−α)·b|``; ``alpha_max_error``: largest ``|(1 − dv/4096) − α|``.
+    ``input_bound``: worst-case ``|a|`` per step (all inputs at their maximum with the
+    weights' signs); above ``A_SAFE_MAX`` Lava's 24-bit ``u = a << 6`` could wrap.
+    """
+    synapse: str
+    neuron: str
+    scale: float
+    weight_mantissa_max: int
+    weights_total: int
+    weights_clipped: int
+    weight_rel_error_max: float
+    weight_rel_error_mean: float
+    biases_total: int
+    biases_saturated: int
+    bias_exp: int | None
+    bias_max_error: float
+    thresholds: dict[str, int]
+    threshold_rel_error: float | None
+    dv: list[int]
+    alpha_max_error: float
+    input_bound: int
+    u_overflow_possible: bool
+    scale_capped_by_threshold: bool = False
+
+
+@dataclass
+class QuantReport:
+    """Per-layer quantization statistics, keyed by layer name (``"common"``, ``"ventral.0"``,
+    …, ``"fusion"``, ``"readout"``), and human-readable warnings."""
+    layers: dict[str, LayerReport] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def weights_clipped(self) -> int:
+        return sum(r.weights_clipped for r in self.layers.values())
+
+    @property
+    def biases_saturated(self) -> int:
+        return sum(r.biases_saturated for r in self.layers.values())
+
+    def to_dict(self) -> dict:
+        return {"layers": {k: asdict(v) for k, v in self.layers.items()},
+                "weights_clipped": self.weights_clipped,
+                "biases_saturated": self.biases_saturated,
+                "warnings": list(self.warnings)}
+
+
+# --- folding -------------------------------------------------------------------------
+
+def fold_batchnorm(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[np.ndarray, np.ndarray]:
+    """``BN(Conv(s))`` in eval mode as one conv: returns ``(weight (out,in,kh,kw), bias (out,))``.
+
+    ``k = γ/√(σ² + ε)``, ``W' = W·k[o]``, ``b' = β + (b_conv − μ)·k`` (float64).
+    """
+    if bn.running_mean is None or bn.running_var is None:
+        raise InputError("batch norm without running statistics cannot be folded")
+    mean = bn.running_mean.detach().double().numpy()
+    var = bn.running_var.detach().double().numpy()
+    gamma = bn.weight.detach().double().numpy() if bn.weight is not None else np.ones_like(mean)
+    beta = bn.bias.detach().double().numpy() if bn.bias is not None else np.zeros_like(mean)
+    k = gamma / np.sqrt(var + bn.eps)
+    weight = conv.weight.detach().double().numpy() * k[:, None, None, None]
+    conv_bias = conv.bias.detach().double().numpy() if conv.bias is not None else 0.0
+    return weight, beta + (conv_bias - mean) * k
+
+
+# --- integer pieces ------------------------------------------------------------------
+
+def split_bias(values: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """``values ≈ mant << exp`` with one 3-bit exponent, as small as the mantissas allow.
+
+    Returns ``(mant int64, exp, n_saturated)``; a value too large even for ``exp = 7`` is
+    saturated to the 13-bit mantissa range and counted.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    for exp in range(BIAS_EXP_MAX + 1):
+        mant = np.rint(values / 2 ** exp)
+        if mant.size == 0 or (mant.min() >= BIAS_MANT_MIN and mant.max() <= BIAS_MANT_MAX):
+            return mant.astype(np.int64), exp, 0
+    saturated = int(np.count_nonzero((mant < BIAS_MANT_MIN) | (mant > BIAS_MANT_MAX)))
+    return np.clip(mant, BIAS_MANT_MIN, BIAS_MANT_MAX).astype(np.int64), BIAS_EXP_MAX, saturated
+
+
+def decay_of(alpha: np.ndarray) -> np.ndarray:
+    """``dv = clip(rint((1 − α)·4096), 0, 4095)`` (12-bit; Lava multiplies by 4096 − dv)."""
+    return np.clip(np.rint((1.0 - np.asarray(alpha, np.float64)) * DECAY_ONE), 0, DV_MAX).astype(np.int64)
+
+
+def weight_scale(weights: np.ndarray, percentile: float) -> float:
+    """The state scale that puts the ``percentile``-th |weight| on the largest mantissa.
+
+    A weight enters the state as ``W_int << 6``, hence the factor 64. All-zero weights give
+    ``inf`` (any scale is exact; the caller caps it).
+    """
+    ref = float(np.percentile(np.abs(weights), percentile)) if weights.size else 0.0
+    return math.inf if ref == 0.0 else (1 << ACT_SHIFT) * W_MAX / ref
+
+
+def quantize_weights(weights: np.ndarray, scale: float) -> tuple[np.ndarray, int, float, float]:
+    """``rint(W·s/64)`` clipped to 8 bits → ``(W_int int64, n_clipped, rel_err_max, rel_err_mean)``."""
+    raw = np.rint(weights * scale / (1 << ACT_SHIFT))
+    clipped = int(np.count_nonzero((raw < W_MIN) | (raw > W_MAX)))
+    w_int = np.clip(raw, W_MIN, W_MAX).astype(np.int64)
+    ref = float(np.abs(weights).max()) if weights.size else 0.0
+    if ref == 0.0:
+        return w_int, clipped, 0.0, 0.0
+    err = np.abs(w_int * (1 << ACT_SHIFT) / scale - weights) / ref
+    return w_int, clipped, float(err.max()), float(err.mean())
+
+
+def input_bound(w_int: np.ndarray, max_input: int) -> int:
+    """Worst-case ``|a|`` of one step: per output, the larger of its positive and negative
+    weight sums times the largest input value (inputs are non-negative)."""
+    rows = w_int.reshape(w_int.shape[0], -1)
+    pos = np.where(rows > 0, rows, 0).sum(axis=1)
+    neg = -np.where(rows < 0, rows, 0).sum(axis=1)
+    return int(np.maximum(pos, neg).max(initial=0)) * int(max_input)
+
+
+@dataclass
+class _Quantized:
+    weight: np.ndarray
+    lif: LIF
+    report: LayerReport
+
+
+def quantize_plif_layer(weight: np.ndarray, bias: np.ndarray, alpha: float, theta: float, *,
+                        synapse: str, neuron: str, shape: tuple[int, ...], max_input: int,
+                        weight_percentile: float = 100.0) -> _Quantized:
+    """One synapse + PLIF layer with folded float ``weight`` (out, ...) and ``bias`` (out,)."""
+    if not math.isfinite(theta) or theta < 0:
+        raise InputError(f"layer {neuron}: threshold θ={theta} is not representable "
+                         f"(Lava's vth is an unsigned integer)")
+    if not 0.0 < alpha < 1.0:
+        raise InputError(f"layer {neuron}: decay α={alpha} outside (0, 1)")
+    w_eff = weight * (1.0 - alpha)
+    b_eff = bias * (1.0 - alpha)
+    scale = weight_scale(w_eff, weight_percentile)
+    scale_cap = (1 << VTH_SHIFT) * VTH_MAX / theta if theta > 0 else math.inf
+    capped = scale > scale_cap
+    scale = min(scale, scale_cap)
+    if math.isinf(scale):  # all-zero weights and θ = 0: nothing to resolve, unit step
+        scale = float(1 << ACT_SHIFT)
+    w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale)
+    bias_mant, bias_exp, saturated = split_bias(b_eff * scale)
+    vth = int(np.clip(np.rint(scale * theta / (1 << VTH_SHIFT)), 0, VTH_MAX))
+    dv = int(decay_of(alpha))
+    bound = input_bound(w_int, max_input)
+    bias_int = bias_mant.astype(np.float64) * 2 ** bias_exp
+    report = LayerReport(
+        synapse=synapse, neuron=neuron, scale=scale,
+        weight_mantissa_max=int(np.abs(w_int).max(initial=0)),
+        weights_total=int(w_int.size), weights_clipped=clipped,
+        weight_rel_error_max=err_max, weight_rel_error_mean=err_mean,
+        biases_total=int(bias_mant.size), biases_saturated=saturated, bias_exp=bias_exp,
+        bias_max_error=float(np.abs(bias_int / scale - b_eff).max(initial=0.0)),
+        thresholds={"vth": vth},
+        threshold_rel_error=(abs(vth * (1 << VTH_SHIFT) / scale - theta) / theta) if theta > 0 else None,
+        dv=[dv], alpha_max_error=abs((1.0 - dv / DECAY_ONE) - alpha),
+        input_bound=bound, u_overflow_possible=bound > A_SAFE_MAX,
+        scale_capped_by_threshold=capped)
+    lif = LIF(shape=tuple(shape), du=DU_FULL, dv=dv, vth=vth, bias_mant=bias_mant, bias_exp=bias_exp)
+    return _Quantized(w_int, lif, report)
+
+
+def _trigger_level(value: float | None, scale: float, shift: int, hi: int, what: str) -> int:
+    """A user trigger level in float membrane units → ``rint(scale·value / 2**shift)``."""
+    if value is None:
+        return hi
+    if not math.isfinite(value) or value < 0:
+        raise InputError(f"{what} must be a finite number ≥ 0, got {value}")
+    level = int(np.rint(scale * value / 2 ** shift))
+    if level > hi:
+        raise InputError(f"{what} {value} is above the largest representable readout level "
+                         f"{hi * 2 ** shift / scale:.6g} (membrane scale {scale:.6g})")
+    return level
+
+
+def quantize_readout(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray, *, synapse: str,
+                     neuron: str, early_threshold: float | None, mean_threshold: float | None,
+                     weight_percentile: float = 100.0) -> tuple[np.ndarray, LIReadout, LayerReport]:
+    """The LI readout: one scale for all classes (so argmax is preserved), ``(1 − α_c)`` folded
+    into each class's row, ``dv_c = rint((1 − α_c)·4096)``, bias in state units (24 bits)."""
+    if np.any(alpha <= 0) or np.any(alpha >= 1):
+        raise InputError(f"layer {neuron}: decays α outside (0, 1)")
+    w_eff = weight * (1.0 - alpha)[:, None]
+    b_eff = bias * (1.0 - alpha)
+    scale = weight_scale(w_eff, weight_percentile)
+    if math.isinf(scale):
+        scale = float(1 << ACT_SHIFT)
+    w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale)
+    raw_bias = np.rint(b_eff * scale)
+    saturated = int(np.count_nonzero(np.abs(raw_bias) > STATE_MAX))
+    bias_int = np.clip(raw_bias, -STATE_MAX, STATE_MAX).astype(np.int64)
+    dv = decay_of(alpha)
+    vth_early = _trigger_level(early_threshold, scale, VTH_SHIFT, VTH_MAX, "early threshold")
+    vth_mean = _trigger_level(mean_threshold, scale, 0, STATE_MAX, "mean threshold")
+    bound = input_bound(w_int, 1)
+    report = LayerReport(
+        synapse=synapse, neuron=neuron, scale=scale,
+        weight_mantissa_max=int(np.abs(w_int).max(initial=0)),
+        weights_total=int(w_int.size), weights_clipped=clipped,
+        weight_rel_error_max=err_max, weight_rel_error_mean=err_mean,
+        biases_total=int(bias_int.size), biases_saturated=saturated, bias_exp=None,
+        bias_max_error=float(np.abs(bias_int / scale - b_eff).max(initial=0.0)),
+        thresholds={"vth_early": vth_early, "vth_mean": vth_mean}, threshold_rel_error=None,
+        dv=[int(d) for d in dv],
+        alpha_max_error=float(np.abs((1.0 - dv / DECAY_ONE) - alpha).max()),
+        input_bound=bound, u_overflow_possible=bound > A_SAFE_MAX)
+    node = LIReadout(n_classes=int(w_int.shape[0]), dv=dv, bias=bias_int,
+                     vth_early=vth_early, vth_mean=vth_mean)
+    return w_int, node, report
+
+
+# --- the model walk ------------------------------------------------------------------
+
+def _check_children(module: nn.Module, name: str, allowed: dict[str, type]) -> None:
+    """Every child must be one of the expected modules: anything else has no integer mapping."""
+    for child_name, child in module.named_children():
+        where = f"{name}.{child_name}"
+        expected = allowed.get(child_name)
+        if expected is None:
+            raise InputError(f"layer {where} ({type(child).__name__}) has no integer mapping")
+        if not isinstance(child, expected):
+            raise InputError(f"layer {where} is a {type(child).__name__}, expected "
+                             f"{expected.__name__}: no integer mapping")
+    for child_name, expected in allowed.items():
+        if expected is not SequenceDropout and not isinstance(getattr(module, child_name, None), expected):
+            raise InputError(f"layer {name} lacks its {child_name} ({expected.__name__})")
+
+
+def _plif_params(plif: PLIF, name: str) -> tuple[float, float]:
+    alpha, theta = plif.alpha.detach().double(), plif.theta.detach().double()
+    if alpha.numel() != 1 or theta.numel() != 1:
+        raise InputError(f"layer {name}: per-neuron decay or threshold has no stock-LIF mapping "
+                         f"(Lava's LIF has scalar dv and vth)")
+    return float(alpha), float(theta)
+
+
+def _conv_geometry(conv: nn.Conv2d, name: str, in_shape: tuple[int, int, int]):
+    """``(stride, padding, out_shape)`` of a mappable conv; InputError names what is not."""
+    if conv.groups != 1:
+        raise InputError(f"layer {name}: groups={conv.groups} is not supported (only 1)")
+    if tuple(conv.dilation) != (1, 1):
+        raise InputError(f"layer {name}: dilation={tuple(conv.dilation)} is not supported (only 1)")
+    kh, kw = conv.kernel_size
+    if kh % 2 == 0 or kw % 2 == 0:
+        raise InputError(f"layer {name}: kernel {kh}x{kw} is not odd")
+    if conv.padding_mode != "zeros":
+        raise InputError(f"layer {name}: padding_mode {conv.padding_mode!r} is not supported (only zeros)")
+    if isinstance(conv.padding, str):  # "same" is k//2 at stride 1, "valid" is 0
+        padding = (kh // 2, kw // 2) if conv.padding == "same" else (0, 0)
+    else:
+        padding = tuple(int(p) for p in conv.padding)
+    stride = tuple(int(s) for s in conv.stride)
+    c, h, w = in_shape
+    if conv.in_channels != c:
+        raise InputError(f"layer {name}: expects {conv.in_channels} input channels, gets {c}")
+    out_h = (h + 2 * padding[0] - kh) // stride[0] + 1
+    out_w = (w + 2 * padding[1] - kw) // stride[1] + 1
+    if out_h < 1 or out_w < 1:
+        raise InputError(f"layer {name}: input {h}x{w} is too small for kernel {kh}x{kw}")
+    return stride, padding, (conv.out_channels, out_h, out_w)
+
+
+class _Builder:
+    """Collects nodes, edges, scales and layer reports in graph order."""
+
+    def __init__(self, weight_percentile: float):
+        self.nodes: dict = {}
+        self.edges: list[tuple[str, str]] = []
+        self.scales: dict[str, float] = {}
+        self.report = QuantReport()
+        self.weight_percentile = weight_percentile
+
+    def add(self, name: str, node, source: str | None) -> str:
+        self.nodes[name] = node
+        if source is not None:
+            self.edges.append((source, name))
+        return name
+
+    def conv_layer(self, block: nn.Module, name: str, source: str, in_shape, max_input: int):
+        _check_children(block, name, {"conv": nn.Conv2d, "bn": nn.BatchNorm2d, "plif": PLIF,
+                                      "dropout": SequenceDropout})
+        stride, padding, out_shape = _conv_geometry(block.conv, f"{name}.conv", in_shape)
+        try:
+            weight, bias = fold_batchnorm(block.conv, block.bn)
+        except InputError as exc:
+            raise InputError(f"layer {name}.bn: {exc}") from exc
+        alpha, theta = _plif_params(block.plif, f"{name}.plif")
+        q = quantize_plif_layer(weight, bias, alpha, theta, synapse=f"{name}.conv", neuron=f"{name}.lif",
+                                shape=out_shape, max_input=max_input,
+                                weight_percentile=self.weight_percentile)
+        conv = Conv(weight=q.weight, stride=stride, padding=padding, in_shape=tuple(in_shape),
+                    out_shape=out_shape)
+        self.add(f"{name}.conv", conv, source)
+        self._record(name, q.report)
+        return self.add(f"{name}.lif", q.lif, f"{name}.conv"), out_shape
+
+    def dense_layer(self, block: nn.Module, name: str, source: str, in_features: int):
+        _check_children(block, name, {"linear": nn.Linear, "plif": PLIF, "dropout": SequenceDropout})
+        linear = block.linear
+        if linear.in_features != in_features:
+            raise InputError(f"layer {name}.linear expects {linear.in_features} inputs, "
+                             f"the streams give {in_features}")
+        weight = linear.weight.detach().double().numpy()
+        bias = (linear.bias.detach().double().numpy() if linear.bias is not None
+                else np.zeros(linear.out_features))
+        alpha, theta = _plif_params(block.plif, f"{name}.plif")
+        q = quantize_plif_layer(weight, bias, alpha, theta, synapse=f"{name}.dense", neuron=f"{name}.lif",
+                                shape=(linear.out_features,), max_input=1,
+                                weight_percentile=self.weight_percentile)
+        self.add(f"{name}.dense", Dense(weight=q.weight, weight_exp=0, num_message_bits=0), source)
+        self._record(name, q.report)
+        return self.add(f"{name}.lif", q.lif, f"{name}.dense"), linear.out_features
+
+    def _record(self, layer: str, report: LayerReport) -> None:
+        self.report.layers[layer] = report
+        self.scales[report.neuron] = report.scale
+        if report.weights_clipped:
+            self.report.warnings.append(f"{layer}: {report.weights_clipped} of {report.weights_total} "
+                                        f"weights clipped to 8 bits")
+        if report.biases_saturated:
+            self.report.warnings.append(f"{layer}: {report.biases_saturated} of {report.biases_total} "
+                                        f"biases saturated")
+        if report.u_overflow_possible:
+            self.report.warnings.append(f"{layer}: worst-case input {report.input_bound} exceeds "
+                                        f"{A_SAFE_MAX}; Lava's 24-bit current could wrap")
+        if report.scale_capped_by_threshold:
+            self.report.warnings.append(f"{layer}: scale capped so the threshold fits 17 bits "
+                                        f"(largest weight mantissa {report.weight_mantissa_max})")
+
+
+def _plain(value):
+    """Tensors, numpy values and tuples → JSON-ready Python types (the artifact stores JSON)."""
+    if isinstance(value, torch.Tensor):
+        return value.tolist()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, dt_us: int,
+                   provenance: dict, early_threshold: float | None = None,
+                   mean_threshold: float | None = None,
+                   weight_percentile: float = 100.0) -> tuple[IntNetwork, QuantReport]:
+    """A float :class:`~eevact.train.network.TwoStreamNet` → validated :class:`IntNetwork`.
+
+    ``encoding`` is an :class:`~eevact.train.events.Encoding` dict; its ``frame_shape`` must
+    equal the model's input ``(in_channels, *config.input_size)``, and its ``max_count`` (the
+    largest count per pixel and step) is the first conv's graded input range.
+    ``early_threshold`` / ``mean_threshold`` are user-chosen trigger levels of the
+    early-recognition readout in float membrane units (``None``: the largest representable
+    level, so the trigger is off). ``weight_percentile`` (0, 100] picks the |weight| that maps
+    to mantissa 127 (see the module docstring). ``provenance`` goes into ``metadata``.
+    """
+    if not 0.0 < weight_percentile <= 100.0:
+        raise InputError(f"weight percentile must be in (0, 100], got {weight_percentile}")
+    for attr in ("common", "ventral", "dorsal", "fusion", "readout", "config"):
+        if not hasattr(model, attr):
+            raise InputError(f"model {type(model).__name__} has no {attr!r}: not a two-stream network")
+    allowed_top = {"common": ConvPLIF, "ventral": nn.ModuleList, "dorsal": nn.ModuleList,
+                   "fusion": DensePLIF, "readout": Readout}
+    for child_name, child in model.named_children():
+        if child_name not in allowed_top:
+            raise InputError(f"layer {child_name} ({type(child).__name__}) has no integer mapping")
+        if not isinstance(child, allowed_top[child_name]):
+            raise InputError(f"layer {child_name} is a {type(child).__name__}, expected "
+                             f"{allowed_top[child_name].__name__}: no integer mapping")
+    enc = Encoding.from_dict(dict(encoding))
+    h, w = model.config.input_size
+    in_shape = (int(model.common.conv.in_channels), int(h), int(w))
+    if tuple(enc.frame_shape) != in_shape:
+        raise InputError(f"encoding gives frames {enc.frame_shape}, the model expects {in_shape}")
+    n_classes = model.readout.linear.out_features
+    if len(class_names) != n_classes:
+        raise InputError(f"{len(class_names)} class names for a readout of {n_classes} classes")
+
+    b = _Builder(weight_percentile)
+    src = b.add("input", Input(shape=in_shape, max_count=enc.max_count), None)
+    common, shape = b.conv_layer(model.common, "common", src, in_shape, enc.max_count)
+
+    streams = [("ventral", model.ventral), ("dorsal", model.dorsal)]
+    streams = [(n, s) for n, s in streams if n == "ventral" or len(s)]
+    for stream_name, layers in streams:
+        for i, block in enumerate(layers):
+            if not isinstance(block, ConvPLIF):
+                raise InputError(f"layer {stream_name}.{i} is a {type(block).__name__}, expected "
+                                 f"ConvPLIF: no integer mapping")
+    if len(streams) == 2 and len(model.ventral) != len(model.dorsal):
+        raise InputError(f"layer dorsal: {len(model.dorsal)} layers against ventral's "
+                         f"{len(model.ventral)}; concatenated streams need equal depth (delay)")
+    flats, features = [], 0
+    for stream_name, layers in streams:
+        src, s_shape = common, shape
+        for i, block in enumerate(layers):
+            src, s_shape = b.conv_layer(block, f"{stream_name}.{i}", src, s_shape, 1)
+        flats.append(b.add(f"{stream_name}.flatten", Flatten(in_shape=tuple(s_shape)), src))
+        features += math.prod(s_shape)
+    if len(flats) == 2:
+        src = b.add("fusion.concat", Concat(), None)
+        b.edges.extend((f, src) for f in flats)  # ventral first, then dorsal: the float concat order
+    else:
+        src = flats[0]
+    src, fused = b.dense_layer(model.fusion, "fusion", src, features)
+
+    _check_children(model.readout, "readout", {"linear": nn.Linear, "li": LI})
+    linear = model.readout.linear
+    if linear.in_features != fused:
+        raise InputError(f"layer readout.linear expects {linear.in_features} inputs, fusion gives {fused}")
+    alpha = model.readout.li.alpha.detach().double().numpy().reshape(-1)
+    if alpha.size == 1:
+        alpha = np.full(n_classes, alpha[0])
+    if alpha.size != n_classes:
+        raise InputError(f"layer readout.li has {alpha.size} decays for {n_classes} classes")
+    bias = (linear.bias.detach().double().numpy() if linear.bias is not None else np.zeros(n_classes))
+    w_int, li_node, report = quantize_readout(
+        linear.weight.detach().double().numpy(), bias, alpha, synapse="readout.dense",
+        neuron="readout.li", early_threshold=early_threshold, mean_threshold=mean_threshold,
+        weight_percentile=weight_percentile)
+    b.add("readout.dense", Dense(weight=w_int, weight_exp=0, num_message_bits=0), src)
+    b._record("readout", report)
+    b.add("readout.li", li_node, "readout.dense")
+
+    metadata = _plain(dict(provenance))
+    metadata["quantization"] = {"weight_percentile": weight_percentile,
+                                "early_threshold": early_threshold, "mean_threshold": mean_threshold}
+    net = IntNetwork(nodes=b.nodes, edges=b.edges, dt_us=int(dt_us), class_names=[str(c) for c in class_names],
+                     encoding=enc.to_dict(), scales=b.scales, metadata=metadata)
+    net.validate()
+    return net, b.report
+
+
+def sha256_of(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def quantize_checkpoint(path: str | Path, *, early_threshold: float | None = None,
+                        mean_threshold: float | None = None, weight_percentile: float = 100.0,
+                        provenance: dict | None = None) -> tuple[IntNetwork, QuantReport]:
+    """``model.pt`` → ``(IntNetwork, QuantReport)``; provenance records the file's SHA-256,
+    the eevact version and the checkpoint's config and metadata (``provenance`` adds to it)."""
+    model, ckpt = load_checkpoint(path)
+    try:
+        encoding = Encoding.from_dict(ckpt["encoding"]).to_dict()
+    except InputError as exc:
+        raise InputError(f"model checkpoint {path}: {exc}") from exc
+    record = {"source": str(path), "source_sha256": sha256_of(path), "tool_version": __version__,
+              "created_by": f"eevact {__version__} quantize", "config": ckpt["config"],
+              "checkpoint_metadata": ckpt["metadata"], **(provenance or {})}
+    return quantize_model(model, class_names=list(ckpt["class_names"]), encoding=encoding,
+                          dt_us=int(encoding["bin_us"]), provenance=record,
+                          early_threshold=early_threshold, mean_threshold=mean_threshold,
+                          weight_percentile=weight_percentile)

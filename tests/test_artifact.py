@@ -1,0 +1,134 @@
+"""The HDF5 export artifact: exact round trip, damaged and foreign files, atomic writes."""
+import dataclasses
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from eevact.deploy.artifact import read_artifact, read_report, write_artifact
+from eevact.errors import InputError
+from eevact.quantize.convert import quantize_model
+from eevact.quantize.ir import NODE_TYPES
+from eevact.train.network import PRESETS, TwoStreamNet
+
+ENCODING = {"sensor_size": [24, 16], "crop_size": [16, 16], "downsample": 2, "bin_us": 2000,
+            "max_count": 9}
+CLASSES = ["wave", "clap", "jump", "run", "sit", "stand", "kick", "punch", "bow", "spin"]
+
+
+@pytest.fixture(scope="module")
+def quantized():
+    torch.manual_seed(11)
+    model = TwoStreamNet(PRESETS["tiny"].replace(input_size=[8, 8], common_stride=1)).eval()
+    net, report = quantize_model(model, class_names=CLASSES, encoding=ENCODING, dt_us=2000,
+                                 provenance={"source_sha256": "ab" * 32, "tool_version": "0.1.0",
+                                             "created_by": "test", "nested": {"list": [1, 2.5, "x"]}},
+                                 early_threshold=0.5, mean_threshold=0.2)
+    return net, report.to_dict()
+
+
+@pytest.fixture
+def artifact(tmp_path, quantized):
+    net, report = quantized
+    return write_artifact(tmp_path / "net.h5", net, report=report)
+
+
+def test_round_trip_is_exact_field_by_field(artifact, quantized):
+    net, report = quantized
+    back = read_artifact(artifact)
+    assert list(back.nodes) == list(net.nodes)
+    assert {type(n).__name__ for n in back.nodes.values()} == set(NODE_TYPES)  # every node type covered
+    for name, node in net.nodes.items():
+        other = back.nodes[name]
+        assert type(other) is type(node)
+        for f in dataclasses.fields(node):
+            a, b = getattr(node, f.name), getattr(other, f.name)
+            if isinstance(a, np.ndarray):
+                assert b.dtype == np.int64 and b.shape == a.shape, (name, f.name)
+                np.testing.assert_array_equal(b, a)
+            else:
+                assert type(b) is type(a) and b == a, (name, f.name, a, b)
+    assert back.edges == net.edges and all(isinstance(e, tuple) for e in back.edges)
+    assert back.dt_us == 2000 and back.class_names == CLASSES
+    assert back.encoding == net.encoding == {**ENCODING}
+    assert back.scales == net.scales
+    assert back.metadata == net.metadata
+    assert read_report(artifact) == report
+
+
+def test_file_layout_matches_the_format_document(artifact, quantized):
+    net, _ = quantized
+    with h5py.File(artifact, "r") as f:
+        assert f.attrs["format"] == "eevact-ir" and int(f.attrs["format_version"]) == 1
+        assert int(f.attrs["dt_us"]) == 2000 and f.attrs["source_sha256"] == "ab" * 32
+        assert f.attrs["created_by"] == "test" and f.attrs["tool_version"] == "0.1.0"
+        conv = f["nodes/common.conv"]
+        assert conv.attrs["type"] == "Conv" and int(conv.attrs["order"]) == 1
+        assert conv["weight"].dtype == np.int64 and conv["weight"].shape == (8, 2, 3, 3)
+        assert list(conv.attrs["stride"]) == [1, 1] and list(conv.attrs["out_shape"]) == [8, 8, 8]
+        assert int(f["nodes/common.lif"].attrs["du"]) == 4095
+        edges = f["edges"].asstr()[()]
+        assert edges.shape == (len(net.edges), 2) and tuple(edges[0]) == ("input", "common.conv")
+        assert list(f["meta/class_names"].asstr()[()]) == CLASSES
+        assert json.loads(f["meta/scales"].asstr()[()]) == net.scales
+
+
+def _mutate(path, fn):
+    with h5py.File(path, "a") as f:
+        fn(f)
+
+
+@pytest.mark.parametrize("mutation, message", [
+    (lambda f: f.attrs.__setitem__("format", "netx"), "format 'netx'"),
+    (lambda f: f.attrs.__setitem__("format_version", np.int64(7)), "format_version"),
+    (lambda f: f.__delitem__("nodes/common.conv/weight"), "'common.conv' lacks dataset 'weight'"),
+    (lambda f: f["nodes/fusion.lif"].attrs.__delitem__("vth"), "'fusion.lif' lacks attribute 'vth'"),
+    (lambda f: f["nodes/ventral.flatten"].attrs.__setitem__("type", "MaxPool"), "unknown type 'MaxPool'"),
+    (lambda f: f.__delitem__("edges"), "edges"),
+    (lambda f: f.__delitem__("meta/class_names"), "class_names"),
+    (lambda f: f["nodes/common.lif"].attrs.__setitem__("vth", np.int64(1 << 20)), "vth outside"),
+])
+def test_damaged_or_foreign_content_is_input_error(artifact, mutation, message):
+    _mutate(artifact, mutation)
+    with pytest.raises(InputError, match=message) as info:
+        read_artifact(artifact)
+    assert str(artifact) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_not_hdf5_truncated_and_missing_files(tmp_path, artifact):
+    text = tmp_path / "notes.h5"
+    text.write_text("not an hdf5 file\n")
+    with pytest.raises(InputError, match="not a readable HDF5 file"):
+        read_artifact(text)
+    data = artifact.read_bytes()
+    truncated = tmp_path / "truncated.h5"
+    truncated.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="truncated.h5"):
+        read_artifact(truncated)
+    with pytest.raises(InputError, match="does not exist"):
+        read_artifact(tmp_path / "absent.h5")
+
+
+def test_interrupted_write_leaves_no_file_and_keeps_the_old_one(tmp_path, quantized):
+    net, report = quantized
+    target = tmp_path / "out.h5"
+    broken = dataclasses.replace(net, metadata={**net.metadata, "oops": object()})  # not JSON
+    with pytest.raises(TypeError):
+        write_artifact(target, broken, report=None)
+    assert list(tmp_path.iterdir()) == []
+    write_artifact(target, net, report=report)
+    before = target.read_bytes()
+    with pytest.raises(TypeError):
+        write_artifact(target, broken, report=None)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.h5"] and target.read_bytes() == before
+    assert read_artifact(target).class_names == CLASSES
+
+
+def test_report_is_optional(tmp_path, quantized):
+    net, _ = quantized
+    path = write_artifact(tmp_path / "bare.h5", net, report=None)
+    assert read_report(path) is None
+    assert list(read_artifact(path).nodes) == list(net.nodes)
+
