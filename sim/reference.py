@@ -1,0 +1,740 @@
+"""The batched integer reference: a torch interpreter of the IR, bit-exact with Lava 0.10.0.
+
+This is one of the two interpreters of :mod:`eevact.quantize.ir` (the other is the Lava
+graph of ``eevact.deploy.graph``); both must agree on every value at every step. Every
+rule below reproduces the arithmetic of Lava's stock fixed-point ProcessModels as
+installed (``lava/proc/lif/models.py``: ``PyLifModelBitAcc``; ``lava/proc/dense/models.py``:
+``PyDenseModelBitAcc``; ``lava/proc/conv/models.py``: ``PyConvModelFixed``), including the
+int32 width of Lava's ports and buffers, which the CPU simulator never checks but numpy
+applies (wrap-around) on every assignment into them.
+
+Timing (``docs/design.md``): a synapse node's output at step ``t`` is computed from its
+input at ``t − 1`` and is zero at ``t = 0`` (Lava's ``run_spk`` sends last step's buffer
+before computing the new one), neurons and wiring nodes add no delay, and the RingBuffer
+source sends ``data[..., (t − 1) % T]`` at Lava step ``t`` (counted from 1). Hence step
+``t`` here is Lava step ``t + 1`` for every node and state.
+
+Layout of a run: the network is fed forward node by node in topological order over a
+chunk of time steps at once. Synapses are batched over (steps × recordings) as one conv
+or matmul; neuron dynamics loop over the steps only, vectorised over recordings and
+neurons. States carried between chunks (neuron states, each synapse's last input frame
+for the delay) make the chunk length invisible in the result; it only bounds memory.
+
+Exactness of the batched synapses: CPU torch has no int64 convolution, so conv (and, for
+speed, dense) run in floating point on integer-valued tensors. With
+``bound = max_o Σ_i |w[o, i]| · max |x|`` every product and every partial sum of any
+summation order is an integer of magnitude ≤ ``bound``; float32 represents all integers
+up to 2**24 exactly and float64 up to 2**53, so the float result is the exact integer
+whenever ``bound < 2**24`` (float32) or ``bound < 2**53`` (float64). Beyond that the
+input is split into base-2**k digits (``x = hi · 2**k + lo``, ``0 ≤ lo < 2**k``) whose
+products each satisfy the float64 bound, and recombined in int64. float32 is only used
+when torch is set to IEEE float32 arithmetic (no TF32/bf16 shortcuts) and oneDNN is
+enabled (otherwise torch may pick NNPACK, whose Winograd/FFT convolutions are not exact).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from eevact.errors import InputError
+from eevact.quantize.ir import (
+    ACT_SHIFT, DECAY_SHIFT, STATE_BITS, VTH_SHIFT, Concat, Conv, Dense, Flatten, Input,
+    IntNetwork, LIF, LIReadout,
+)
+
+#: 2**23: Lava's ``max_uv_val`` of the 24-bit states (``uv_bitwidth = 24``).
+MAX_UV = 1 << (STATE_BITS - 1)
+#: ±(2**23 − 1): Lava's ``pos_voltage_limit`` / ``neg_voltage_limit`` for ``v``.
+V_LIMIT = MAX_UV - 1
+#: 4096: a 12-bit decay of ``d`` keeps ``4096 − d`` parts in 4096 of a state.
+DECAY_UNITY = 1 << DECAY_SHIFT
+
+#: Elements of one node's per-chunk tensor (steps × recordings × neurons) a run aims at.
+CHUNK_ELEMENTS = 1 << 22
+
+_FLOAT32_EXACT = 1 << 24
+_FLOAT64_EXACT = 1 << 53
+
+
+# --- integer helpers -------------------------------------------------------------------
+
+def wrap_int32(x: torch.Tensor) -> torch.Tensor:
+    """Two's-complement wrap of int64 values to int32, as numpy does when an int64 result
+    is stored in one of Lava's int32 ports or buffers, or when int32 arithmetic overflows."""
+    return ((x + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
+
+
+def wrap_signed(x: torch.Tensor, bits: int) -> torch.Tensor:
+    """Lava's ``conv.utils.signed_clamp``: ``(x + base // 2) % base - base // 2`` with
+    ``base = 1 << bits``. Despite its name this wraps modulo ``2**bits``, it does not
+    saturate."""
+    base = 1 << bits
+    return torch.remainder(x + base // 2, base) - base // 2
+
+
+def decay(x: torch.Tensor, keep) -> torch.Tensor:
+    """Lava's sign-magnitude decay ``sign(x)·((|x|·keep) >> 12)`` (rounds toward zero).
+
+    ``keep`` = ``4096 − d`` (a Python int in [0, 4096] or an int64 tensor broadcastable to
+    ``x``). Lava (``AbstractPyLifModelFixed.subthr_dynamics``)::
+
+        decayed_curr = np.int64(self.u) * (self.decay_unity - decay_const_u)
+        decayed_curr = np.sign(decayed_curr) * np.right_shift(np.abs(decayed_curr), self.decay_shift)
+
+    A plain ``>>`` of a negative product would round toward −∞ instead. The product of an
+    int32 state and a 13-bit factor fits int64.
+    """
+    if isinstance(keep, int):
+        if keep == DECAY_UNITY:
+            return x  # (|x|·4096) >> 12 == |x| exactly
+        if keep == 0:
+            return torch.zeros_like(x)
+    out = x.abs().mul_(keep)
+    out >>= DECAY_SHIFT
+    return out.mul_(x.sign())
+
+
+def _as_long(x) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x), dtype=torch.int64)
+
+
+# --- LIF (Lava PyLifModelBitAcc) --------------------------------------------------------
+
+@dataclass
+class LIFState:
+    """State of a LIF layer: ``u`` (current) and ``v`` (voltage), int64 ``(B, *shape)``,
+    each holding a value of Lava's int32 ``u``/``v`` Vars (24-bit nominal; ``u`` can leave
+    that range through Lava's wrap rule, see :func:`lif_step`)."""
+    u: torch.Tensor
+    v: torch.Tensor
+
+    @classmethod
+    def zeros(cls, batch: int, shape: tuple[int, ...]) -> "LIFState":
+        z = torch.zeros((batch, *shape), dtype=torch.int64)
+        return cls(z, z.clone())
+
+
+@dataclass(frozen=True)
+class LIFConstants:
+    """A LIF node's parameters as the step uses them (computed once per run).
+
+    ``keep_u = 4096 − (du + 1)`` (Lava's ``ds_offset = 1``), ``keep_v = 4096 − dv``
+    (``dm_offset = 0``), ``bias`` = ``bias_mant << bias_exp`` (int64 tensor broadcastable
+    to ``(B, *shape)``; 13-bit mantissa, 3-bit exponent → at most 20 bits), ``vth`` =
+    ``vth << 6`` (17-bit → 23-bit).
+    """
+    keep_u: int
+    keep_v: int
+    bias: torch.Tensor
+    vth: int
+
+    @classmethod
+    def of(cls, p: LIF) -> "LIFConstants":
+        bias = _as_long(p.bias_mant) << int(p.bias_exp)
+        return cls(keep_u=DECAY_UNITY - (int(p.du) + 1), keep_v=DECAY_UNITY - int(p.dv),
+                   bias=_per_neuron(bias, tuple(p.shape), "LIF bias_mant"),
+                   vth=int(p.vth) << VTH_SHIFT)
+
+
+def _per_neuron(values: torch.Tensor, shape: tuple[int, ...], what: str) -> torch.Tensor:
+    """A per-neuron or per-channel (``(C,)`` for a ``(C, H, W)`` layer) parameter, shaped to
+    broadcast over ``(B, *shape)``."""
+    if values.dim() == 0 or tuple(values.shape) == shape:
+        return values
+    if len(shape) == 3 and tuple(values.shape) == (shape[0],):
+        return values.reshape(shape[0], 1, 1)
+    raise InputError(f"{what} has shape {tuple(values.shape)}, expected {shape} or ({shape[0]},)")
+
+
+def lif_step(a: torch.Tensor, state: LIFState, p: LIF,
+             consts: LIFConstants | None = None, *,
+             in_range: bool = False) -> tuple[torch.Tensor, LIFState]:
+    """One step of Lava's ``PyLifModelBitAcc``: ``(a, (u, v)) → (s, (u', v'))``.
+
+    ``a``: int64 ``(B, *shape)``, the synaptic input as received on Lava's int32 port.
+    With ``keep_u = 4096 − (du + 1)``, ``keep_v = 4096 − dv`` (12-bit ``du``, ``dv``),
+    ``bias = bias_mant << bias_exp`` (13-bit signed mantissa, 3-bit exponent) and
+    int32 arithmetic (``wrap32``) exactly where Lava's is int32::
+
+        c  = wrap32(sign(u)·((|u|·keep_u) >> 12) + wrap32(a << 6))
+        u' = c − 2²⁴ if c > 2²³;  c + 2²⁴ if c ≤ −2²³;  else c
+        v' = clip(wrap32(sign(v)·((|v|·keep_v) >> 12) + u' + bias), −(2²³−1), 2²³−1)
+        s  = v' > (vth << 6)    (17-bit vth; strictly greater)
+        v' = 0 where s
+
+    The ``u'`` rule is Lava's, quirks included: it subtracts 2²⁴ once rather than wrapping
+    modulo 2²⁴, leaves ``c = 2²³`` unchanged, maps ``−2²³`` to ``+2²³``, and its second
+    test looks at the already-wrapped value but adds to the unwrapped one::
+
+        wrapped_curr = np.where(decayed_curr > self.max_uv_val,
+                                decayed_curr - 2 * self.max_uv_val, decayed_curr)
+        wrapped_curr = np.where(wrapped_curr <= -self.max_uv_val,
+                                decayed_curr + 2 * self.max_uv_val, wrapped_curr)
+
+    ``in_range=True`` states that the caller has proved ``|a << 6| < 2²³`` and
+    ``|c| < 2²³`` for every neuron (:func:`run_reference` does, per chunk, from ``max|a|``
+    and ``max|u|``). Then every wrap above is the identity (before the clip
+    ``|v'| < 2²³ + 2²³ + 2²⁰``, far inside int32) and the step skips them.
+
+    Returns ``s`` (int64 0/1) and the new state. Pure: the inputs are not modified.
+    """
+    c = LIFConstants.of(p) if consts is None else consts
+    if in_range:
+        u = a << ACT_SHIFT
+        if c.keep_u:
+            u += decay(state.u, c.keep_u)
+        v = (decay(state.v, c.keep_v) + u).add_(c.bias).clamp_(-V_LIMIT, V_LIMIT)
+    else:
+        # np.left_shift(activation_in, 6) and `decayed_curr += activation_in` run in int32
+        cur = wrap_int32(decay(state.u, c.keep_u) + wrap_int32(a << ACT_SHIFT))
+        u = torch.where(cur > MAX_UV, cur - 2 * MAX_UV, cur)
+        u = torch.where(u <= -MAX_UV, cur + 2 * MAX_UV, u)
+        v = wrap_int32(decay(state.v, c.keep_v) + u + c.bias).clamp_(-V_LIMIT, V_LIMIT)
+    s = v > c.vth
+    v = v.masked_fill_(s, 0)
+    return s.to(torch.int64), LIFState(u, v)
+
+
+# --- LI readout (IR LIReadout) ----------------------------------------------------------
+
+@dataclass
+class ReadoutState:
+    """State of the early-recognition readout, int64 ``(B, n_classes)`` each: ``v`` (24-bit
+    membrane), ``S`` (64-bit running sum of ``v``), ``M`` (64-bit running ``vth_mean·t``)."""
+    v: torch.Tensor
+    S: torch.Tensor
+    M: torch.Tensor
+
+    @classmethod
+    def zeros(cls, batch: int, n_classes: int) -> "ReadoutState":
+        z = torch.zeros((batch, n_classes), dtype=torch.int64)
+        return cls(z, z.clone(), z.clone())
+
+
+@dataclass(frozen=True)
+class ReadoutConstants:
+    """``keep = 4096 − dv`` (int64 ``(n,)``, 12-bit ``dv``), ``bias`` (int64 ``(n,)``,
+    24-bit), ``vth_early << 6`` (17-bit → 23-bit), ``vth_mean`` (24-bit)."""
+    keep: torch.Tensor
+    bias: torch.Tensor
+    vth_early: int
+    vth_mean: int
+
+    @classmethod
+    def of(cls, p: LIReadout) -> "ReadoutConstants":
+        n = int(p.n_classes)
+        keep, bias = DECAY_UNITY - _as_long(p.dv).reshape(-1), _as_long(p.bias).reshape(-1)
+        if keep.numel() != n or bias.numel() != n:
+            raise InputError(f"LIReadout dv/bias have {keep.numel()}/{bias.numel()} entries, "
+                             f"expected n_classes = {n}")
+        return cls(keep, bias, int(p.vth_early) << VTH_SHIFT, int(p.vth_mean))
+
+
+def li_readout_step(a: torch.Tensor, state: ReadoutState, p: LIReadout,
+                    consts: ReadoutConstants | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor, ReadoutState]:
+    """One step of the IR's ``LIReadout``: ``(a, (v, S, M)) → (early, mean, (v', S', M'))``.
+
+    ``a``: int64 ``(B, n)`` from the Dense before it. Per class ``c`` (int64 arithmetic)::
+
+        v' = clip(sign(v)·((|v|·(4096 − dv_c)) >> 12) + (a << 6) + bias_c, −(2²³−1), 2²³−1)
+        S' = S + v'            (64-bit; S'/t is the running mean of v)
+        M' = M + vth_mean      (= vth_mean·t without a multiply; 24-bit vth_mean)
+        early = v' > (vth_early << 6)     (17-bit vth_early)
+        mean  = S' > M'
+
+    ``dv_c`` 12-bit per class, ``bias_c`` already scaled (24-bit). No spike, no reset.
+    Returns ``early`` and ``mean`` as int64 0/1 and the new state.
+    """
+    c = ReadoutConstants.of(p) if consts is None else consts
+    v = (decay(state.v, c.keep) + (a << ACT_SHIFT) + c.bias).clamp_(-V_LIMIT, V_LIMIT)
+    S = state.S + v
+    M = state.M + c.vth_mean
+    return (v > c.vth_early).to(torch.int64), (S > M).to(torch.int64), ReadoutState(v, S, M)
+
+
+# --- synapses ----------------------------------------------------------------------------
+
+def _float32_is_exact() -> bool:
+    """True when torch's float32 conv/matmul on this CPU are plain IEEE float32 (nothing here
+    sets these switches; a user's global setting is respected by falling back to float64)."""
+    if torch.get_float32_matmul_precision() != "highest":
+        return False
+    if not torch.backends.mkldnn.enabled:
+        return False  # without oneDNN, torch may use NNPACK (Winograd/FFT) for float32 conv
+    for owner in (torch.backends, getattr(torch.backends.mkldnn, "conv", None),
+                  getattr(torch.backends.mkldnn, "matmul", None)):
+        if getattr(owner, "fp32_precision", "none") not in ("none", "ieee"):
+            return False
+    return True
+
+
+def exact_linear(x: torch.Tensor, apply: Callable[[torch.Tensor], torch.Tensor],
+                 row_l1: int, x_max: int | None = None) -> torch.Tensor:
+    """``apply(x)`` exactly, for an integer linear map ``apply`` (conv or matmul with fixed
+    integer weights) evaluated in floating point.
+
+    ``x``: int64. ``row_l1`` = ``max_o Σ_i |w[o, i]|``. With ``bound = row_l1 · max|x|``
+    (which bounds every product and every partial sum of the map): float32 when
+    ``bound < 2**24``, float64 when ``bound < 2**53``, otherwise the digit split
+    ``x = hi · 2**k + lo`` (``lo = x & (2**k − 1)``, ``hi = x >> k``, exact for negative
+    ``x`` too) with ``row_l1 · 2**k < 2**53``, recombined in int64. ``apply`` receives a
+    float tensor of ``x``'s shape and returns the float result. ``x_max``: a known bound on
+    ``max|x|`` (e.g. 1 for spikes), which saves a pass over ``x``. Returns int64.
+    """
+    if x_max is None:
+        x_max = int(x.abs().max()) if x.numel() else 0
+    bound = row_l1 * x_max
+    if bound < _FLOAT32_EXACT and _float32_is_exact():
+        return apply(x.to(torch.float32)).to(torch.int64)
+    if bound < _FLOAT64_EXACT:
+        return apply(x.to(torch.float64)).to(torch.int64)
+    k = max(1, (_FLOAT64_EXACT // max(row_l1, 1)).bit_length() - 1)
+    lo, hi = x & ((1 << k) - 1), x >> k
+    return exact_linear(hi, apply, row_l1) * (1 << k) + exact_linear(lo, apply, row_l1)
+
+
+class _ConvOp:
+    """A Conv node's weights in torch form; ``frames`` maps ``(N, C, H, W)`` int64 to the
+    24-bit wrapped ``(N, C', H', W')`` int64 output, without delay."""
+
+    def __init__(self, p: Conv):
+        self.p = p
+        w = _as_long(p.weight)
+        if w.dim() != 4:
+            raise InputError(f"conv weight has shape {tuple(w.shape)}, expected (out, in, kh, kw)")
+        self.w64 = w.to(torch.float64)
+        self.w32 = w.to(torch.float32)
+        self.row_l1 = int(w.abs().sum(dim=(1, 2, 3)).max()) if w.numel() else 0
+        self.stride, self.padding = tuple(int(s) for s in p.stride), tuple(int(s) for s in p.padding)
+        (C, H, W), (Co, Ho, Wo) = tuple(p.in_shape), tuple(p.out_shape)
+        expected = (Co, C) + tuple((size + 2 * pad - k) // st + 1 for size, pad, k, st in
+                                   zip((H, W), self.padding, w.shape[2:], self.stride))
+        if (tuple(w.shape[:2]) + (Ho, Wo)) != expected or min(self.stride) < 1:
+            raise InputError(f"conv weight {tuple(w.shape)}, stride {self.stride}, padding "
+                             f"{self.padding} do not map {tuple(p.in_shape)} to {tuple(p.out_shape)}")
+
+    def _apply(self, xf: torch.Tensor) -> torch.Tensor:
+        w = self.w32 if xf.dtype == torch.float32 else self.w64
+        return F.conv2d(xf, w, stride=self.stride, padding=self.padding)
+
+    def frames(self, x: torch.Tensor, x_max: int | None = None) -> torch.Tensor:
+        """Lava's ``PyConvModelFixed``: ``utils.conv`` (a true convolution with scipy, on
+        the builder's flipped and transposed kernel = this cross-correlation), then
+        ``clamp_precision`` = ``signed_clamp(x, bits=24)``, a wrap modulo 2**24. Lava casts
+        the float64 sum to int32 before that wrap; the two agree while |sum| < 2**31.
+        The wrap is skipped when ``row_l1 · max|x| < 2**23`` proves it the identity."""
+        if x_max is None:
+            x_max = int(x.abs().max()) if x.numel() else 0
+        out = exact_linear(x, self._apply, self.row_l1, x_max)
+        if self.row_l1 * x_max < (1 << (STATE_BITS - 1)):
+            return out
+        return wrap_signed(out, STATE_BITS)
+
+    def fanout(self) -> torch.Tensor:
+        """Per input element ``(C, H, W)``: how many (output, non-zero weight) pairs read it,
+        i.e. the adjoint conv of ones with the non-zero pattern (int64)."""
+        C, H, W = self.p.in_shape
+        _, Ho, Wo = self.p.out_shape
+        kh, kw = self.w64.shape[2:]
+        extra = tuple(size + 2 * pad - k - (o - 1) * s for size, pad, k, o, s in
+                      zip((H, W), self.padding, (kh, kw), (Ho, Wo), self.stride))
+        ones = torch.ones((1, self.w64.shape[0], Ho, Wo), dtype=torch.float64)
+        fan = F.conv_transpose2d(ones, (self.w64 != 0).to(torch.float64), stride=self.stride,
+                                 padding=self.padding, output_padding=extra)
+        return fan[0].to(torch.int64)
+
+
+class _DenseOp:
+    """A Dense node's weights in torch form; ``frames`` maps ``(N, in)`` int64 to the
+    ``(N, out)`` int64 output Lava's port carries, without delay."""
+
+    def __init__(self, p: Dense):
+        self.p = p
+        w = _as_long(p.weight)
+        if w.dim() != 2:
+            raise InputError(f"dense weight has shape {tuple(w.shape)}, expected (out, in)")
+        self.w = w
+        self.wt64 = w.t().to(torch.float64).contiguous()
+        self.wt32 = w.t().to(torch.float32).contiguous()
+        self.row_l1 = int(w.abs().sum(dim=1).max()) if w.numel() else 0
+        self.exp = int(p.weight_exp)
+        self.graded = int(p.num_message_bits) > 0
+
+    def _apply(self, xf: torch.Tensor) -> torch.Tensor:
+        return xf @ (self.wt32 if xf.dtype == torch.float32 else self.wt64)
+
+    def frames(self, x: torch.Tensor, x_max: int | None = None) -> torch.Tensor:
+        """Lava's ``PyDenseModelBitAcc.run_spk``::
+
+            if self.num_message_bits.item() > 0:
+                a_accum = self.weights.dot(s_in)            # int32 · int32: int32
+            else:
+                s_in = self.s_in.recv().astype(bool)
+                a_accum = self.weights[:, s_in].sum(axis=1)  # int32 summed: int64
+            self.a_buff = (np.left_shift(a_accum, self.weight_exp) if self.weight_exp > 0
+                           else np.right_shift(a_accum, -self.weight_exp))
+
+        so binary input is ``x != 0``, a negative exponent is an arithmetic (floor, toward
+        −∞) shift, and the result is stored into the int32 ``a_out`` port. Lava's
+        ``clip_weights`` / ``truncate_weights`` leave IR weights ([-128, 127]) unchanged
+        only when the builder passes ``num_weight_bits = 9`` for mixed-sign weights (8
+        otherwise); the IR's weights are what is applied here.
+        """
+        if not self.graded:
+            x, x_max = (x != 0).to(torch.int64), 1
+        acc = exact_linear(x, self._apply, self.row_l1, x_max)
+        if self.graded:
+            acc = wrap_int32(acc)
+        acc = acc << self.exp if self.exp > 0 else acc >> -self.exp
+        return wrap_int32(acc)
+
+    def fanout(self) -> torch.Tensor:
+        """Per input: the number of non-zero weights in its column (int64 ``(in,)``)."""
+        return (self.w != 0).sum(dim=0).to(torch.int64)
+
+
+def _delayed(s: torch.Tensor, previous: torch.Tensor | None) -> torch.Tensor:
+    """``out[t] = s[t − 1]`` with ``out[0] = previous`` (zeros when None): the one-step
+    synaptic delay of Lava's send-then-compute ``run_spk``."""
+    out = torch.empty_like(s)
+    out[0] = 0 if previous is None else previous
+    out[1:] = s[:-1]
+    return out
+
+
+def _time_major(s, feature_shape: tuple[int, ...], what: str) -> torch.Tensor:
+    s = torch.as_tensor(s)
+    if s.is_floating_point() or s.is_complex():
+        raise InputError(f"{what} must be an integer tensor, got {s.dtype}")
+    if s.dim() != 2 + len(feature_shape) or tuple(s.shape[2:]) != tuple(feature_shape):
+        raise InputError(f"{what} has shape {tuple(s.shape)}, expected (T, B, "
+                         f"{', '.join(str(d) for d in feature_shape)})")
+    return s.to(torch.int64)
+
+
+def _synapse_all_steps(op, s: torch.Tensor, previous: torch.Tensor | None = None,
+                       x_max: int | None = None) -> torch.Tensor:
+    T, B = s.shape[:2]
+    out = op.frames(_delayed(s, previous).reshape(T * B, *s.shape[2:]), x_max)
+    return out.reshape(T, B, *out.shape[1:])
+
+
+def conv_all_steps(s, p: Conv) -> torch.Tensor:
+    """All steps of a Conv node at once: ``a[t] = wrap24(conv(s[t − 1]))``, ``a[0] = 0``.
+
+    ``s``: integer ``(T, B, C, H, W)``; the conv is the cross-correlation
+    ``a[o, y, x] = Σ_{i,ky,kx} w[o, i, ky, kx] · s[i, y·sy + ky − py, x·sx + kx − px]`` of
+    ``torch.nn.functional.conv2d`` on the IR's 8-bit weights (no ``weight_exp``: Lava's Conv
+    ignores it), graded input (the builder uses ``num_message_bits > 0``), output wrapped to
+    signed 24 bits as Lava's ``signed_clamp`` does. Returns int64 ``(T, B, C', H', W')``.
+    """
+    op = _ConvOp(p)
+    out = _synapse_all_steps(op, _time_major(s, tuple(p.in_shape), "conv input"))
+    _check_shape(out.shape[2:], p.out_shape, "conv output")
+    return out
+
+
+def dense_all_steps(s, p: Dense) -> torch.Tensor:
+    """All steps of a Dense node at once: ``a[t] = wrap32(shift(W @ s[t − 1], weight_exp))``.
+
+    ``s``: integer ``(T, B, N)``, binary (``s != 0``) when ``num_message_bits == 0``; the
+    shift is ``<< weight_exp`` or, for a negative exponent, an arithmetic ``>>`` (rounds
+    toward −∞, as ``np.right_shift``); ``a[0] = 0``. Returns int64 ``(T, B, out)``.
+    """
+    w = np.asarray(p.weight)
+    return _synapse_all_steps(_DenseOp(p), _time_major(s, (w.shape[1],), "dense input"))
+
+
+def _check_shape(got, expected, what: str) -> None:
+    if tuple(got) != tuple(expected):
+        raise InputError(f"{what} has shape {tuple(got)}, but the IR says {tuple(expected)}")
+
+
+# --- running a network ----------------------------------------------------------------------
+
+#: The variables each node type records in a trace (``docs/design.md``).
+TRACE_VARS: dict[type, tuple[str, ...]] = {
+    Input: ("s",), Conv: ("a",), Dense: ("a",), LIF: ("u", "v", "s"),
+    LIReadout: ("v", "S", "early", "mean"),
+}
+
+
+@dataclass
+class ReferenceResult:
+    """What :func:`run_reference` returns.
+
+    ``readout``: the LIReadout's ``v``, ``S``, ``early``, ``mean``, int64 ``(T, B, n)``.
+    ``trace``: with ``record=True``, ``{node: {var: int64 (T, B, *shape)}}`` in the IR's
+    layout (:data:`TRACE_VARS`), else None. ``synops``: per synapse node,
+    ``{"macs": (B,), "acs": (B,)}`` int64 counts over the whole run (NeuroBench style: a
+    non-zero input element times a non-zero weight it meets is one op; ACs when the node's
+    input can only hold values in {−1, 0, 1}, MACs otherwise; every input step the synapse
+    receives is counted, also the last one, whose result Lava computes after the run).
+    """
+    readout: dict[str, torch.Tensor]
+    trace: dict[str, dict[str, torch.Tensor]] | None = None
+    synops: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
+
+
+def scores_mean(result: ReferenceResult) -> torch.Tensor:
+    """Mean-membrane prediction scores at every step, int64 ``(T, B, n)``: ``S`` itself,
+    since ``S[t] / (t + 1)`` has the same argmax over classes as ``S[t]``."""
+    return result.readout["S"]
+
+
+class _Program:
+    """An IR network prepared for running: order, consumers, per-node torch operators."""
+
+    def __init__(self, net: IntNetwork):
+        try:
+            net.validate()
+        except ValueError as exc:
+            raise InputError(f"invalid integer network: {exc}") from None
+        self.net = net
+        self.order = net.topological_order()
+        self.preds = {n: net.predecessors(n) for n in self.order}
+        self.consumers = {n: len(net.successors(n)) for n in self.order}
+        self.input = net.input_name
+        self.output = net.output_name
+        self.ops, self.fanouts = {}, {}
+        self.feature_shape: dict[str, tuple[int, ...]] = {}
+        self.binary: dict[str, bool] = {}  # node output only takes values in {−1, 0, 1}
+        self.input_max: dict[str, int | None] = {}
+        for name in self.order:
+            self._prepare(name, net.nodes[name])
+
+    def _prepare(self, name: str, node) -> None:
+        preds = self.preds[name]
+        in_shape = self.feature_shape[preds[0]] if preds else None
+        if isinstance(node, Input):
+            shape, binary = tuple(node.shape), int(node.max_count) <= 1
+        elif isinstance(node, Conv):
+            _check_shape(in_shape, node.in_shape, f"input of conv {name!r}")
+            op = self.ops[name] = _ConvOp(node)
+            self.fanouts[name] = op.fanout()
+            shape, binary = tuple(node.out_shape), False
+        elif isinstance(node, Dense):
+            op = self.ops[name] = _DenseOp(node)
+            _check_shape(in_shape, (op.w.shape[1],), f"input of dense {name!r}")
+            self.fanouts[name] = op.fanout()
+            shape, binary = (op.w.shape[0],), False
+        elif isinstance(node, Flatten):
+            _check_shape(in_shape, node.in_shape, f"input of flatten {name!r}")
+            shape, binary = (int(np.prod(node.in_shape)),), self.binary[preds[0]]
+        elif isinstance(node, Concat):
+            for p in preds:
+                if len(self.feature_shape[p]) != 1:
+                    raise InputError(f"concat {name!r} input {p!r} is not 1-D "
+                                     f"(shape {self.feature_shape[p]})")
+            shape = (sum(self.feature_shape[p][0] for p in preds),)
+            binary = all(self.binary[p] for p in preds)
+        elif isinstance(node, LIF):
+            _check_shape(in_shape, node.shape, f"input of LIF {name!r}")
+            self.ops[name] = LIFConstants.of(node)
+            shape, binary = tuple(node.shape), True
+        elif isinstance(node, LIReadout):
+            _check_shape(in_shape, (int(node.n_classes),), f"input of readout {name!r}")
+            self.ops[name] = ReadoutConstants.of(node)
+            shape, binary = (int(node.n_classes),), False
+        else:
+            raise InputError(f"node {name!r} has unsupported type {type(node).__name__}")
+        self.feature_shape[name], self.binary[name] = shape, binary
+        # A static bound on max|output| where the node type gives one (saves a pass per synapse).
+        if isinstance(node, Input):
+            self.input_max[name] = int(node.max_count)
+        elif isinstance(node, LIF):
+            self.input_max[name] = 1
+        elif isinstance(node, (Flatten, Concat)):
+            bounds = [self.input_max[p] for p in preds]
+            self.input_max[name] = None if None in bounds else max(bounds)
+        else:
+            self.input_max[name] = None
+
+    def chunk_steps(self, batch: int, T: int) -> int:
+        widest = max(int(np.prod(s)) for s in self.feature_shape.values())
+        return max(1, min(T, CHUNK_ELEMENTS // max(1, batch * widest)))
+
+
+def _prepare_frames(frames, node: Input) -> torch.Tensor:
+    if isinstance(frames, np.ndarray):
+        frames = torch.from_numpy(frames)
+    frames = torch.as_tensor(frames).cpu()
+    if frames.is_floating_point() or frames.is_complex():
+        raise InputError(f"frames must hold integer event counts, got dtype {frames.dtype}")
+    if frames.dim() != 5 or tuple(frames.shape[2:]) != tuple(node.shape):
+        raise InputError(f"frames have shape {tuple(frames.shape)}, expected (T, B, "
+                         f"{', '.join(str(d) for d in node.shape)})")
+    if frames.shape[0] == 0 or frames.shape[1] == 0:
+        raise InputError(f"frames have shape {tuple(frames.shape)}: no steps or no recordings")
+    if frames.dtype != torch.bool and bool((frames < 0).any()):
+        raise InputError("frames hold negative event counts")
+    return frames
+
+
+def run_reference(net: IntNetwork, frames, *, record: bool = False,
+                  batch_size: int | None = None, progress: bool = False,
+                  chunk_steps: int | None = None, count_synops: bool = True) -> ReferenceResult:
+    """Runs the integer network on event-count frames, bit-exact with the Lava graph.
+
+    ``frames``: integer tensor or array ``(T, B, *Input.shape)`` of non-negative counts;
+    counts above ``Input.max_count`` are clipped to it. Nodes run in
+    ``net.topological_order()``: Flatten is a C-order reshape, Concat joins its inputs
+    along the feature axis in edge order, synapses and neurons follow :func:`conv_all_steps`,
+    :func:`dense_all_steps`, :func:`lif_step`, :func:`li_readout_step`.
+
+    ``record``: also return every node's trace (int64; memory grows with T·B·neurons).
+    ``batch_size``: recordings run together (default: all). ``chunk_steps``: steps fed
+    forward together (default: as many as keep one node's chunk near
+    :data:`CHUNK_ELEMENTS` elements); neither changes the result. ``progress``: a tqdm bar
+    over steps × recordings. ``count_synops``: also count effective synaptic operations
+    (``ReferenceResult.synops``; None when off).
+    """
+    program = _Program(net)
+    frames = _prepare_frames(frames, net.nodes[program.input])
+    T, B = frames.shape[:2]
+    if batch_size is not None and int(batch_size) < 1:
+        raise InputError(f"batch_size must be at least 1, got {batch_size}")
+    if chunk_steps is not None and int(chunk_steps) < 1:
+        raise InputError(f"chunk_steps must be at least 1, got {chunk_steps}")
+    bs = B if batch_size is None else min(int(batch_size), B)
+    from tqdm import tqdm
+    parts = []
+    with torch.inference_mode(), tqdm(total=T * B, unit="step", disable=not progress,
+                                      desc="reference") as bar:
+        for b0 in range(0, B, bs):
+            sub = frames[:, b0:b0 + bs]
+            steps = program.chunk_steps(sub.shape[1], T) if chunk_steps is None else int(chunk_steps)
+            parts.append(_run_batch(program, sub, record, steps, bar, count_synops))
+    return _concat_batches(parts)
+
+
+def _run_batch(program: _Program, frames: torch.Tensor, record: bool, steps: int,
+               bar, count_synops: bool = True) -> ReferenceResult:
+    net, T, B = program.net, frames.shape[0], frames.shape[1]
+    max_count = int(net.nodes[program.input].max_count)
+    carry: dict[str, object] = {}
+    pieces: dict[str, dict[str, list[torch.Tensor]]] = {}
+    readout_vars = TRACE_VARS[LIReadout]
+    readout_pieces: dict[str, list[torch.Tensor]] = {k: [] for k in readout_vars}
+    synops = ({n: torch.zeros(B, dtype=torch.int64) for n in program.fanouts}
+              if count_synops else None)
+
+    for t0 in range(0, T, steps):
+        t1 = min(T, t0 + steps)
+        values: dict[str, torch.Tensor] = {}
+        remaining = dict(program.consumers)
+        for name in program.order:
+            node = net.nodes[name]
+            ins = [values[p] for p in program.preds[name]]
+            out, recorded = _run_node(program, name, node, ins, frames[t0:t1], max_count,
+                                      carry, synops, record)
+            values[name] = out
+            if record and type(node) in TRACE_VARS:
+                slot = pieces.setdefault(name, {k: [] for k in TRACE_VARS[type(node)]})
+                for k, v in recorded.items():
+                    slot[k].append(v)
+            if name == program.output:
+                for k in readout_vars:
+                    readout_pieces[k].append(recorded[k])
+            for p in program.preds[name]:
+                remaining[p] -= 1
+                if remaining[p] == 0:
+                    del values[p]  # consumed by all its successors
+        bar.update((t1 - t0) * B)
+
+    readout = {k: torch.cat(v) for k, v in readout_pieces.items()}
+    trace = ({n: {k: torch.cat(v) for k, v in d.items()} for n, d in pieces.items()}
+             if record else None)
+    syn = {} if count_synops else None
+    for n, count in (synops or {}).items():
+        zero = torch.zeros_like(count)
+        syn[n] = ({"macs": zero, "acs": count} if _binary_input(program, n)
+                  else {"macs": count, "acs": zero})
+    return ReferenceResult(readout=readout, trace=trace, synops=syn)
+
+
+def _binary_input(program: _Program, name: str) -> bool:
+    node = program.net.nodes[name]
+    if isinstance(node, Dense) and not program.ops[name].graded:
+        return True  # Lava's binary Dense sees `s_in.astype(bool)`
+    return program.binary[program.preds[name][0]]
+
+
+def _run_node(program: _Program, name: str, node, ins: list[torch.Tensor],
+              frames: torch.Tensor, max_count: int, carry: dict, synops: dict, record: bool
+              ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One node over one chunk of steps: its output ``(t, B, *shape)`` and the trace
+    variables of that chunk (a LIF's ``u``, ``v`` only when recording)."""
+    if isinstance(node, Input):
+        s = frames.to(torch.int64).clamp_(max=max_count)
+        return s, {"s": s}
+    if isinstance(node, (Conv, Dense)):
+        (x,) = ins
+        op = program.ops[name]
+        if synops is not None:
+            nonzero = (x != 0).sum(dim=0)
+            synops[name] += (nonzero * program.fanouts[name]).reshape(nonzero.shape[0], -1).sum(dim=1)
+        a = _synapse_all_steps(op, x, carry.get(name), program.input_max[program.preds[name][0]])
+        carry[name] = x[-1].clone()
+        return a, {"a": a}
+    if isinstance(node, Flatten):
+        (x,) = ins
+        return x.reshape(*x.shape[:2], -1), {}
+    if isinstance(node, Concat):
+        return torch.cat(ins, dim=2), {}
+    (a,) = ins
+    n_steps, batch = a.shape[:2]
+    if isinstance(node, LIF):
+        consts = program.ops[name]
+        state = carry.get(name) or LIFState.zeros(batch, tuple(node.shape))
+        s = torch.empty_like(a)
+        u, v = (torch.empty_like(a), torch.empty_like(a)) if record else (None, None)
+        in_range = _lif_chunk_in_range(a, state, consts)
+        for t in range(n_steps):
+            s[t], state = lif_step(a[t], state, node, consts, in_range=in_range)
+            if record:
+                u[t], v[t] = state.u, state.v
+        carry[name] = state
+        return s, ({"u": u, "v": v, "s": s} if record else {"s": s})
+    consts = program.ops[name]
+    state = carry.get(name) or ReadoutState.zeros(batch, int(node.n_classes))
+    v, S, early, mean = (torch.empty_like(a) for _ in range(4))
+    for t in range(n_steps):
+        early[t], mean[t], state = li_readout_step(a[t], state, node, consts)
+        v[t], S[t] = state.v, state.S
+    carry[name] = state
+    return v, {"v": v, "S": S, "early": early, "mean": mean}
+
+
+def _lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants) -> bool:
+    """Whether ``|c| < 2²³`` holds at every step of the chunk ``a`` (``(n, B, *shape)``),
+    so :func:`lif_step` may run with ``in_range=True``.
+
+    While no wrap happens ``u_t = decay(u_{t−1}) + (a_t << 6)``, so with ``A = 64·max|a|``
+    ``|u_t| ≤ |u_0| + t·A`` (``≤ A`` when ``keep_u = 0``, ``du = 4095``): the chunk is in
+    range when that bound at ``t = n`` is below 2²³."""
+    A = int(a.abs().max()) << ACT_SHIFT if a.numel() else 0
+    if c.keep_u == 0:
+        return A < MAX_UV
+    u0 = int(state.u.abs().max()) if state.u.numel() else 0
+    return u0 + a.shape[0] * A < MAX_UV
+
+
+def _concat_batches(parts: list[ReferenceResult]) -> ReferenceResult:
+    if len(parts) == 1:
+        return parts[0]
+    readout = {k: torch.cat([p.readout[k] for p in parts], dim=1) for k in parts[0].readout}
+    trace = None
+    if parts[0].trace is not None:
+        trace = {n: {k: torch.cat([p.trace[n][k] for p in parts], dim=1) for k in d}
+                 for n, d in parts[0].trace.items()}
+    synops = None
+    if parts[0].synops is not None:
+        synops = {n: {k: torch.cat([p.synops[n][k] for p in parts]) for k in d}
+                  for n, d in parts[0].synops.items()}
+    return ReferenceResult(readout=readout, trace=trace, synops=synops)
