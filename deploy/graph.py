@@ -1,0 +1,359 @@
+"""IR -> Lava process graph: one stock Lava process per IR node, our own only for the readout.
+
+:func:`build_lava_graph` interprets an :class:`~eevact.quantize.ir.IntNetwork` as Lava
+processes that run on ``Loihi2SimCfg(select_tag="fixed_pt")``; the batched torch
+reference (``eevact.sim.reference``) is the other interpreter of the same IR, and the two
+agree bit for bit. How each node maps, and why:
+
+* ``Input`` -> ``RingBuffer`` holding the recording's counts, clipped to ``max_count`` as the
+  reference clips them, as ``(W, H, C, T)`` int32: Lava tensors are ``(x, y, channel)``
+  and the ring buffer's last axis is time (it sends ``data[..., (t−1) % T]`` at Lava step
+  ``t``, so the graph is built for exactly the steps to run).
+* ``Conv`` -> ``lava.proc.conv.process.Conv``. The IR kernel ``(out, in, kh, kw)`` is a
+  PyTorch cross-correlation; Lava's CPU model wants ``(out, kx, ky, in)`` and computes a
+  true convolution (scipy ``convolve2d``), so the kernel is transposed to
+  ``(out, kw, kh, in)`` *and* flipped in both spatial axes; stride and padding go in
+  Lava's ``(x, y)`` order. A conv fed by the input gets graded messages
+  (``num_message_bits`` = bits of ``max_count``): its inputs are event counts, not spikes.
+* ``Dense`` -> ``lava.proc.dense.process.Dense`` with the IR's ``weight_exp`` and
+  ``num_message_bits``. Lava's bit-accurate Dense clips weights to 8 bits and, for
+  mixed-sign matrices, clears the lowest weight bit unless ``num_weight_bits = 9``
+  (``truncate_weights`` drops ``8 − num_weight_bits + 1`` bits when mixed), so mixed-sign
+  matrices get 9 and single-sign ones 8: the IR's [-128, 127] mantissas arrive unchanged.
+* ``Flatten``: Lava flattens its ``(W, H, C)`` tensors in C order (``ReshapePort``,
+  ``.flatten()``), the IR flattens ``(C, H, W)``; the Dense columns are permuted so that
+  Lava's flatten order meets the IR's weights.
+* ``Concat``: Lava 0.10.0's compiler rejects ``ConcatPort`` for Python models
+  (``NotImplementedError: ConcatPorts are not yet supported``), so a Dense after a Concat
+  becomes one Dense per concatenated input (its block of columns), all sending into the
+  same neuron ``a_in``; Lava's InPort adds all incoming connections point-wise (int32),
+  which is the matrix product over the concatenation. That is exact for
+  ``weight_exp >= 0`` (shifting left commutes with the sum); a negative exponent would
+  floor each part separately, so such a Dense is rejected.
+* ``LIF`` -> ``lava.proc.lif.process.LIF`` (``PyLifModelBitAcc``), shape ``(W, H, C)``
+  behind a conv, ``(N,)`` behind a dense; a per-channel bias is broadcast over ``(H, W)``.
+* ``LIReadout`` -> :class:`eevact.deploy.readout.process.LIReadout` (ours: per-class decay).
+
+Every synapse process delays by one step, exactly as the IR says, so no re-alignment is
+needed anywhere; the streams into a Concat have equal latency (``IntNetwork.validate``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import eevact.deploy  # noqa: F401  (installs the Python 3.11 shim before lava is imported)
+from lava.magma.core.process.process import AbstractProcess
+from lava.proc.conv.process import Conv as LavaConv
+from lava.proc.dense.process import Dense as LavaDense
+from lava.proc.io.source import RingBuffer
+from lava.proc.lif.process import LIF as LavaLIF
+from lava.utils.weightutils import SignMode, determine_sign_mode
+
+from eevact.deploy.readout.process import LIReadout as LavaLIReadout
+from eevact.errors import InputError
+from eevact.quantize.ir import Concat, Conv, Dense, Flatten, Input, IntNetwork, LIF, LIReadout
+
+
+@dataclass(frozen=True)
+class NodeLayout:
+    """How one node's tensor is laid out in the IR (``(C, H, W)`` or ``(N,)``) and in Lava
+    (``(W, H, C)`` or ``(N,)``)."""
+    ir_shape: tuple[int, ...]
+    lava_shape: tuple[int, ...]
+
+    def to_ir(self, values: np.ndarray) -> np.ndarray:
+        """``(..., *lava_shape)`` -> ``(..., *ir_shape)`` (leading axes, e.g. time, kept)."""
+        return _reverse_last3(values) if len(self.ir_shape) == 3 else np.asarray(values)
+
+    def to_lava(self, values: np.ndarray) -> np.ndarray:
+        """``(..., *ir_shape)`` -> ``(..., *lava_shape)``."""
+        return _reverse_last3(values) if len(self.ir_shape) == 3 else np.asarray(values)
+
+
+def _reverse_last3(values) -> np.ndarray:
+    """``(C, H, W)`` <-> ``(W, H, C)`` on the last three axes: the same swap both ways."""
+    values = np.asarray(values)
+    lead = tuple(range(values.ndim - 3))
+    return np.transpose(values, lead + (values.ndim - 1, values.ndim - 2, values.ndim - 3))
+
+
+@dataclass
+class LavaGraph:
+    """The Lava processes of one IR network, built for one recording of ``steps`` steps.
+
+    ``processes[node]``: the processes implementing that node: one, except a Dense after
+    a Concat (one Dense per concatenated input, whose outputs sum in the next neuron);
+    wiring nodes (Flatten, Concat) have none. ``source`` (the Input's RingBuffer) and
+    ``readout`` are also in ``processes``. ``layout[node]`` converts its arrays between
+    Lava's and the IR's layout.
+    """
+    net: IntNetwork
+    source: RingBuffer
+    readout: LavaLIReadout
+    processes: dict[str, list[AbstractProcess]]
+    layout: dict[str, NodeLayout]
+    steps: int
+    order: list[str] = field(default_factory=list)
+
+    def to_ir(self, node: str, values: np.ndarray) -> np.ndarray:
+        """A Lava array of ``node`` (leading axes kept) in the IR's layout."""
+        return self.layout[node].to_ir(values)
+
+
+def lava_shape(ir_shape: tuple[int, ...]) -> tuple[int, ...]:
+    """``(C, H, W)`` -> ``(W, H, C)``; 1-D shapes are the same in both."""
+    ir_shape = tuple(int(d) for d in ir_shape)
+    return ir_shape[::-1] if len(ir_shape) == 3 else ir_shape
+
+
+def conv_weight_to_lava(weight: np.ndarray) -> np.ndarray:
+    """PyTorch cross-correlation kernel ``(out, in, kh, kw)`` -> Lava convolution kernel
+    ``(out, kx, ky, in)``: transpose to ``(out, kw, kh, in)`` and flip both spatial axes."""
+    w = np.asarray(weight)
+    return np.ascontiguousarray(w.transpose(0, 3, 2, 1)[:, ::-1, ::-1, :])
+
+
+def dense_columns_to_lava(weight: np.ndarray, ir_shape: tuple[int, ...]) -> np.ndarray:
+    """Permutes the columns of ``weight (out, prod(ir_shape))``, which read a ``(C, H, W)``
+    tensor flattened in C order, so that they read Lava's ``(W, H, C)`` C-order flatten."""
+    w = np.asarray(weight)
+    if len(ir_shape) != 3:
+        return w
+    C, H, W = ir_shape
+    return np.ascontiguousarray(w.reshape(w.shape[0], C, H, W).transpose(0, 3, 2, 1)
+                                .reshape(w.shape[0], W * H * C))
+
+
+def message_bits(max_count: int) -> int:
+    """Graded message width that carries counts 0..max_count (at least 1 bit)."""
+    return max(1, int(max_count).bit_length())
+
+
+def dense_weight_bits(weight: np.ndarray) -> int:
+    """``num_weight_bits`` that makes Lava keep 8-bit mantissas as they are: 9 for a
+    mixed-sign matrix (Lava drops one bit more when the sign shares the field), else 8."""
+    return 9 if determine_sign_mode(np.asarray(weight)) == SignMode.MIXED else 8
+
+
+def prepare_frames(net: IntNetwork, frames) -> np.ndarray:
+    """Checks one recording's counts ``(T, C, H, W)`` against the IR's input and returns
+    them as int64, clipped to ``max_count`` (what the encoder and the reference do)."""
+    node = net.nodes[net.input_name]
+    arr = np.asarray(frames)
+    if arr.dtype == bool:
+        arr = arr.astype(np.int64)
+    if not np.issubdtype(arr.dtype, np.integer):
+        raise InputError(f"frames must hold integer event counts, got dtype {arr.dtype}")
+    if arr.ndim != 4 or tuple(arr.shape[1:]) != tuple(node.shape):
+        raise InputError(f"frames have shape {tuple(arr.shape)}, expected (T, "
+                         f"{', '.join(str(d) for d in node.shape)})")
+    if arr.shape[0] == 0:
+        raise InputError("frames have no time steps")
+    if arr.size and arr.min() < 0:
+        raise InputError("frames hold negative event counts")
+    return np.minimum(arr.astype(np.int64), int(node.max_count))
+
+
+def _per_neuron(values, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """A scalar, per-channel ``(C,)`` or per-neuron parameter as a full IR-shaped array."""
+    arr = np.asarray(values, dtype=np.int64)
+    if arr.ndim == 0 or arr.shape == shape:
+        return np.broadcast_to(arr, shape).copy()
+    if len(shape) == 3 and arr.shape == (shape[0],):
+        return np.broadcast_to(arr.reshape(shape[0], 1, 1), shape).copy()
+    raise InputError(f"{what} has shape {arr.shape}, expected {shape} or ({shape[0]},)")
+
+
+class _Builder:
+    """Walks the IR in topological order, creating and connecting the Lava processes."""
+
+    def __init__(self, net: IntNetwork, frames: np.ndarray):
+        self.net = net
+        self.frames = frames
+        self.processes: dict[str, list[AbstractProcess]] = {}
+        self.layout: dict[str, NodeLayout] = {}
+        self.out_port = {}      # spiking source node -> its Lava OutPort
+        self.shape: dict[str, tuple[int, ...]] = {}  # IR output shape of every node
+
+    def build(self) -> LavaGraph:
+        order = self.net.topological_order()
+        for name in order:
+            node = self.net.nodes[name]
+            handler = {Input: self._input, Conv: self._conv, Dense: self._dense,
+                       Flatten: self._flatten, Concat: self._concat, LIF: self._lif,
+                       LIReadout: self._readout}.get(type(node))
+            if handler is None:
+                raise InputError(f"node {name!r}: Lava has no mapping for "
+                                 f"{type(node).__name__}")
+            handler(name, node)
+        source = self.processes[self.net.input_name][0]
+        readout = self.processes[self.net.output_name][0]
+        return LavaGraph(net=self.net, source=source, readout=readout,
+                         processes=self.processes, layout=self.layout,
+                         steps=int(self.frames.shape[0]), order=order)
+
+    # --- helpers ---------------------------------------------------------------------
+    def _pred(self, name: str) -> str:
+        preds = self.net.predecessors(name)
+        if len(preds) != 1:
+            raise InputError(f"node {name!r} has {len(preds)} inputs, expected 1")
+        return preds[0]
+
+    def _set_layout(self, name: str, ir_shape: tuple[int, ...]) -> None:
+        ir_shape = tuple(int(d) for d in ir_shape)
+        self.shape[name] = ir_shape
+        self.layout[name] = NodeLayout(ir_shape, lava_shape(ir_shape))
+
+    def _spike_source(self, name: str, consumer: str) -> str:
+        if name not in self.out_port:
+            raise InputError(f"node {consumer!r} reads {name!r} "
+                             f"({type(self.net.nodes[name]).__name__}); a synapse must read "
+                             f"the input or a LIF layer")
+        return name
+
+    def _segments(self, name: str, consumer: str) -> list[str]:
+        """The spiking sources whose flattened outputs, concatenated, feed ``consumer``."""
+        node = self.net.nodes[name]
+        if isinstance(node, Flatten):
+            return self._segments(self._pred(name), consumer)
+        if isinstance(node, Concat):
+            return [s for p in self.net.predecessors(name) for s in self._segments(p, consumer)]
+        return [self._spike_source(name, consumer)]
+
+    def _synapse_outputs(self, name: str) -> list:
+        return [p.a_out for p in self.processes[name]]
+
+    # --- node handlers ---------------------------------------------------------------
+    def _input(self, name: str, node: Input) -> None:
+        self._set_layout(name, node.shape)
+        data = np.ascontiguousarray(self.frames.transpose(3, 2, 1, 0)).astype(np.int32)
+        src = RingBuffer(data=data)
+        self.processes[name] = [src]
+        self.out_port[name] = src.s_out
+
+    def _conv(self, name: str, node: Conv) -> None:
+        pred = self._spike_source(self._pred(name), name)
+        in_shape = tuple(int(d) for d in node.in_shape)
+        out_shape = tuple(int(d) for d in node.out_shape)
+        w = np.asarray(node.weight)
+        if self.shape[pred] != in_shape or len(in_shape) != 3:
+            raise InputError(f"conv {name!r} expects input {in_shape}, but {pred!r} "
+                             f"gives {self.shape[pred]}")
+        stride = tuple(int(s) for s in node.stride)
+        padding = tuple(int(p) for p in node.padding)
+        if w.ndim != 4 or min(stride) < 1 or min(padding) < 0:
+            raise InputError(f"conv {name!r}: weight {w.shape}, stride {stride}, padding "
+                             f"{padding} are not a 2-D convolution")
+        expected = (w.shape[0],) + tuple(
+            (size + 2 * pad - k) // s + 1
+            for size, pad, k, s in zip(in_shape[1:], padding, w.shape[2:], stride))
+        if w.shape[1] != in_shape[0] or expected != out_shape:
+            raise InputError(f"conv {name!r}: weight {w.shape}, stride {stride}, padding "
+                             f"{padding} do not map {in_shape} to {out_shape}")
+        graded = isinstance(self.net.nodes[pred], Input)
+        bits = message_bits(self.net.nodes[pred].max_count) if graded else 0
+        conv = LavaConv(weight=conv_weight_to_lava(w), input_shape=lava_shape(in_shape),
+                        stride=stride[::-1], padding=padding[::-1],
+                        num_message_bits=bits, name=name)
+        self.out_port[pred].connect(conv.s_in)
+        self.processes[name] = [conv]
+        self._set_layout(name, out_shape)
+
+    def _dense(self, name: str, node: Dense) -> None:
+        w = np.asarray(node.weight)
+        if w.ndim != 2:
+            raise InputError(f"dense {name!r}: weight has shape {w.shape}, expected (out, in)")
+        sources = self._segments(self._pred(name), name)
+        sizes = [int(np.prod(self.shape[s])) for s in sources]
+        if sum(sizes) != w.shape[1]:
+            raise InputError(f"dense {name!r}: weight has {w.shape[1]} columns, its input "
+                             f"has {sum(sizes)} values")
+        if len(sources) > 1 and int(node.weight_exp) < 0:
+            raise InputError(f"dense {name!r} after a concat has weight_exp "
+                             f"{node.weight_exp} < 0, which Lava cannot split exactly")
+        parts, start = [], 0
+        for i, (src, size) in enumerate(zip(sources, sizes)):
+            block = dense_columns_to_lava(w[:, start:start + size], self.shape[src])
+            start += size
+            dense = LavaDense(weights=block, weight_exp=int(node.weight_exp),
+                              num_weight_bits=dense_weight_bits(block),
+                              num_message_bits=int(node.num_message_bits),
+                              name=name if len(sources) == 1 else f"{name}[{i}]")
+            port = self.out_port[src]
+            (port.flatten() if len(self.shape[src]) > 1 else port).connect(dense.s_in)
+            parts.append(dense)
+        self.processes[name] = parts
+        self._set_layout(name, (w.shape[0],))
+
+    def _flatten(self, name: str, node: Flatten) -> None:
+        pred = self._pred(name)
+        if self.shape[pred] != tuple(int(d) for d in node.in_shape):
+            raise InputError(f"flatten {name!r} expects {tuple(node.in_shape)}, but "
+                             f"{pred!r} gives {self.shape[pred]}")
+        self.shape[name] = (int(np.prod(node.in_shape)),)
+
+    def _concat(self, name: str, node: Concat) -> None:
+        preds = self.net.predecessors(name)
+        for p in preds:
+            if len(self.shape[p]) != 1:
+                raise InputError(f"concat {name!r} input {p!r} is not 1-D ({self.shape[p]})")
+        self.shape[name] = (sum(self.shape[p][0] for p in preds),)
+
+    def _neuron_input(self, name: str, shape: tuple[int, ...]) -> list:
+        pred = self._pred(name)
+        if not isinstance(self.net.nodes[pred], (Conv, Dense)):
+            raise InputError(f"neuron {name!r} reads {pred!r} "
+                             f"({type(self.net.nodes[pred]).__name__}); it must read a "
+                             f"Conv or Dense")
+        if self.shape[pred] != shape:
+            raise InputError(f"neuron {name!r} has shape {shape}, but {pred!r} "
+                             f"gives {self.shape[pred]}")
+        return self._synapse_outputs(pred)
+
+    def _lif(self, name: str, node: LIF) -> None:
+        shape = tuple(int(d) for d in node.shape)
+        inputs = self._neuron_input(name, shape)
+        self._set_layout(name, shape)
+        bias = self.layout[name].to_lava(_per_neuron(node.bias_mant, shape,
+                                                     f"LIF {name!r} bias_mant"))
+        lif = LavaLIF(shape=lava_shape(shape), du=int(node.du), dv=int(node.dv),
+                      vth=int(node.vth), bias_mant=np.ascontiguousarray(bias),
+                      bias_exp=int(node.bias_exp), name=name)
+        for port in inputs:
+            port.connect(lif.a_in)
+        self.processes[name] = [lif]
+        self.out_port[name] = lif.s_out
+
+    def _readout(self, name: str, node: LIReadout) -> None:
+        n = int(node.n_classes)
+        inputs = self._neuron_input(name, (n,))
+        per_class = {}
+        for what in ("dv", "bias"):
+            arr = np.asarray(getattr(node, what), dtype=np.int64).reshape(-1)
+            if arr.size not in (1, n):
+                raise InputError(f"readout {name!r}: {what} has {arr.size} entries, "
+                                 f"expected n_classes = {n}")
+            per_class[what] = np.broadcast_to(arr, (n,)).copy()
+        ro = LavaLIReadout(shape=(n,), dv=per_class["dv"], bias=per_class["bias"],
+                           vth_early=int(node.vth_early), vth_mean=int(node.vth_mean),
+                           name=name)
+        for port in inputs:
+            port.connect(ro.a_in)
+        self.processes[name] = [ro]
+        self._set_layout(name, (n,))
+
+
+def build_lava_graph(net: IntNetwork, frames: np.ndarray) -> LavaGraph:
+    """Builds the Lava processes of ``net`` for one recording.
+
+    ``frames``: integer event counts ``(T, C, H, W)`` (the IR's input shape per step); the
+    graph's RingBuffer plays them once over ``T`` steps. Raises :class:`InputError` for a
+    network that is invalid or has a node Lava cannot express.
+    """
+    try:
+        net.validate()
+    except ValueError as exc:
+        raise InputError(f"invalid integer network: {exc}") from None
+    return _Builder(net, prepare_frames(net, frames)).build()

@@ -1,0 +1,105 @@
+"""Fixed-point ProcessModel of the early-recognition readout (numpy only, never torch).
+
+The arithmetic is :func:`li_readout_step`, a pure function written to be read side by
+side with its torch twin in ``eevact.sim.reference`` (same names, same order of
+operations); :class:`PyLIReadoutModelFixed` is the thin Lava wrapper around it. The
+equations (all integers, widths in :mod:`eevact.deploy.readout.process`)::
+
+    keep    = 4096 − dv
+    decayed = sign(v·keep) · (|v·keep| >> 12)          sign-magnitude: rounds toward 0
+    v       = clip(decayed + (a << 6) + bias, ±(2²³−1))
+    S       = S + v
+    M       = M + vth_mean
+    early   = v > (vth_early << 6)
+    mean    = S > M
+
+The decay is rounded toward zero exactly as Lava's ``PyLifModelBitAcc`` does (a plain
+``>>`` of a negative product would round toward −∞ instead). Intermediate products are
+int64: ``|v|·4096`` < 2³⁵.
+"""
+from __future__ import annotations
+
+import numpy as np
+from lava.magma.core.decorator import implements, requires, tag
+from lava.magma.core.model.py.model import PyLoihiProcessModel
+from lava.magma.core.model.py.ports import PyInPort, PyOutPort
+from lava.magma.core.model.py.type import LavaPyType
+from lava.magma.core.resources import CPU
+from lava.magma.core.sync.protocols.loihi_protocol import LoihiProtocol
+
+from eevact.deploy.readout.process import LIReadout
+from eevact.quantize.ir import (ACT_SHIFT, DECAY_BITS, DECAY_SHIFT, STATE_BITS, VTH_BITS,
+                                VTH_SHIFT)
+
+DECAY_UNITY = 1 << DECAY_SHIFT          # 4096: a decay of dv removes dv/4096 per step
+V_MAX = (1 << (STATE_BITS - 1)) - 1     # 2²³−1: the membrane saturates at ±V_MAX
+
+
+def li_readout_step(a: np.ndarray, v: np.ndarray, S: np.ndarray, M: np.ndarray,
+                    dv: np.ndarray, bias: np.ndarray, vth_early: np.ndarray,
+                    vth_mean: np.ndarray):
+    """One readout step: ``(a, state=(v, S, M), params) -> (early, mean, v, S, M)``.
+
+    ``a``: synaptic input (n,). ``v``: 24-bit membrane (n,); ``S``: 64-bit sum (n,);
+    ``M``: 64-bit ``vth_mean·t`` (1,). ``dv`` (n,) 12-bit, ``bias`` (n,) 24-bit,
+    ``vth_early`` (1,) 17-bit, ``vth_mean`` (1,) 23-bit. Returns new arrays (int64 states,
+    bool triggers); the inputs are not modified.
+    """
+    a = np.asarray(a).astype(np.int64)
+    keep = DECAY_UNITY - dv
+    decayed = v.astype(np.int64) * keep
+    decayed = np.sign(decayed) * np.right_shift(np.abs(decayed), DECAY_SHIFT)
+    v = np.clip(decayed + np.left_shift(a, ACT_SHIFT) + bias, -V_MAX, V_MAX)
+    S = S + v
+    M = M + vth_mean
+    early = v > np.left_shift(vth_early, VTH_SHIFT)
+    mean = S > M
+    return early, mean, v, S, M
+
+
+def check_readout_params(dv: np.ndarray, bias: np.ndarray, vth_early: np.ndarray,
+                         vth_mean: np.ndarray) -> None:
+    """Raises ValueError naming the first parameter outside its bit width.
+
+    Checked inside the ProcessModel because Vars can be changed with ``.set()`` after the
+    Process was built: only the model sees the values the arithmetic will use.
+    """
+    limits = (("dv", dv, 0, (1 << DECAY_BITS) - 1),
+              ("bias", bias, -V_MAX, V_MAX),
+              ("vth_early", vth_early, 0, (1 << VTH_BITS) - 1),
+              ("vth_mean", vth_mean, 0, V_MAX))
+    for what, value, lo, hi in limits:
+        value = np.asarray(value)
+        if value.size and (value.min() < lo or value.max() > hi):
+            raise ValueError(f"LIReadout {what} outside [{lo}, {hi}] "
+                             f"(min {value.min()}, max {value.max()})")
+
+
+@implements(proc=LIReadout, protocol=LoihiProtocol)
+@requires(CPU)
+@tag("fixed_pt", "bit_accurate_loihi")
+class PyLIReadoutModelFixed(PyLoihiProcessModel):
+    """Bit-accurate readout: sends this step's ``early`` and ``mean`` events each step."""
+
+    a_in: PyInPort = LavaPyType(PyInPort.VEC_DENSE, np.int32, precision=24)
+    early_out: PyOutPort = LavaPyType(PyOutPort.VEC_DENSE, np.int32, precision=1)
+    mean_out: PyOutPort = LavaPyType(PyOutPort.VEC_DENSE, np.int32, precision=1)
+    v: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
+    S: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=64)
+    M: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=64)
+    dv: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=12)
+    bias: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
+    vth_early: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=17)
+    vth_mean: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
+
+    def run_spk(self) -> None:
+        a = self.a_in.recv()
+        check_readout_params(self.dv, self.bias, self.vth_early, self.vth_mean)
+        early, mean, v, S, M = li_readout_step(a, self.v, self.S, self.M, self.dv,
+                                               self.bias, self.vth_early, self.vth_mean)
+        # In-place: the Var arrays are what Monitors and .get() read.
+        self.v[:] = v
+        self.S[:] = S
+        self.M[:] = M
+        self.early_out.send(early)
+        self.mean_out.send(mean)

@@ -1,0 +1,332 @@
+"""Runs an IR network on Lava's CPU simulator (``Loihi2SimCfg(select_tag="fixed_pt")``) and
+records every state of every node at every step, in the reference's trace layout.
+
+What is probed, and how: every recorded value travels to this process as one array per
+step through Lava's stock I/O processes, an ``Extractor`` on an OutPort (received in the
+spiking phase: what the port sent that step) or a ``VarWire`` on a Var (read in the
+post-management phase: the value after the step). Lava's ``Monitor`` was measured and
+rejected: its ``get_data()`` moves one scalar per message (``Runtime.get_var``), about
+60 µs per value, minutes for a modest layer; a Monitor also records one target only.
+
+* ``Input``: ``s`` = the RingBuffer's ``s_out`` (the counts sent that step).
+* ``Conv`` / ``Dense``: ``a`` = the process's ``a_out`` (what the synapse sends that step,
+  computed from the previous step's input). A Dense split over a Concat records the sum
+  of its parts' ``a_out``, wrapped to int32 as the receiving port adds them.
+* ``LIF``: ``u``, ``v`` (Vars, after the step, so ``v`` is after the reset) and
+  ``s`` = ``s_out``.
+* ``LIReadout``: ``v``, ``S`` (Vars) and ``early``, ``mean`` = its two OutPorts.
+
+The I/O channels carry float64; every recorded value is an integer far below 2**53, so
+the conversion back to int64 is exact (checked). Lava step ``t`` (from 1) is trace index
+``t − 1``, which is the reference's step ``t − 1`` (``docs/design.md``), so traces compare
+without any shift.
+
+Failures inside Lava: a ProcessModel that raises tells its runtime service, but every
+process waiting for its output blocks, so Lava's own error path (it logs the child's
+traceback at INFO in ``Runtime._get_resp_for_run`` and raises ``RuntimeError: 1
+Exception(s) occurred``) is reached only when nothing waits on the failed process;
+otherwise the run hangs forever. The runner therefore starts the run non-blocking and
+watches the simulator's OS processes (``SystemProcess.exception`` carries each child's
+formatted traceback, the same text Lava logs): on a failure it raises
+:class:`LavaRunError` with the child tracebacks, terminates the remaining simulator
+processes and frees Lava's shared memory. A good run is stopped with ``runtime.stop()``;
+either way no simulator process outlives the call.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+import eevact.deploy  # noqa: F401  (Python 3.11 shim before lava)
+from lava.magma.core.process.variable import Var
+from lava.magma.core.run_conditions import RunSteps
+from lava.magma.core.run_configs import Loihi2SimCfg
+from lava.magma.runtime.mgmt_token_enums import MGMT_RESPONSE, enum_equal
+from lava.proc.io.extractor import Extractor, PyLoihiExtractorModel, VarWire
+
+from eevact.deploy.graph import LavaGraph, build_lava_graph
+from eevact.errors import InputError
+from eevact.quantize.ir import Conv, Dense, Input, IntNetwork, LIF, LIReadout
+from eevact.sim.reference import TRACE_VARS, wrap_int32
+
+#: Seconds between two looks at the simulator's processes while a run is in flight.
+POLL_S = 0.005
+#: Seconds to wait for a failed child's traceback after its runtime service reported it.
+FAILURE_REPORT_S = 5.0
+#: Arrays an I/O channel holds before its sender waits for this process to drain it.
+CHANNEL_BUFFER = 32
+
+
+class LavaRunError(RuntimeError):
+    """A Lava simulator process failed; the message holds the child tracebacks."""
+
+
+@dataclass
+class LavaRun:
+    """What :func:`run_lava` returns.
+
+    ``readout``: the readout's ``v``, ``S``, ``early``, ``mean`` as int64 ``(steps, 1, n)``.
+    ``trace``: with ``record=True`` ``{node: {var: int64 (steps, 1, *shape)}}`` in the IR's
+    layout (exactly the reference's), else None. ``run_s``: seconds spent stepping;
+    ``steps_per_s`` = ``steps / run_s``; ``wall_s``: the whole call (build, compile,
+    process start-up, run, read-back, shut-down).
+    """
+    readout: dict[str, torch.Tensor]
+    trace: dict[str, dict[str, torch.Tensor]] | None
+    steps: int
+    run_s: float
+    steps_per_s: float
+    wall_s: float = 0.0
+    probed: list[tuple[str, str]] = field(default_factory=list)
+
+
+def fit_steps(frames, steps: int) -> np.ndarray:
+    """``frames (T, ...)`` truncated or zero-padded at the end to ``steps`` steps."""
+    arr = np.asarray(frames)
+    if arr.ndim == 0:
+        raise InputError("frames have no time axis")
+    steps = int(steps)
+    if steps < 1:
+        raise InputError(f"steps must be at least 1, got {steps}")
+    if arr.shape[0] >= steps:
+        return arr[:steps]
+    pad = np.zeros((steps - arr.shape[0],) + arr.shape[1:], dtype=arr.dtype)
+    return np.concatenate([arr, pad])
+
+
+def run_lava(net: IntNetwork, frames, *, steps: int | None = None,
+             record: bool = True) -> LavaRun:
+    """Runs ``net`` on one recording ``frames (T, C, H, W)`` (integer counts) in Lava.
+
+    ``steps``: how many steps to run (default ``T``); frames are truncated or zero-padded
+    to it. ``record``: probe every node (else only the readout). Raises
+    :class:`InputError` for bad input, :class:`LavaRunError` when the simulator fails.
+    """
+    t0 = time.perf_counter()
+    if steps is not None:
+        frames = fit_steps(frames, steps)
+    with _lava_root_handlers_removed():
+        run = run_graph(build_lava_graph(net, frames), record=record)
+    run.wall_s = time.perf_counter() - t0
+    return run
+
+
+def run_graph(graph: LavaGraph, *, record: bool = True) -> LavaRun:
+    """Runs a built graph for its ``graph.steps`` steps and reads back the probes."""
+    t0 = time.perf_counter()
+    proc = graph.readout
+    # Extractor has a Loihi and an async model, both untagged: name the one we want.
+    cfg = Loihi2SimCfg(select_tag="fixed_pt",
+                       exception_proc_model_map={Extractor: PyLoihiExtractorModel})
+    probes: dict[tuple[str, str], list[_Probe]] = {}
+    clean = False
+    try:
+        _attach_probes(graph, record, probes)  # fills `probes` as it goes: all get closed
+        proc.create_runtime(run_cfg=cfg)
+        t_run = time.perf_counter()
+        proc.run(condition=RunSteps(num_steps=graph.steps, blocking=False))
+        _wait(proc.runtime, [p for ps in probes.values() for p in ps])
+        run_s = time.perf_counter() - t_run
+        clean = True
+    except LavaRunError:
+        raise
+    except Exception as exc:
+        failures = _failures(proc.runtime)
+        if failures:
+            raise LavaRunError(_message(failures)) from exc
+        raise
+    finally:
+        _shutdown(proc.runtime, clean)
+        for ps in probes.values():
+            for p in ps:
+                p.close()
+
+    trace = _to_trace(graph, probes)
+    readout_name = graph.net.output_name
+    readout = {k: trace[readout_name][k] for k in TRACE_VARS[LIReadout]}
+    return LavaRun(readout=readout, trace=trace if record else None, steps=graph.steps,
+                   run_s=run_s, steps_per_s=graph.steps / max(run_s, 1e-9),
+                   wall_s=time.perf_counter() - t0, probed=sorted(probes))
+
+
+# --- probes ----------------------------------------------------------------------------
+
+def _targets(graph: LavaGraph, name: str) -> dict[str, list]:
+    """The Lava Vars/OutPorts holding each trace variable (``TRACE_VARS``) of ``name``."""
+    node, procs = graph.net.nodes[name], graph.processes.get(name, [])
+    if isinstance(node, Input):
+        found = {"s": [procs[0].s_out]}
+    elif isinstance(node, (Conv, Dense)):
+        found = {"a": [p.a_out for p in procs]}
+    elif isinstance(node, LIF):
+        (lif,) = procs
+        found = {"u": [lif.u], "v": [lif.v], "s": [lif.s_out]}
+    elif isinstance(node, LIReadout):
+        (ro,) = procs
+        found = {"v": [ro.v], "S": [ro.S], "early": [ro.early_out], "mean": [ro.mean_out]}
+    else:
+        found = {}  # wiring: nothing of its own to record
+    return {var: found[var] for var in TRACE_VARS.get(type(node), ())}
+
+
+class _Probe:
+    """One recorded Lava Var or OutPort: a ``VarWire`` or an ``Extractor`` and the arrays
+    it has delivered so far (one per step)."""
+
+    def __init__(self, target):
+        if isinstance(target, Var):
+            self.io = VarWire(buffer_size=CHANNEL_BUFFER)
+            self.io.connect_var(target)
+        else:
+            self.io = Extractor(shape=tuple(target.shape), buffer_size=CHANNEL_BUFFER)
+            target.connect(self.io.in_port)
+        self.values: list[np.ndarray] = []
+
+    def _port(self):
+        # Lava keeps the receiving end of both I/O channels in these attributes.
+        if isinstance(self.io, VarWire):
+            return self.io._pm_to_p_dst_port
+        return getattr(self.io.out_port, "external_pipe_csp_recv_port", None)
+
+    def drain(self) -> None:
+        """Takes every array waiting in the channel, without blocking."""
+        port = self._port()
+        while port is not None and port.probe():
+            self.values.append(port.recv())
+
+    def array(self, steps: int) -> np.ndarray:
+        """The recording as exact int64 ``(steps, *shape)``."""
+        if len(self.values) != steps:
+            raise LavaRunError(f"a Lava probe delivered {len(self.values)} of {steps} steps")
+        values = np.stack(self.values).astype(np.float64)
+        if not np.all(np.isfinite(values)) or np.any(values != np.rint(values)) \
+                or np.any(np.abs(values) >= 2.0 ** 53):
+            raise LavaRunError("a Lava probe returned a value that is not an exact integer")
+        return values.astype(np.int64)
+
+    def close(self) -> None:
+        """Frees a VarWire's own channel (it runs a shared-memory manager per wire)."""
+        if isinstance(self.io, VarWire) and self.io._multi_processing is not None:
+            self.io._pm_to_p_dst_port.join()
+            self.io._multi_processing.stop()
+
+
+def _attach_probes(graph: LavaGraph, record: bool,
+                   probes: dict[tuple[str, str], list[_Probe]]) -> None:
+    """Adds one probe per recorded target to ``probes`` (every node, or the readout)."""
+    for name in (graph.order if record else [graph.net.output_name]):
+        for var, targets in _targets(graph, name).items():
+            parts = probes.setdefault((name, var), [])
+            for target in targets:
+                parts.append(_Probe(target))
+
+
+def _to_trace(graph: LavaGraph, probes) -> dict[str, dict[str, torch.Tensor]]:
+    trace: dict[str, dict[str, torch.Tensor]] = {}
+    for (name, var), parts in probes.items():
+        arrays = [p.array(graph.steps) for p in parts]
+        # a split Dense: its parts' outputs add up in the receiving int32 port
+        values = arrays[0] if len(arrays) == 1 else \
+            wrap_int32(torch.from_numpy(np.sum(arrays, axis=0))).numpy()
+        values = graph.to_ir(name, values)
+        values = np.ascontiguousarray(values).reshape((graph.steps, 1) + values.shape[1:])
+        trace.setdefault(name, {})[var] = torch.from_numpy(values)
+    return trace
+
+
+# --- supervising the simulator -------------------------------------------------------
+
+def _actors(runtime) -> list:
+    infra = getattr(runtime, "_messaging_infrastructure", None) if runtime else None
+    return list(infra.actors) if infra is not None else []
+
+
+def _failures(runtime) -> list[str]:
+    """Tracebacks (or exit codes) of simulator processes that failed."""
+    out = []
+    for actor in _actors(runtime):
+        exc = actor.exception
+        if exc:
+            out.append(str(exc[1]))
+        elif not actor._is_done and not actor.is_alive() and actor.exitcode not in (0, None):
+            out.append(f"Lava process {actor.name} exited with code {actor.exitcode}")
+    return out
+
+
+def _message(failures: list[str]) -> str:
+    return (f"{len(failures)} Lava process(es) failed:\n" + "\n".join(failures)).rstrip()
+
+
+def _wait(runtime, probes: list[_Probe]) -> None:
+    """Waits for the non-blocking run to finish, draining the probes as it goes (their
+    senders block on a full channel), or raises LavaRunError on a failure."""
+    ports = runtime.service_to_runtime
+    while not all(port.probe() for port in ports):
+        for p in probes:
+            p.drain()
+        failures = _failures(runtime)
+        if failures:
+            raise LavaRunError(_message(failures))
+        time.sleep(POLL_S)
+    responses = [port.peek() for port in ports]
+    if not all(enum_equal(r, MGMT_RESPONSE.DONE) for r in responses):
+        # Lava's own error path joins every process, which never returns if one of them is
+        # blocked; take the tracebacks here instead (the failed child sends its traceback
+        # just after telling its service).
+        deadline = time.monotonic() + FAILURE_REPORT_S
+        failures = _failures(runtime)
+        while not failures and time.monotonic() < deadline:
+            time.sleep(POLL_S)
+            failures = _failures(runtime)
+        raise LavaRunError(_message(failures) if failures else
+                           f"Lava's runtime answered {[int(r[0]) for r in responses]} "
+                           f"instead of DONE")
+    runtime.wait()  # every service answered DONE: returns at once
+    for p in probes:
+        p.drain()
+
+
+def _shutdown(runtime, clean: bool) -> None:
+    """Stops the runtime; after a failure, terminates what is left of the simulator."""
+    if runtime is None:
+        return
+    if clean:
+        try:
+            runtime.stop()
+            return
+        except Exception:  # fall through: make sure nothing is left running
+            pass
+    actors = _actors(runtime)
+    for actor in actors:
+        if not actor._is_done and actor.is_alive():
+            actor.terminate()
+    infra = getattr(runtime, "_messaging_infrastructure", None)
+    if infra is not None:
+        for actor in actors:
+            actor.join()
+        if infra.smm is not None:
+            infra.smm.shutdown()
+    if getattr(runtime, "_watchdog_manager", None) is not None:
+        runtime._watchdog_manager.stop()
+    # Runtime.__del__ calls stop() on a started runtime, which would wait for dead services.
+    runtime._is_running = False
+    runtime._is_started = False
+
+
+@contextlib.contextmanager
+def _lava_root_handlers_removed():
+    """Removes the console handlers that Lava adds to the root logger (one per Process it
+    creates, never removed) once the run is over, leaving the root logger as it was."""
+    root = logging.getLogger()
+    before = list(root.handlers)
+    try:
+        yield
+    finally:
+        for handler in list(root.handlers):
+            if handler not in before:
+                root.removeHandler(handler)

@@ -1,0 +1,245 @@
+"""The comparator, Lava failures surfacing with the child traceback, and the sim CLI."""
+import csv
+import json
+import multiprocessing
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from eevact.cli import main
+from eevact.deploy.artifact import write_artifact
+from eevact.deploy.graph import build_lava_graph
+from eevact.quantize.ir import Conv, Dense, Flatten, Input, IntNetwork, LIF, LIReadout
+from eevact.sim.cli import _verdict, trigger_events
+from eevact.sim.lava_runner import LavaRunError, run_graph
+from eevact.sim.reference import run_reference
+from eevact.sim.verify import compare_traces
+from eevact.train.events import make_events
+
+ENCODING = {"sensor_size": [8, 8], "crop_size": [8, 8], "downsample": 2, "bin_us": 1000,
+            "max_count": 3}
+
+
+def small_net() -> IntNetwork:
+    """input 2×4×4 → conv 3×3 → LIF → flatten → dense → readout (3 classes)."""
+    rng = np.random.default_rng(3)
+    nodes = {
+        "input": Input((2, 4, 4), max_count=3),
+        "conv": Conv(rng.integers(-20, 60, (3, 2, 3, 3)), (1, 1), (1, 1), (2, 4, 4), (3, 4, 4)),
+        "lif": LIF((3, 4, 4), du=4095, dv=800, vth=60, bias_mant=np.array([4, 0, -4])),
+        "flat": Flatten((3, 4, 4)),
+        "dense": Dense(rng.integers(-100, 100, (3, 48))),
+        "readout": LIReadout(3, np.array([200, 300, 400]), np.array([0, 10, -10]),
+                             vth_early=20, vth_mean=500),
+    }
+    names = list(nodes)
+    return IntNetwork(nodes=nodes, edges=list(zip(names, names[1:])), dt_us=1000,
+                      class_names=["left", "right", "still"], encoding=dict(ENCODING))
+
+
+def _frames(steps=10, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, 4, (steps, 2, 4, 4)) * (rng.random((steps, 2, 4, 4)) < 0.4)
+
+
+def _children() -> set[int]:
+    """Live child processes of this process (psutil-free: /proc/<pid>/stat field 4)."""
+    me, out = os.getpid(), set()
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == me and fields[0] != "Z":
+                out.add(int(pid))
+    return out
+
+
+# --- compare_traces --------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def reference_trace():
+    net = small_net()
+    ref = run_reference(net, torch.from_numpy(_frames())[:, None], record=True)
+    return net, ref.trace
+
+
+def _copy(trace):
+    return {n: {k: v.clone() for k, v in d.items()} for n, d in trace.items()}
+
+
+def test_identical_traces_are_bit_exact(reference_trace):
+    net, trace = reference_trace
+    result = compare_traces(trace, _copy(trace), net.topological_order())
+    total = sum(v.numel() for d in trace.values() for v in d.values())
+    assert result == {"bit_exact": True, "values_compared": total, "mismatches": 0,
+                      "first_divergence": None, "per_node": result["per_node"]}
+    assert result["per_node"]["lif"] == {"values_compared": 3 * 10 * 48, "mismatches": 0,
+                                         "by_var": {"u": 0, "v": 0, "s": 0}}
+
+
+def test_first_divergence_is_earliest_step_then_topological_order(reference_trace):
+    net, trace = reference_trace
+    lava = _copy(trace)
+    lava["readout"]["S"][2, 0, 1] += 1        # step 2, last node
+    lava["conv"]["a"][5, 0, 2, 3, 1] -= 7     # step 5, early node
+    lava["dense"]["a"][2, 0, 0] += 1          # step 2, before the readout: the first
+    lava["lif"]["v"][2, 0, 1, 0, 3] += 5      # step 2, before dense: the very first
+    result = compare_traces(trace, lava, net.topological_order())
+    assert not result["bit_exact"] and result["mismatches"] == 4
+    assert result["first_divergence"] == {
+        "node": "lif", "var": "v", "step": 2, "index": [0, 1, 0, 3],
+        "reference": int(trace["lif"]["v"][2, 0, 1, 0, 3]),
+        "lava": int(trace["lif"]["v"][2, 0, 1, 0, 3]) + 5}
+    assert result["per_node"]["conv"]["mismatches"] == 1
+    assert result["per_node"]["readout"]["by_var"] == {"v": 0, "S": 1, "early": 0, "mean": 0}
+    # without an explicit order, the reference trace's (topological) order is used
+    assert compare_traces(trace, lava)["first_divergence"]["node"] == "lif"
+
+
+def test_missing_or_reshaped_variables_count_as_mismatches(reference_trace):
+    net, trace = reference_trace
+    lava = _copy(trace)
+    del lava["lif"]["u"]
+    lava["dense"]["a"] = lava["dense"]["a"][:-1]
+    result = compare_traces(trace, lava, net.topological_order())
+    assert result["mismatches"] == trace["lif"]["u"].numel() + trace["dense"]["a"].numel()
+    d = result["first_divergence"]
+    assert (d["node"], d["var"], d["step"], d["index"]) == ("lif", "u", 0, None)
+    assert d["reason"] == "missing in the Lava trace"
+    report = {**result, "samples": 1, "steps": 10, "lava_steps_per_s": 1.0,
+              "reference_steps_per_s": 1.0, "first_divergence": {"sample": 0, **d}}
+    assert _verdict(report) == (
+        f"MISMATCH: {result['mismatches']} of {result['values_compared']} values differ over "
+        f"1 recording(s) × 10 steps; first at sample 0, node 'lif' var 'u': missing in the Lava "
+        f"trace")
+
+
+# --- Lava failures ---------------------------------------------------------------------
+
+def _bad_readout_decay(graph):
+    # A Var changed after building (as .set() could): only our ProcessModel sees it. It
+    # fails before sending, so the processes waiting for its output block (Lava would hang).
+    graph.readout.dv.init = np.array([200, 5000, 400])
+    return ("deploy/readout/models.py",
+            "ValueError: LIReadout dv outside [0, 4095] (min 200, max 5000)")
+
+
+def _bad_dense_exponent(graph):
+    # Lava's Dense sends first and fails in the shift after it: nothing blocks, and Lava's
+    # runtime service reports the error itself.
+    graph.processes["dense"][0].proc_params.overwrite("weight_exp", 0.5)
+    return ("lava/proc/dense/models.py", "TypeError: ufunc 'left_shift' not supported")
+
+
+@pytest.mark.parametrize("break_it", [_bad_readout_decay, _bad_dense_exponent])
+def test_a_failing_process_model_raises_with_its_traceback_and_leaves_no_process(break_it):
+    before = _children()
+    graph = build_lava_graph(small_net(), _frames(steps=6))
+    where, what = break_it(graph)
+    with pytest.raises(LavaRunError) as info:
+        run_graph(graph)
+    message = str(info.value)
+    assert message.startswith("1 Lava process(es) failed:\nTraceback (most recent call last)")
+    assert where in message and what in message
+    assert not multiprocessing.active_children()
+    assert _children() <= before | _resource_tracker()
+
+
+def _resource_tracker() -> set[int]:
+    # Python's multiprocessing resource tracker (started once for shared memory, lives as
+    # long as this interpreter) is not a Lava process.
+    out = set()
+    for pid in _children():
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            if b"resource_tracker" in f.read():
+                out.add(pid)
+    return out
+
+
+# --- CLI -------------------------------------------------------------------------------
+
+def test_trigger_events_are_onsets_with_times():
+    fired = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [1, 0]])
+    assert trigger_events(fired, dt_us=2000) == [
+        {"class": 0, "step": 1, "time_s": 0.004}, {"class": 1, "step": 2, "time_s": 0.006},
+        {"class": 0, "step": 4, "time_s": 0.01}]
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    """An artifact of :func:`small_net` and a dataset folder encoding to its input."""
+    root = tmp_path_factory.mktemp("sim_cli")
+    artifact = write_artifact(root / "net.h5", small_net(), report=None)
+    data = root / "data"
+    data.mkdir()
+    rng = np.random.default_rng(5)
+    rows = []
+    for i in range(3):
+        n, last = 300, 11_999 - 1000 * i  # recording i spans 12 - i bins of 1 ms
+        t = np.sort(np.concatenate([[0, last], rng.integers(0, last, n - 2)]))
+        events = make_events(rng.integers(0, 8, n), rng.integers(0, 8, n), t, rng.random(n) < 0.5)
+        np.save(data / f"rec{i}.npy", events)
+        rows.append((f"rec{i}.npy", i % 3, f"s{i}", "test"))
+    with open(data / "index.csv", "w", newline="") as f:
+        csv.writer(f).writerows([("path", "label", "subject", "split"), *rows])
+    (data / "dataset.json").write_text(json.dumps(
+        {"sensor_size": [8, 8], "class_names": ["left", "right", "still"], "encoding": ENCODING}))
+    return root, artifact, data
+
+
+def test_verify_cli_is_bit_exact_and_writes_the_report(workspace, capsys):
+    root, artifact, data = workspace
+    out = root / "verify.json"
+    code = main(["verify", str(artifact), "--data", str(data), "--samples", "2",
+                 "--steps", "8", "--json", str(out)])
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert report["bit_exact"] and report["mismatches"] == 0
+    # 2 recordings × 8 steps × (32 input + 48 conv + 3·48 LIF + 3 dense + 4·3 readout)
+    assert report["values_compared"] == 2 * 8 * (32 + 48 + 144 + 3 + 12)
+    assert report["samples"] == 2 and report["steps"] == 8
+    assert report["nodes"] == ["input", "conv", "lif", "dense", "readout"]
+    assert report["lava_steps_per_s"] > 0 and report["reference_steps_per_s"] > 0
+    assert capsys.readouterr().out.startswith("bit-exact: ")
+
+
+def test_simulate_gives_the_same_predictions_on_both_backends(workspace):
+    root, artifact, data = workspace
+    results = {}
+    for backend in ("reference", "lava"):
+        out = root / f"sim_{backend}.json"
+        assert main(["simulate", str(artifact), "--data", str(data), "--backend", backend,
+                     "--out", str(out)]) == 0
+        results[backend] = json.loads(out.read_text())
+    ref, lava = results["reference"]["recordings"], results["lava"]["recordings"]
+    assert ref == lava and len(ref) == 3
+    assert [r["steps"] for r in ref] == [12, 11, 10]  # each recording's own length
+    for r in ref:
+        assert len(r["predicted"]) == r["steps"] and r["final"] == r["predicted"][-1]
+    assert any(r["early_events"] for r in ref) and any(r["mean_events"] for r in ref)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["verify", "{root}/missing.h5", "--data", "{data}", "--samples", "1", "--steps", "4",
+      "--json", "{root}/o.json"], "missing.h5"),
+    (["verify", "{artifact}", "--data", "{root}/nowhere", "--samples", "1", "--steps", "4",
+      "--json", "{root}/o.json"], "nowhere"),
+    (["verify", "{artifact}", "--data", "{data}", "--samples", "0", "--steps", "4",
+      "--json", "{root}/o.json"], "--samples"),
+    (["verify", "{artifact}", "--data", "{data}", "--samples", "1", "--steps", "-3",
+      "--json", "{root}/o.json"], "--steps"),
+    (["simulate", "{root}/missing.h5", "--data", "{data}", "--backend", "lava",
+      "--out", "{root}/o.json"], "missing.h5"),
+])
+def test_bad_input_exits_2_with_a_one_line_reason(workspace, capsys, argv, message):
+    root, artifact, data = workspace
+    argv = [a.format(root=root, artifact=artifact, data=data) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("eevact: error: ") and message in err and "\n" not in err
+    assert not (root / "o.json").exists()
