@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "eevact.train.cli",
     "eevact.deploy.cli",
     "eevact.sim.cli",
+    "eevact.sim.evaluate_cli",
 )
 
 

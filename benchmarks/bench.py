@@ -1,0 +1,145 @@
+"""``make bench``: throughput and peak memory of the integer reference, Lava and the float model.
+
+All backends run the same network (the ``tiny`` preset, initialised with a fixed seed and
+quantized the way ``export-lava`` does) on the same input (one recording of the synthetic
+benchmark, repeated to fill a batch). Each measurement runs in a fresh Python process so
+that its peak resident memory (``ru_maxrss``) is its own; Lava's simulator processes are
+children of that process and are reported separately (``RUSAGE_CHILDREN``).
+
+Expected before measuring (ENVIRONMENT.md): stock Lava about 5 steps/s on a 4-layer conv
+stack, batched torch about 1,000 steps/s for one recording; at batch 32 the reference should
+then be far above the 1,000x target for ``reference_vs_lava``.
+
+Throughput is ``sample·steps / s``. Writes ``<out>/<name>.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+STEPS_REFERENCE = 500    # 1 s of input at 2 ms bins
+STEPS_LAVA = 200         # the stock simulator is slow; its per-step cost does not depend on T
+SEED = 0
+
+
+def _setup(tmp: Path):
+    import torch
+
+    import eevact
+    from eevact.quantize.convert import quantize_model
+    from eevact.train.dataset import EventDataset
+    from eevact.train.events import Encoding
+    from eevact.train.network import TwoStreamNet, preset_config
+    from eevact.train.synth import generate
+
+    data = generate(tmp / "data", seed=SEED, n_subjects=2, test_subjects=1, repeats=1)
+    meta = json.loads((data / "dataset.json").read_text())
+    encoding = Encoding.from_dict(meta["encoding"])
+    torch.manual_seed(SEED)
+    config = preset_config("tiny")
+    config.n_classes = len(meta["class_names"])
+    model = TwoStreamNet(config).eval()
+    net, _ = quantize_model(model, class_names=meta["class_names"], encoding=encoding.to_dict(),
+                            dt_us=encoding.bin_us, provenance={"tool_version": eevact.__version__})
+    frames, _ = EventDataset(data, "test", encoding)[0]
+    return model, net, frames
+
+
+def _phase(name: str, batch: int) -> dict:
+    """One measurement; runs inside its own process."""
+    import torch
+    torch.set_num_threads(2)
+    with tempfile.TemporaryDirectory() as tmp:
+        model, net, frames = _setup(Path(tmp))
+    if name == "lava":
+        import eevact.deploy  # noqa: F401  (Python 3.11 shim before lava)
+        from eevact.sim.lava_runner import run_lava
+        run = run_lava(net, frames.numpy()[:STEPS_LAVA], record=False)
+        result = {"steps": run.steps, "batch": 1, "seconds": run.run_s, "wall_s": run.wall_s,
+                  "sample_steps_per_s": run.steps_per_s}
+    else:
+        steps = STEPS_REFERENCE
+        x = frames[:steps].unsqueeze(1).repeat(1, batch, 1, 1, 1)
+        if name == "reference":
+            from eevact.sim.reference import run_reference
+            call = lambda: run_reference(net, x)  # noqa: E731
+        else:
+            xf = x.float()
+            call = lambda: model(xf)  # noqa: E731
+        with torch.inference_mode():
+            call()  # warm-up: allocator, kernels
+            t0 = time.perf_counter()
+            repeats = 0
+            while True:
+                call()
+                repeats += 1
+                elapsed = time.perf_counter() - t0
+                if elapsed > 2.0 or repeats >= 5:
+                    break
+        result = {"steps": steps, "batch": batch, "seconds": elapsed / repeats,
+                  "sample_steps_per_s": steps * batch * repeats / elapsed}
+    result["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result["children_peak_rss_mib"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return result
+
+
+def _run_phase(name: str, batch: int) -> dict:
+    cmd = [sys.executable, __file__, "--phase", name, "--batch", str(batch)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
+    if done.returncode != 0:
+        raise SystemExit(f"bench phase {name} (batch {batch}) failed:\n{done.stderr[-4000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--name", default="reference_vs_lava")
+    parser.add_argument("--phase", help=argparse.SUPPRESS)
+    parser.add_argument("--batch", type=int, default=1, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.phase:
+        print(json.dumps(_phase(args.phase, args.batch)))
+        return 0
+
+    import torch
+
+    from eevact.atomic import write_text
+    runs = {}
+    for name, batch in (("lava", 1), ("reference", 1), ("reference", 32), ("float", 1), ("float", 32)):
+        key = f"{name}_b{batch}"
+        print(f"bench: {key} ...", flush=True)
+        runs[key] = _run_phase(name, batch)
+        print(f"bench: {key}: {runs[key]['sample_steps_per_s']:,.1f} sample·steps/s, "
+              f"peak {runs[key]['peak_rss_mib']:.0f} MiB", flush=True)
+    lava = runs["lava_b1"]["sample_steps_per_s"]
+    result = {
+        "name": args.name,
+        "network": "tiny preset, seed 0, quantized like export-lava",
+        "input": "synthetic benchmark recording (seed 0), 2 ms bins",
+        "runs": runs,
+        "reference_vs_lava": runs["reference_b32"]["sample_steps_per_s"] / lava,
+        "reference_b1_vs_lava": runs["reference_b1"]["sample_steps_per_s"] / lava,
+        "reference_vs_float_b1": runs["reference_b1"]["sample_steps_per_s"] / runs["float_b1"]["sample_steps_per_s"],
+        "reference_vs_float_b32": runs["reference_b32"]["sample_steps_per_s"] / runs["float_b32"]["sample_steps_per_s"],
+        "target_reference_vs_lava": 1000,
+        "machine": {"python": platform.python_version(), "torch": torch.__version__,
+                    "cpu_count": __import__("os").cpu_count(), "platform": platform.platform()},
+        "command": "make bench",
+    }
+    path = args.out / f"{args.name}.json"
+    write_text(path, json.dumps(result, indent=2) + "\n")
+    print(f"bench: reference_vs_lava = {result['reference_vs_lava']:,.0f}x "
+          f"(target >= 1000) -> {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

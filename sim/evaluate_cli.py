@@ -1,0 +1,117 @@
+"""``eevact evaluate``: early-recognition evaluation of the float model or its integer twin.
+
+The metrics live in :mod:`eevact.train.evaluate` and take plain score tensors; this command
+only chooses the scorer. ``--backend float`` runs the PyTorch model; ``--backend fixed``
+runs the batched integer reference (:mod:`eevact.sim.reference`) on the quantized network,
+quantizing ``model.pt`` in memory exactly as ``export-lava`` does, or reading an exported
+``.h5`` artifact directly. The fixed backend's scores are the readout's running sums ``S``
+(same argmax as the mean membrane), and they lag the float model by the pipeline's
+latency (one step per synapse layer), as they would on the chip.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from eevact.errors import InputError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate", help="early-recognition evaluation (Top-K over observation time, SynOps)",
+        description="Evaluates a model on the test split from each recording's start: Top-1/Top-5 "
+                    "at every output update, a table at 0.3/0.6/1.0/1.5/2.0 s, an accuracy-over-"
+                    "observation-time plot, parameters and effective SynOps. Writes OUT/eval.json "
+                    "and OUT/accuracy_over_time.png.")
+    p.add_argument("model", type=Path, help="model.pt (float checkpoint) or, for --backend fixed, "
+                                            "also an exported .h5 artifact")
+    p.add_argument("--data", type=Path, required=True, help="dataset folder (index.csv + dataset.json)")
+    p.add_argument("--out", type=Path, required=True, help="output folder for eval.json and the plot")
+    p.add_argument("--backend", choices=("float", "fixed"), default="float",
+                   help="float: the PyTorch model; fixed: the bit-exact integer reference")
+    p.add_argument("--batch-size", type=int, default=8, help="recordings evaluated together (default 8)")
+    p.set_defaults(func=evaluate)
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    if args.batch_size < 1:
+        raise InputError(f"--batch-size must be positive, got {args.batch_size}")
+    if not args.model.is_file():
+        raise InputError(f"model file not found: {args.model}")
+    if args.backend == "float":
+        from eevact.train.evaluate import run_float_evaluation
+        report = run_float_evaluation(args.model, args.data, args.out, args.batch_size)
+    else:
+        report = run_fixed_evaluation(args.model, args.data, args.out, args.batch_size)
+    row = report["table"]
+    table = ", ".join(f"{t}s {v['1']:.3f}" for t, v in row.items())
+    print(f"{args.backend}: Top-1 {table}; final {report['final']['1']:.3f} "
+          f"over {report['n_samples']} recordings -> {args.out / 'eval.json'}")
+    return 0
+
+
+def load_network(model: Path):
+    """An IntNetwork from an exported artifact (``.h5``) or by quantizing a ``model.pt``."""
+    if model.suffix in (".h5", ".hdf5"):
+        from eevact.deploy.artifact import read_artifact
+        return read_artifact(model)
+    from eevact.quantize.convert import quantize_checkpoint
+    net, _ = quantize_checkpoint(model)
+    return net
+
+
+def network_parameters(net) -> int:
+    """Integer parameters of a network: weights, biases and decays (what the chip stores)."""
+    from eevact.quantize.ir import Conv, Dense, LIF, LIReadout
+    total = 0
+    for node in net.nodes.values():
+        if isinstance(node, (Conv, Dense)):
+            total += node.weight.size
+        elif isinstance(node, LIF):
+            total += node.bias_mant.size + 2  # per-channel bias + the layer's du, dv
+        elif isinstance(node, LIReadout):
+            total += node.dv.size + node.bias.size
+    return int(total)
+
+
+def run_fixed_evaluation(model: Path, data_dir: Path, out_dir: Path, batch_size: int = 8,
+                         progress: bool = True) -> dict:
+    import torch
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from eevact.sim.reference import run_reference, scores_mean
+    from eevact.train.dataset import EventDataset, collate_padded, read_meta
+    from eevact.train.evaluate import early_recognition_report, write_report
+    from eevact.train.events import Encoding
+
+    net = load_network(model)
+    meta = read_meta(data_dir)
+    if list(meta["class_names"]) != list(net.class_names):
+        raise InputError(f"dataset {data_dir} has classes {meta['class_names']}, but {model} "
+                         f"was built for {net.class_names}")
+    encoding = Encoding.from_dict(net.encoding)
+    dataset = EventDataset(data_dir, "test", encoding)
+    if len(dataset) == 0:
+        raise InputError(f"the test split of {data_dir} holds no recordings")
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_padded)
+    chunks, labels, lengths, macs, acs = [], [], [], 0.0, 0.0
+    for frames, y, n in tqdm(loader, desc="evaluate (fixed)", unit="batch", disable=not progress):
+        result = run_reference(net, frames)
+        chunks.append(scores_mean(result).double())
+        labels.append(y)
+        lengths.append(n)
+        macs += float(sum(ops["macs"].sum() for ops in result.synops.values()))
+        acs += float(sum(ops["acs"].sum() for ops in result.synops.values()))
+    t_max = max(c.shape[0] for c in chunks)
+    scores = torch.cat([torch.nn.functional.pad(c, (0, 0, 0, 0, 0, t_max - c.shape[0])) for c in chunks], 1)
+    n_samples = scores.shape[1]
+    report = early_recognition_report(
+        scores, torch.cat(labels), torch.cat(lengths), dt_s=net.dt_us * 1e-6,
+        params=network_parameters(net), synops={"macs": macs / n_samples, "acs": acs / n_samples},
+        backend="fixed", readout="mean", class_names=net.class_names,
+        info={"model": str(model), "data": str(data_dir), "split": "test",
+              "pipeline_latency_steps": net.latency()[net.output_name],
+              "synops_note": "counted by the integer reference over each batch's padded length"})
+    write_report(report, out_dir)
+    return report
