@@ -1,8 +1,9 @@
 """``make bench``: throughput and peak memory of the integer reference, Lava and the float model.
 
-All backends run the same network (the ``tiny`` preset, initialised with a fixed seed and
-quantized the way ``export-lava`` does) on the same input (one recording of the synthetic
-benchmark, repeated to fill a batch). Each measurement runs in a fresh Python process so
+All backends run the same network (a preset, initialised with a fixed seed and quantized
+the way ``export-lava`` does) on the same input (one recording of the synthetic benchmark,
+repeated to fill a batch): the ``tiny`` preset on 32×32 frames (the demo's graph), and the
+``paper`` preset on 100×100 frames (the paper's graph, fewer steps: Lava is slow there). Each measurement runs in a fresh Python process so
 that its peak resident memory (``ru_maxrss``) is its own; Lava's simulator processes are
 children of that process and are reported separately (``RUSAGE_CHILDREN``).
 
@@ -24,12 +25,13 @@ import tempfile
 import time
 from pathlib import Path
 
-STEPS_REFERENCE = 500    # 1 s of input at 2 ms bins
-STEPS_LAVA = 200         # the stock simulator is slow; its per-step cost does not depend on T
+#: preset -> (frame size, reference/float steps, Lava steps); Lava's per-step cost does not
+#: depend on T, so fewer Lava steps measure the same rate.
+GRAPHS = {"tiny": (32, 500, 200), "paper": (100, 40, 10)}
 SEED = 0
 
 
-def _setup(tmp: Path):
+def _setup(tmp: Path, preset: str):
     import torch
 
     import eevact
@@ -39,12 +41,14 @@ def _setup(tmp: Path):
     from eevact.train.network import TwoStreamNet, preset_config
     from eevact.train.synth import generate
 
-    data = generate(tmp / "data", seed=SEED, n_subjects=2, test_subjects=1, repeats=1)
+    frame_size = GRAPHS[preset][0]
+    data = generate(tmp / "data", seed=SEED, n_subjects=2, test_subjects=1, repeats=1,
+                    frame_size=frame_size)
     meta = json.loads((data / "dataset.json").read_text())
     encoding = Encoding.from_dict(meta["encoding"])
     torch.manual_seed(SEED)
-    config = preset_config("tiny")
-    config.n_classes = len(meta["class_names"])
+    config = preset_config(preset).replace(n_classes=len(meta["class_names"]),
+                                           input_size=(frame_size, frame_size))
     model = TwoStreamNet(config).eval()
     net, _ = quantize_model(model, class_names=meta["class_names"], encoding=encoding.to_dict(),
                             dt_us=encoding.bin_us, provenance={"tool_version": eevact.__version__})
@@ -52,24 +56,24 @@ def _setup(tmp: Path):
     return model, net, frames
 
 
-def _phase(name: str, batch: int) -> dict:
+def _phase(preset: str, name: str, batch: int) -> dict:
     """One measurement; runs inside its own process."""
     import torch
     torch.set_num_threads(2)
     with tempfile.TemporaryDirectory() as tmp:
-        model, net, frames = _setup(Path(tmp))
+        model, net, frames = _setup(Path(tmp), preset)
+    _, steps, lava_steps = GRAPHS[preset]
     if name == "lava":
         import eevact.deploy  # noqa: F401  (Python 3.11 shim before lava)
         from eevact.sim.lava_runner import run_lava
-        run = run_lava(net, frames.numpy()[:STEPS_LAVA], record=False)
+        run = run_lava(net, frames.numpy()[:lava_steps], record=False)
         result = {"steps": run.steps, "batch": 1, "seconds": run.run_s, "wall_s": run.wall_s,
                   "sample_steps_per_s": run.steps_per_s}
     else:
-        steps = STEPS_REFERENCE
         x = frames[:steps].unsqueeze(1).repeat(1, batch, 1, 1, 1)
         if name == "reference":
             from eevact.sim.reference import run_reference
-            call = lambda: run_reference(net, x)  # noqa: E731
+            call = lambda: run_reference(net, x, count_synops=False)  # noqa: E731
         else:
             xf = x.float()
             call = lambda: model(xf)  # noqa: E731
@@ -90,11 +94,11 @@ def _phase(name: str, batch: int) -> dict:
     return result
 
 
-def _run_phase(name: str, batch: int) -> dict:
-    cmd = [sys.executable, __file__, "--phase", name, "--batch", str(batch)]
+def _run_phase(preset: str, name: str, batch: int) -> dict:
+    cmd = [sys.executable, __file__, "--graph", preset, "--phase", name, "--batch", str(batch)]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
     if done.returncode != 0:
-        raise SystemExit(f"bench phase {name} (batch {batch}) failed:\n{done.stderr[-4000:]}")
+        raise SystemExit(f"bench phase {preset}/{name} (batch {batch}) failed:\n{done.stderr[-4000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -102,33 +106,46 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--name", default="reference_vs_lava")
+    parser.add_argument("--graphs", nargs="+", choices=sorted(GRAPHS), default=["tiny", "paper"])
+    parser.add_argument("--graph", help=argparse.SUPPRESS)
     parser.add_argument("--phase", help=argparse.SUPPRESS)
     parser.add_argument("--batch", type=int, default=1, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.phase:
-        print(json.dumps(_phase(args.phase, args.batch)))
+        print(json.dumps(_phase(args.graph, args.phase, args.batch)))
         return 0
 
     import torch
 
     from eevact.atomic import write_text
-    runs = {}
-    for name, batch in (("lava", 1), ("reference", 1), ("reference", 32), ("float", 1), ("float", 32)):
-        key = f"{name}_b{batch}"
-        print(f"bench: {key} ...", flush=True)
-        runs[key] = _run_phase(name, batch)
-        print(f"bench: {key}: {runs[key]['sample_steps_per_s']:,.1f} sample·steps/s, "
-              f"peak {runs[key]['peak_rss_mib']:.0f} MiB", flush=True)
-    lava = runs["lava_b1"]["sample_steps_per_s"]
+    graphs = {}
+    for preset in args.graphs:
+        runs = {}
+        for name, batch in (("lava", 1), ("reference", 1), ("reference", 32), ("float", 1), ("float", 32)):
+            key = f"{name}_b{batch}"
+            print(f"bench: {preset} {key} ...", flush=True)
+            runs[key] = _run_phase(preset, name, batch)
+            print(f"bench: {preset} {key}: {runs[key]['sample_steps_per_s']:,.1f} sample·steps/s, "
+                  f"peak {runs[key]['peak_rss_mib']:.0f} MiB", flush=True)
+        lava = runs["lava_b1"]["sample_steps_per_s"]
+        graphs[preset] = {
+            "network": f"{preset} preset, seed 0, {GRAPHS[preset][0]}x{GRAPHS[preset][0]} frames, "
+                       "quantized like export-lava",
+            "runs": runs,
+            "reference_vs_lava": runs["reference_b32"]["sample_steps_per_s"] / lava,
+            "reference_b1_vs_lava": runs["reference_b1"]["sample_steps_per_s"] / lava,
+            "reference_vs_float_b1": runs["reference_b1"]["sample_steps_per_s"] / runs["float_b1"]["sample_steps_per_s"],
+            "reference_vs_float_b32": runs["reference_b32"]["sample_steps_per_s"] / runs["float_b32"]["sample_steps_per_s"],
+        }
+    first = graphs[args.graphs[0]]
     result = {
         "name": args.name,
-        "network": "tiny preset, seed 0, quantized like export-lava",
         "input": "synthetic benchmark recording (seed 0), 2 ms bins",
-        "runs": runs,
-        "reference_vs_lava": runs["reference_b32"]["sample_steps_per_s"] / lava,
-        "reference_b1_vs_lava": runs["reference_b1"]["sample_steps_per_s"] / lava,
-        "reference_vs_float_b1": runs["reference_b1"]["sample_steps_per_s"] / runs["float_b1"]["sample_steps_per_s"],
-        "reference_vs_float_b32": runs["reference_b32"]["sample_steps_per_s"] / runs["float_b32"]["sample_steps_per_s"],
+        "graphs": graphs,
+        # the headline numbers are the first graph's (the demo's, tiny, by default)
+        "reference_vs_lava": first["reference_vs_lava"],
+        "reference_vs_float_b1": first["reference_vs_float_b1"],
+        "reference_vs_float_b32": first["reference_vs_float_b32"],
         "target_reference_vs_lava": 1000,
         "machine": {"python": platform.python_version(), "torch": torch.__version__,
                     "cpu_count": __import__("os").cpu_count(), "platform": platform.platform()},
@@ -136,8 +153,9 @@ def main(argv=None) -> int:
     }
     path = args.out / f"{args.name}.json"
     write_text(path, json.dumps(result, indent=2) + "\n")
-    print(f"bench: reference_vs_lava = {result['reference_vs_lava']:,.0f}x "
-          f"(target >= 1000) -> {path}")
+    for preset, g in graphs.items():
+        print(f"bench: {preset}: reference_vs_lava = {g['reference_vs_lava']:,.0f}x (target >= 1000)")
+    print(f"bench: results -> {path}")
     return 0
 
 

@@ -24,7 +24,7 @@ agree bit for bit. How each node maps, and why:
   ``.flatten()``), the IR flattens ``(C, H, W)``; the Dense columns are permuted so that
   Lava's flatten order meets the IR's weights.
 * ``Concat``: Lava 0.10.0's compiler rejects ``ConcatPort`` for Python models
-  (``NotImplementedError: ConcatPorts are not yet supported``), so a Dense after a Concat
+  (it raises "ConcatPorts are not yet supported"), so a Dense after a Concat
   becomes one Dense per concatenated input (its block of columns), all sending into the
   same neuron ``a_in``; Lava's InPort adds all incoming connections point-wise (int32),
   which is the matrix product over the concatenation. That is exact for

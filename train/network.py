@@ -20,6 +20,7 @@ import dataclasses
 import math
 import numbers
 import os
+import pickle
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Callable
@@ -353,6 +354,10 @@ def load_checkpoint(path: str | Path) -> tuple[TwoStreamNet, dict]:
         raise InputError(f"model checkpoint {path} does not exist")
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # torch's message here advises weights_only=False: never for a file we were handed
+        raise InputError(f"model checkpoint {path} is not a weights-only PyTorch file "
+                         "(eevact never unpickles arbitrary objects)") from exc
     except Exception as exc:  # torch raises many types for a damaged file
         raise InputError(f"model checkpoint {path} cannot be read ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0] if str(exc) else 'corrupt file'})") from exc

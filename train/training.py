@@ -30,7 +30,7 @@ from eevact.train.synops import valid_steps
 #: Optimisation defaults per preset. ``tiny``: sized so the default synthetic benchmark
 #: trains in a few minutes on 2 CPU cores; ``paper``: the paper's 80 epochs.
 TRAIN_PRESETS: dict[str, dict] = {
-    "tiny": {"epochs": 8, "batch_size": 8, "lr": 1e-2, "crop_ms": 1000},
+    "tiny": {"epochs": 16, "batch_size": 8, "lr": 1e-2, "crop_ms": 1000},
     "paper": {"epochs": 80, "batch_size": 16, "lr": 1e-3, "crop_ms": 1000},
 }
 TRAIN_KEYS = ("epochs", "batch_size", "lr", "crop_ms")
