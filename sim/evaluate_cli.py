@@ -15,6 +15,8 @@ from pathlib import Path
 
 from eevact.errors import InputError
 
+ARTIFACT_SUFFIXES = (".h5", ".hdf5")
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -39,6 +41,9 @@ def evaluate(args: argparse.Namespace) -> int:
     if not args.model.is_file():
         raise InputError(f"model file not found: {args.model}")
     if args.backend == "float":
+        if args.model.suffix in ARTIFACT_SUFFIXES:
+            raise InputError(f"{args.model} is an exported integer network: evaluate it with "
+                             "--backend fixed (--backend float needs the model.pt)")
         from eevact.train.evaluate import run_float_evaluation
         report = run_float_evaluation(args.model, args.data, args.out, args.batch_size)
     else:
@@ -52,7 +57,7 @@ def evaluate(args: argparse.Namespace) -> int:
 
 def load_network(model: Path):
     """An IntNetwork from an exported artifact (``.h5``) or by quantizing a ``model.pt``."""
-    if model.suffix in (".h5", ".hdf5"):
+    if model.suffix in ARTIFACT_SUFFIXES:
         from eevact.deploy.artifact import read_artifact
         return read_artifact(model)
     from eevact.quantize.convert import quantize_checkpoint

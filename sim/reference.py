@@ -692,9 +692,12 @@ def _run_node(program: _Program, name: str, node, ins: list[torch.Tensor],
     if isinstance(node, LIF):
         consts = program.ops[name]
         state = carry.get(name) or LIFState.zeros(batch, tuple(node.shape))
+        in_range = _lif_chunk_in_range(a, state, consts)
+        if in_range and not record:
+            s, carry[name] = lif_chunk_in_range(a, state, consts)
+            return s, {"s": s}
         s = torch.empty_like(a)
         u, v = (torch.empty_like(a), torch.empty_like(a)) if record else (None, None)
-        in_range = _lif_chunk_in_range(a, state, consts)
         for t in range(n_steps):
             s[t], state = lif_step(a[t], state, node, consts, in_range=in_range)
             if record:
@@ -709,6 +712,49 @@ def _run_node(program: _Program, name: str, node, ins: list[torch.Tensor],
         v[t], S[t] = state.v, state.S
     carry[name] = state
     return v, {"v": v, "S": S, "early": early, "mean": mean}
+
+
+def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants
+                       ) -> tuple[torch.Tensor, LIFState]:
+    """:func:`lif_step` with ``in_range=True`` over a chunk of steps ``a (n, B, *shape)``, in
+    float64: returns the spikes ``(n, B, *shape)`` (bool: the synapses downstream convert
+    them once, to the float type they compute in) and the final state.
+
+    The same integers, fewer operations per step. In range (see :func:`lif_step`) every
+    value is below 2²⁵ in magnitude and every decay product ``|x|·keep`` below 2³⁵, so
+    float64 holds them exactly; ``keep/4096`` is a dyadic fraction, so ``x·(keep/4096)`` is
+    the exact rational and ``trunc`` of it is Lava's sign-magnitude
+    ``sign(x)·((|x|·keep) >> 12)`` (both round toward zero). With ``du = 4095``
+    (``keep_u = 0``, every PLIF) ``u_t = a_t << 6`` needs no recursion, and
+    ``(a_t << 6) + bias`` is formed for the whole chunk at once, leaving five element-wise
+    operations per step.
+    """
+    n = a.shape[0]
+    drive = a.to(torch.float64).mul_(1 << ACT_SHIFT)            # a << 6, exact (< 2²³)
+    bias = c.bias.to(torch.float64)
+    keep_v = c.keep_v / DECAY_UNITY
+    v = state.v.to(torch.float64)
+    spikes = torch.empty(a.shape, dtype=torch.bool)
+    if c.keep_u == 0:
+        u_last = drive[-1].clone()  # before the bias is added in place
+        drive_bias = drive.add_(bias)
+    else:
+        keep_u = c.keep_u / DECAY_UNITY
+        u = state.u.to(torch.float64)
+    for t in range(n):
+        if c.keep_u == 0:
+            v.mul_(keep_v).trunc_().add_(drive_bias[t])
+        else:
+            u.mul_(keep_u).trunc_().add_(drive[t])
+            v.mul_(keep_v).trunc_().add_(u).add_(bias)
+        v.clamp_(-V_LIMIT, V_LIMIT)
+        torch.gt(v, c.vth, out=spikes[t])
+        v.masked_fill_(spikes[t], 0.0)
+    if c.keep_u == 0:
+        u_last = u_last.to(torch.int64)
+    else:
+        u_last = u.to(torch.int64)
+    return spikes, LIFState(u_last, v.to(torch.int64))
 
 
 def _lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants) -> bool:

@@ -20,7 +20,7 @@ from eevact.quantize.ir import (Concat, Conv, Dense, Flatten, Input, IntNetwork,
                                 LIReadout)
 from eevact.sim.reference import (
     LIFConstants, LIFState, ReadoutState, conv_all_steps, dense_all_steps, exact_linear,
-    li_readout_step, lif_step, run_reference, scores_mean,
+    li_readout_step, lif_chunk_in_range, lif_step, run_reference, scores_mean,
 )
 
 
@@ -128,6 +128,27 @@ def test_lif_in_range_shortcut_equals_full_rule():
     s_fast, fast = lif_step(a, state, p, consts, in_range=True)
     assert torch.equal(s_full, s_fast) and torch.equal(full.u, fast.u) and torch.equal(full.v, fast.v)
     assert int(s_full.sum()) > 0 and int((full.v < 0).sum()) > 0
+
+
+@pytest.mark.parametrize("du", [4095, 1000])
+def test_lif_float64_chunk_equals_the_integer_steps(du):
+    # The non-recording path of run_reference runs in-range chunks in float64; it must give
+    # the integer rule's spikes and final state, negative voltages and resets included.
+    rng = np.random.default_rng(3)
+    p = LIF(shape=(3, 4, 4), du=du, dv=700, vth=300, bias_mant=rng.integers(-4096, 4096, 3),
+            bias_exp=2)
+    consts = LIFConstants.of(p)
+    state = LIFState(torch.from_numpy(rng.integers(-2 ** 18, 2 ** 18, (2, 3, 4, 4))),
+                     torch.from_numpy(rng.integers(-2 ** 20, 2 ** 20, (2, 3, 4, 4))))
+    a = torch.from_numpy(rng.integers(-300, 700, (25, 2, 3, 4, 4)))
+    spikes, final = lif_chunk_in_range(a, state, consts)
+    step_state, expected = state, []
+    for t in range(a.shape[0]):
+        s, step_state = lif_step(a[t], step_state, p, consts)
+        expected.append(s)
+    assert torch.equal(spikes.to(torch.int64), torch.stack(expected))
+    assert torch.equal(final.u, step_state.u) and torch.equal(final.v, step_state.v)
+    assert 0 < int(spikes.sum()) < spikes.numel() and int((final.v < 0).sum()) > 0
 
 
 # --- readout -------------------------------------------------------------------------------

@@ -1,0 +1,78 @@
+"""`eevact evaluate` end to end on a small dataset: float and fixed backends, from model.pt
+and from the exported artifact, and its bad-input exits."""
+import json
+
+import pytest
+import torch
+
+from eevact.cli import export_lava_main, main
+from eevact.train.dataset import EventDataset, collate_padded, read_meta
+from eevact.train.events import Encoding
+from eevact.train.network import TwoStreamNet, preset_config, save_checkpoint
+from eevact.train.synth import generate
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evaluate")
+    data = generate(root / "data", seed=3, n_subjects=2, test_subjects=1, repeats=1,
+                    duration_us=(400_000, 500_000))
+    meta = read_meta(data)
+    encoding = Encoding.from_dict(meta["encoding"])
+    torch.manual_seed(0)
+    config = preset_config("tiny").replace(n_classes=len(meta["class_names"]),
+                                           input_size=encoding.frame_shape[1:])
+    model = TwoStreamNet(config).eval()
+    with torch.no_grad():  # make the fusion layer and readout active without training
+        model.fusion.linear.weight.mul_(20.0)
+    model_path = save_checkpoint(root / "run" / "model.pt", model, config, meta["class_names"],
+                                 encoding.to_dict(), {"seed": 0})
+    assert export_lava_main([str(model_path), "--out", str(root / "net.h5")]) == 0
+    return root, data, model, encoding
+
+
+def test_float_evaluation_matches_the_model_run_directly(setup):
+    root, data, model, encoding = setup
+    assert main(["evaluate", str(root / "run" / "model.pt"), "--data", str(data),
+                 "--out", str(root / "float")]) == 0
+    report = json.loads((root / "float" / "eval.json").read_text())
+    assert (root / "float" / "accuracy_over_time.png").stat().st_size > 0
+    frames, labels, lengths = collate_padded(list(EventDataset(data, "test", encoding)))
+    with torch.no_grad():
+        v = model(frames.float())
+    # Top-1 of the running mean membrane at 0.3 s (step 149), computed here by hand
+    step = 149
+    mean = v[:step + 1].mean(dim=0)
+    top1 = float((mean.argmax(dim=1) == labels).double().mean())
+    assert report["table"]["0.3"]["1"] == pytest.approx(top1)
+    assert report["topk"]["1"][step] == pytest.approx(top1)
+    assert len(report["observation_times_s"]) == len(report["topk"]["5"]) == int(lengths.max())
+    assert report["params"] == sum(p.numel() for p in model.parameters())
+    assert report["synops"]["acs"] > 0 and report["synops"]["macs"] > 0
+
+
+def test_fixed_evaluation_is_the_same_from_model_and_from_artifact(setup):
+    root, data, _, _ = setup
+    for name, source in (("fixed-pt", root / "run" / "model.pt"), ("fixed-h5", root / "net.h5")):
+        assert main(["evaluate", str(source), "--data", str(data), "--out", str(root / name),
+                     "--backend", "fixed", "--batch-size", "2"]) == 0
+    a = json.loads((root / "fixed-pt" / "eval.json").read_text())
+    b = json.loads((root / "fixed-h5" / "eval.json").read_text())
+    assert a["backend"] == "fixed" and a["topk"] == b["topk"] and a["synops"] == b["synops"]
+    assert a["info"]["pipeline_latency_steps"] == 7  # 1 common + 4 stream + fusion + readout synapses
+
+
+def test_bad_inputs_exit_2_without_output(setup, capsys):
+    root, data, _, _ = setup
+    cases = [
+        ["evaluate", str(root / "missing.pt"), "--data", str(data), "--out", str(root / "x1")],
+        ["evaluate", str(root / "net.h5"), "--data", str(data), "--out", str(root / "x2")],
+        ["evaluate", str(root / "run" / "model.pt"), "--data", str(root / "nodata"), "--out", str(root / "x3")],
+        ["evaluate", str(root / "run" / "model.pt"), "--data", str(data), "--out", str(root / "x4"),
+         "--batch-size", "0"],
+    ]
+    for argv in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("eevact: error: ") and "\n" not in err
+        assert not (root / argv[argv.index("--out") + 1]).exists()
