@@ -274,7 +274,7 @@ def _float32_is_exact() -> bool:
 
 
 def exact_linear(x: torch.Tensor, apply: Callable[[torch.Tensor], torch.Tensor],
-                 row_l1: int, x_max: int | None = None) -> torch.Tensor:
+                 row_l1: int, x_max: int | None = None, as_float: bool = False) -> torch.Tensor:
     """``apply(x)`` exactly, for an integer linear map ``apply`` (conv or matmul with fixed
     integer weights) evaluated in floating point.
 
@@ -284,13 +284,15 @@ def exact_linear(x: torch.Tensor, apply: Callable[[torch.Tensor], torch.Tensor],
     ``x = hi · 2**k + lo`` (``lo = x & (2**k − 1)``, ``hi = x >> k``, exact for negative
     ``x`` too) with ``row_l1 · 2**k < 2**53``, recombined in int64. ``apply`` receives a
     float tensor of ``x``'s shape and returns the float result. ``x_max``: a known bound on
-    ``max|x|`` (e.g. 1 for spikes), which saves a pass over ``x``. Returns int64.
+    ``max|x|`` (e.g. 1 for spikes), which saves a pass over ``x``. Returns int64, or with
+    ``as_float`` the float32 result itself where float32 was exact (integers, < 2**24).
     """
     if x_max is None:
         x_max = int(x.abs().max()) if x.numel() else 0
     bound = row_l1 * x_max
     if bound < _FLOAT32_EXACT and _float32_is_exact():
-        return apply(x.to(torch.float32)).to(torch.int64)
+        out = apply(x.to(torch.float32))
+        return out if as_float else out.to(torch.int64)
     if bound < _FLOAT64_EXACT:
         return apply(x.to(torch.float64)).to(torch.int64)
     k = max(1, (_FLOAT64_EXACT // max(row_l1, 1)).bit_length() - 1)
@@ -322,7 +324,7 @@ class _ConvOp:
         w = self.w32 if xf.dtype == torch.float32 else self.w64
         return F.conv2d(xf, w, stride=self.stride, padding=self.padding)
 
-    def frames(self, x: torch.Tensor, x_max: int | None = None) -> torch.Tensor:
+    def frames(self, x: torch.Tensor, x_max: int | None = None, as_float: bool = False) -> torch.Tensor:
         """Lava's ``PyConvModelFixed``: ``utils.conv`` (a true convolution with scipy, on
         the builder's flipped and transposed kernel = this cross-correlation), then
         ``clamp_precision`` = ``signed_clamp(x, bits=24)``, a wrap modulo 2**24. Lava casts
@@ -330,8 +332,9 @@ class _ConvOp:
         The wrap is skipped when ``row_l1 · max|x| < 2**23`` proves it the identity."""
         if x_max is None:
             x_max = int(x.abs().max()) if x.numel() else 0
-        out = exact_linear(x, self._apply, self.row_l1, x_max)
-        if self.row_l1 * x_max < (1 << (STATE_BITS - 1)):
+        in_24_bits = self.row_l1 * x_max < (1 << (STATE_BITS - 1))
+        out = exact_linear(x, self._apply, self.row_l1, x_max, as_float and in_24_bits)
+        if in_24_bits:
             return out
         return wrap_signed(out, STATE_BITS)
 
@@ -368,7 +371,7 @@ class _DenseOp:
     def _apply(self, xf: torch.Tensor) -> torch.Tensor:
         return xf @ (self.wt32 if xf.dtype == torch.float32 else self.wt64)
 
-    def frames(self, x: torch.Tensor, x_max: int | None = None) -> torch.Tensor:
+    def frames(self, x: torch.Tensor, x_max: int | None = None, as_float: bool = False) -> torch.Tensor:
         """Lava's ``PyDenseModelBitAcc.run_spk``::
 
             if self.num_message_bits.item() > 0:
@@ -386,7 +389,9 @@ class _DenseOp:
         otherwise); the IR's weights are what is applied here.
         """
         if not self.graded:
-            x, x_max = (x != 0).to(torch.int64), 1
+            x, x_max = (x != 0), 1
+            if self.exp == 0 and self.row_l1 < (1 << 31):  # no shift, no int32 wrap possible
+                return exact_linear(x, self._apply, self.row_l1, 1, as_float)
         acc = exact_linear(x, self._apply, self.row_l1, x_max)
         if self.graded:
             acc = wrap_int32(acc)
@@ -418,9 +423,9 @@ def _time_major(s, feature_shape: tuple[int, ...], what: str) -> torch.Tensor:
 
 
 def _synapse_all_steps(op, s: torch.Tensor, previous: torch.Tensor | None = None,
-                       x_max: int | None = None) -> torch.Tensor:
+                       x_max: int | None = None, as_float: bool = False) -> torch.Tensor:
     T, B = s.shape[:2]
-    out = op.frames(_delayed(s, previous).reshape(T * B, *s.shape[2:]), x_max)
+    out = op.frames(_delayed(s, previous).reshape(T * B, *s.shape[2:]), x_max, as_float)
     return out.reshape(T, B, *out.shape[1:])
 
 
@@ -505,6 +510,8 @@ class _Program:
         self.feature_shape: dict[str, tuple[int, ...]] = {}
         self.binary: dict[str, bool] = {}  # node output only takes values in {−1, 0, 1}
         self.input_max: dict[str, int | None] = {}
+        self.a_bound: dict[str, int] = {}
+        self.float_out: set[str] = set()  # synapses whose (non-recorded) output stays float
         for name in self.order:
             self._prepare(name, net.nodes[name])
 
@@ -554,6 +561,19 @@ class _Program:
             self.input_max[name] = None if None in bounds else max(bounds)
         else:
             self.input_max[name] = None
+        # A static bound on the synaptic input of a neuron: row_l1 · max|synapse input|.
+        if isinstance(node, LIF) and isinstance(self.ops.get(preds[0]), (_ConvOp, _DenseOp)):
+            op = self.ops[preds[0]]
+            x_max = self.input_max[self.preds[preds[0]][0]]
+            if isinstance(op, _DenseOp):
+                x_max = x_max if op.graded else 1  # binary Dense sees s != 0
+            if x_max is not None and (isinstance(op, _ConvOp) or op.exp == 0):
+                self.a_bound[name] = op.row_l1 * x_max
+                consts = self.ops[name]
+                if consts.keep_u == 0 and (self.a_bound[name] << ACT_SHIFT) < MAX_UV \
+                        and self.consumers[preds[0]] == 1:
+                    # the LIF always takes the float64 path: its synapse may hand over floats
+                    self.float_out.add(preds[0])
 
     def chunk_steps(self, batch: int, T: int) -> int:
         widest = max(int(np.prod(s)) for s in self.feature_shape.values())
@@ -671,7 +691,10 @@ def _run_node(program: _Program, name: str, node, ins: list[torch.Tensor],
     """One node over one chunk of steps: its output ``(t, B, *shape)`` and the trace
     variables of that chunk (a LIF's ``u``, ``v`` only when recording)."""
     if isinstance(node, Input):
-        s = frames.to(torch.int64).clamp_(max=max_count)
+        if record:
+            s = frames.to(torch.int64).clamp_(max=max_count)
+        else:  # counts stay in their (small) dtype; the first synapse converts them once
+            s = frames if frames.dtype == torch.bool else frames.clamp(max=max_count)
         return s, {"s": s}
     if isinstance(node, (Conv, Dense)):
         (x,) = ins
@@ -679,7 +702,8 @@ def _run_node(program: _Program, name: str, node, ins: list[torch.Tensor],
         if synops is not None:
             nonzero = (x != 0).sum(dim=0)
             synops[name] += (nonzero * program.fanouts[name]).reshape(nonzero.shape[0], -1).sum(dim=1)
-        a = _synapse_all_steps(op, x, carry.get(name), program.input_max[program.preds[name][0]])
+        a = _synapse_all_steps(op, x, carry.get(name), program.input_max[program.preds[name][0]],
+                               as_float=not record and name in program.float_out)
         carry[name] = x[-1].clone()
         return a, {"a": a}
     if isinstance(node, Flatten):
@@ -692,7 +716,7 @@ def _run_node(program: _Program, name: str, node, ins: list[torch.Tensor],
     if isinstance(node, LIF):
         consts = program.ops[name]
         state = carry.get(name) or LIFState.zeros(batch, tuple(node.shape))
-        in_range = _lif_chunk_in_range(a, state, consts)
+        in_range = _lif_chunk_in_range(a, state, consts, program.a_bound.get(name))
         if in_range and not record:
             s, carry[name] = lif_chunk_in_range(a, state, consts)
             return s, {"s": s}
@@ -757,13 +781,17 @@ def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants
     return spikes, LIFState(u_last, v.to(torch.int64))
 
 
-def _lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants) -> bool:
+def _lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants,
+                        a_bound: int | None = None) -> bool:
     """Whether ``|c| < 2²³`` holds at every step of the chunk ``a`` (``(n, B, *shape)``),
     so :func:`lif_step` may run with ``in_range=True``.
 
     While no wrap happens ``u_t = decay(u_{t−1}) + (a_t << 6)``, so with ``A = 64·max|a|``
     ``|u_t| ≤ |u_0| + t·A`` (``≤ A`` when ``keep_u = 0``, ``du = 4095``): the chunk is in
-    range when that bound at ``t = n`` is below 2²³."""
+    range when that bound at ``t = n`` is below 2²³. ``a_bound``: a static bound on
+    ``max|a|`` (from the synapse's weights and input range), tried before a pass over ``a``."""
+    if a_bound is not None and (a_bound << ACT_SHIFT) < MAX_UV and c.keep_u == 0:
+        return True
     A = int(a.abs().max()) << ACT_SHIFT if a.numel() else 0
     if c.keep_u == 0:
         return A < MAX_UV

@@ -492,6 +492,12 @@ def test_chunking_and_batching_do_not_change_the_result():
             assert torch.equal(parts.trace[node][var], value), f"{node}.{var}"
     plain = run_reference(net, frames, chunk_steps=5)
     assert plain.trace is None
+    # Without recording, some synapses hand floats to float64 LIF chunks and others do not:
+    # the readout below checks both paths against the recorded (integer) run.
+    from eevact.sim.reference import _Program
+    program = _Program(net)
+    synapses = {n for n in program.order if isinstance(net.nodes[n], (Conv, Dense))}
+    assert program.float_out and synapses - program.float_out
     for var, value in whole.readout.items():
         assert torch.equal(plain.readout[var], value)
     for node in whole.synops:
