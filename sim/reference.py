@@ -749,36 +749,34 @@ def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants
     float64 holds them exactly; ``keep/4096`` is a dyadic fraction, so ``x·(keep/4096)`` is
     the exact rational and ``trunc`` of it is Lava's sign-magnitude
     ``sign(x)·((|x|·keep) >> 12)`` (both round toward zero). With ``du = 4095``
-    (``keep_u = 0``, every PLIF) ``u_t = a_t << 6`` needs no recursion, and
-    ``(a_t << 6) + bias`` is formed for the whole chunk at once, leaving five element-wise
-    operations per step.
+    (``keep_u = 0``, every PLIF) ``u_t = a_t << 6`` needs no recursion and the loop is
+    :func:`eevact.sim.kernels.plif_chunk`, one compiled pass per step; otherwise five
+    element-wise torch operations per step.
     """
-    n = a.shape[0]
-    drive = a.to(torch.float64).mul_(1 << ACT_SHIFT)            # a << 6, exact (< 2²³)
-    bias = c.bias.to(torch.float64)
+    n, batch = a.shape[:2]
     keep_v = c.keep_v / DECAY_UNITY
     v = state.v.to(torch.float64)
-    spikes = torch.empty(a.shape, dtype=torch.bool)
     if c.keep_u == 0:
-        u_last = drive[-1].clone()  # before the bias is added in place
-        drive_bias = drive.add_(bias)
-    else:
-        keep_u = c.keep_u / DECAY_UNITY
-        u = state.u.to(torch.float64)
+        from eevact.sim.kernels import plif_chunk  # numba: one compiled pass per step
+        spikes = torch.empty(a.shape, dtype=torch.bool)
+        bias = torch.broadcast_to(c.bias, v.shape).to(torch.float64).contiguous()
+        v = v.contiguous()
+        plif_chunk(a.contiguous().reshape(n, -1).numpy(), bias.reshape(-1).numpy(),
+                   v.reshape(-1).numpy(), keep_v, float(c.vth), spikes.reshape(n, -1).numpy())
+        u_last = a[-1].to(torch.int64) << ACT_SHIFT
+        return spikes, LIFState(u_last, v.to(torch.int64))
+    drive = a.to(torch.float64).mul_(1 << ACT_SHIFT)            # a << 6, exact (< 2²³)
+    bias = c.bias.to(torch.float64)
+    keep_u = c.keep_u / DECAY_UNITY
+    u = state.u.to(torch.float64)
+    spikes = torch.empty(a.shape, dtype=torch.bool)
     for t in range(n):
-        if c.keep_u == 0:
-            v.mul_(keep_v).trunc_().add_(drive_bias[t])
-        else:
-            u.mul_(keep_u).trunc_().add_(drive[t])
-            v.mul_(keep_v).trunc_().add_(u).add_(bias)
+        u.mul_(keep_u).trunc_().add_(drive[t])
+        v.mul_(keep_v).trunc_().add_(u).add_(bias)
         v.clamp_(-V_LIMIT, V_LIMIT)
         torch.gt(v, c.vth, out=spikes[t])
         v.masked_fill_(spikes[t], 0.0)
-    if c.keep_u == 0:
-        u_last = u_last.to(torch.int64)
-    else:
-        u_last = u.to(torch.int64)
-    return spikes, LIFState(u_last, v.to(torch.int64))
+    return spikes, LIFState(u.to(torch.int64), v.to(torch.int64))
 
 
 def _lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants,

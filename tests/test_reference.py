@@ -151,6 +151,17 @@ def test_lif_float64_chunk_equals_the_integer_steps(du):
     assert 0 < int(spikes.sum()) < spikes.numel() and int((final.v < 0).sum()) > 0
 
 
+def test_lif_float64_chunk_threshold_is_strict():
+    # By hand: no decay (dv = 0), no bias, vth << 6 = 320. Step 0: v = [5·64, 6·64] =
+    # [320, 384] -> spikes [0, 1] (320 is not above 320), neuron 1 resets. Step 1: v =
+    # [320 + 64, 0] -> spikes [1, 0], both end at 0.
+    p = LIF(shape=(2,), du=4095, dv=0, vth=5, bias_mant=np.zeros(2, np.int64), bias_exp=0)
+    a = torch.tensor([[[5, 6]], [[1, 0]]])
+    spikes, final = lif_chunk_in_range(a, LIFState.zeros(1, (2,)), LIFConstants.of(p))
+    assert spikes.to(torch.int64).tolist() == [[[0, 1]], [[1, 0]]]
+    assert final.v.tolist() == [[0, 0]] and final.u.tolist() == [[64, 0]]
+
+
 # --- readout -------------------------------------------------------------------------------
 
 def test_readout_hand_sequence():
