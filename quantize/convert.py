@@ -200,6 +200,24 @@ def input_bound(w_int: np.ndarray, max_input: int) -> int:
     return int(np.maximum(pos, neg).max(initial=0)) * int(max_input)
 
 
+def _layer_report(synapse: str, neuron: str, scale: float, w_int: np.ndarray,
+                  weight_stats: tuple[int, float, float], max_input: int, bias_int: np.ndarray,
+                  b_eff: np.ndarray, saturated: int, dv: np.ndarray, alpha, **specific) -> LayerReport:
+    """The statistics every layer reports; ``specific`` holds the neuron type's own fields."""
+    clipped, err_max, err_mean = weight_stats
+    bound = input_bound(w_int, max_input)
+    return LayerReport(
+        synapse=synapse, neuron=neuron, scale=scale,
+        weight_mantissa_max=int(np.abs(w_int).max(initial=0)),
+        weights_total=int(w_int.size), weights_clipped=clipped,
+        weight_rel_error_max=err_max, weight_rel_error_mean=err_mean,
+        biases_total=int(np.size(bias_int)), biases_saturated=saturated,
+        bias_max_error=float(np.abs(bias_int / scale - b_eff).max(initial=0.0)),
+        dv=[int(d) for d in np.asarray(dv).reshape(-1)],
+        alpha_max_error=float(np.abs((1.0 - np.asarray(dv) / DECAY_ONE) - alpha).max()),
+        input_bound=bound, u_overflow_possible=bound > A_SAFE_MAX, **specific)
+
+
 @dataclass
 class _Quantized:
     weight: np.ndarray
@@ -228,19 +246,11 @@ def quantize_plif_layer(weight: np.ndarray, bias: np.ndarray, alpha: float, thet
     bias_mant, bias_exp, saturated = split_bias(b_eff * scale)
     vth = int(np.clip(np.rint(scale * theta / (1 << VTH_SHIFT)), 0, VTH_MAX))
     dv = int(decay_of(alpha))
-    bound = input_bound(w_int, max_input)
-    bias_int = bias_mant.astype(np.float64) * 2 ** bias_exp
-    report = LayerReport(
-        synapse=synapse, neuron=neuron, scale=scale,
-        weight_mantissa_max=int(np.abs(w_int).max(initial=0)),
-        weights_total=int(w_int.size), weights_clipped=clipped,
-        weight_rel_error_max=err_max, weight_rel_error_mean=err_mean,
-        biases_total=int(bias_mant.size), biases_saturated=saturated, bias_exp=bias_exp,
-        bias_max_error=float(np.abs(bias_int / scale - b_eff).max(initial=0.0)),
-        thresholds={"vth": vth},
+    report = _layer_report(
+        synapse, neuron, scale, w_int, (clipped, err_max, err_mean), max_input,
+        bias_mant.astype(np.float64) * 2 ** bias_exp, b_eff, saturated, np.array([dv]), alpha,
+        bias_exp=bias_exp, thresholds={"vth": vth},
         threshold_rel_error=(abs(vth * (1 << VTH_SHIFT) / scale - theta) / theta) if theta > 0 else None,
-        dv=[dv], alpha_max_error=abs((1.0 - dv / DECAY_ONE) - alpha),
-        input_bound=bound, u_overflow_possible=bound > A_SAFE_MAX,
         scale_capped_by_threshold=capped)
     lif = LIF(shape=tuple(shape), du=DU_FULL, dv=dv, vth=vth, bias_mant=bias_mant, bias_exp=bias_exp)
     return _Quantized(w_int, lif, report)
@@ -278,18 +288,10 @@ def quantize_readout(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray, *,
     dv = decay_of(alpha)
     vth_early = _trigger_level(early_threshold, scale, VTH_SHIFT, VTH_MAX, "early threshold")
     vth_mean = _trigger_level(mean_threshold, scale, 0, STATE_MAX, "mean threshold")
-    bound = input_bound(w_int, 1)
-    report = LayerReport(
-        synapse=synapse, neuron=neuron, scale=scale,
-        weight_mantissa_max=int(np.abs(w_int).max(initial=0)),
-        weights_total=int(w_int.size), weights_clipped=clipped,
-        weight_rel_error_max=err_max, weight_rel_error_mean=err_mean,
-        biases_total=int(bias_int.size), biases_saturated=saturated, bias_exp=None,
-        bias_max_error=float(np.abs(bias_int / scale - b_eff).max(initial=0.0)),
-        thresholds={"vth_early": vth_early, "vth_mean": vth_mean}, threshold_rel_error=None,
-        dv=[int(d) for d in dv],
-        alpha_max_error=float(np.abs((1.0 - dv / DECAY_ONE) - alpha).max()),
-        input_bound=bound, u_overflow_possible=bound > A_SAFE_MAX)
+    report = _layer_report(
+        synapse, neuron, scale, w_int, (clipped, err_max, err_mean), 1, bias_int, b_eff,
+        saturated, dv, alpha, bias_exp=None,
+        thresholds={"vth_early": vth_early, "vth_mean": vth_mean}, threshold_rel_error=None)
     node = LIReadout(n_classes=int(w_int.shape[0]), dv=dv, bias=bias_int,
                      vth_early=vth_early, vth_mean=vth_mean)
     return w_int, node, report

@@ -58,6 +58,13 @@ def _write_json(path, payload: dict) -> None:
 
 # --- verify ----------------------------------------------------------------------------------
 
+def _add_input_arguments(p) -> None:
+    """What verify and simulate both read: an artifact and recordings of a dataset split."""
+    p.add_argument("file", metavar="FILE", help="export artifact (.h5) written by export-lava")
+    p.add_argument("--data", required=True, metavar="DIR", help="dataset folder")
+    p.add_argument("--split", default="test", choices=SPLITS, help="dataset split (default test)")
+
+
 def _register_verify(subparsers) -> None:
     p = subparsers.add_parser(
         "verify", help="run Lava and the integer reference on the same recordings and compare "
@@ -66,14 +73,12 @@ def _register_verify(subparsers) -> None:
                     "batched integer reference, on the first N recordings of a split, and "
                     "compares every state of every node at every step. Exit code 0 when "
                     "bit-exact, 1 on any mismatch, 2 on bad input.")
-    p.add_argument("file", metavar="FILE", help="export artifact (.h5) written by export-lava")
-    p.add_argument("--data", required=True, metavar="DIR", help="dataset folder")
+    _add_input_arguments(p)
     p.add_argument("--samples", required=True, type=int, metavar="N",
                    help="number of recordings to run (the first N of the split)")
     p.add_argument("--steps", required=True, type=int, metavar="T",
                    help="time steps per recording (truncated or zero-padded)")
     p.add_argument("--json", required=True, metavar="OUT", help="where to write the report")
-    p.add_argument("--split", default="test", choices=SPLITS, help="dataset split (default test)")
     p.set_defaults(func=_verify)
 
 
@@ -117,15 +122,13 @@ def _register_simulate(subparsers) -> None:
                     "Lava and writes, per recording, the predicted class at every step "
                     "(argmax of the readout's running sum S), the final prediction and the "
                     "early and mean trigger events.")
-    p.add_argument("file", metavar="FILE", help="export artifact (.h5) written by export-lava")
-    p.add_argument("--data", required=True, metavar="DIR", help="dataset folder")
+    _add_input_arguments(p)
     p.add_argument("--backend", required=True, choices=("reference", "lava"),
                    help="integer reference (batched torch) or Lava's CPU simulator")
     p.add_argument("--samples", type=int, metavar="N", help="only the first N recordings")
     p.add_argument("--steps", type=int, metavar="T",
                    help="time steps per recording (default: each recording's length)")
     p.add_argument("--out", required=True, metavar="OUT.json", help="where to write the results")
-    p.add_argument("--split", default="test", choices=SPLITS, help="dataset split (default test)")
     p.set_defaults(func=_simulate)
 
 

@@ -716,7 +716,7 @@ def _run_node(program: _Program, name: str, node, ins: list[torch.Tensor],
     if isinstance(node, LIF):
         consts = program.ops[name]
         state = carry.get(name) or LIFState.zeros(batch, tuple(node.shape))
-        in_range = _lif_chunk_in_range(a, state, consts, program.a_bound.get(name))
+        in_range = _chunk_provably_in_range(a, state, consts, program.a_bound.get(name))
         if in_range and not record:
             s, carry[name] = lif_chunk_in_range(a, state, consts)
             return s, {"s": s}
@@ -779,7 +779,7 @@ def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants
     return spikes, LIFState(u.to(torch.int64), v.to(torch.int64))
 
 
-def _lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants,
+def _chunk_provably_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants,
                         a_bound: int | None = None) -> bool:
     """Whether ``|c| < 2²³`` holds at every step of the chunk ``a`` (``(n, B, *shape)``),
     so :func:`lif_step` may run with ``in_range=True``.
