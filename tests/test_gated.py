@@ -65,26 +65,54 @@ def test_egru_hand_sequence_and_recurrent_input():
         unit.recurrent.weight.copy_(torch.tensor([[0.0], [1.0], [1.0]]))
         unit.recurrent.bias.zero_()
     s = [1.0, 0.0, 1.0, 1.0]
-    c, e, seq, prev = 0.0, 0.0, [], []
+    c, e, seq, prev, states = 0.0, 0.0, [], [], []
     for x in s:
         prev.append(e)
         u = sigmoid(math.log(3) + 0.0)
         r = sigmoid(0.0 + e)
         z = math.tanh(2 * x + r * e)
-        c = u * c + (1 - u) * z - e
-        e = c if c >= 0.3 else 0.0
+        c = u * c + (1 - u) * z                 # ĉ[t] = u c[t−1] + (1 − u) z
+        fired = c >= 0.3
+        e = c if fired else 0.0
+        c = c - 0.3 * fired                     # EvNN reset: subtract ϑ where it fired
         seq.append(e)
-    # t0: c = 0.25·tanh 2 = 0.241 (no event) ... worked values for the record:
-    assert seq[0] == 0.0 and seq[1] == 0.0
-    assert seq[2] == pytest.approx(0.75 * (0.75 * 0.25 * math.tanh(2)) + 0.25 * math.tanh(2))
-    assert seq[2] > 0.3
+        states.append(c)
+    # worked by hand: ĉ = 0.2410, 0.1808 (silent), 0.3766 (event, c → 0.0766),
+    # then r = σ(0.3766) = 0.5930, z = tanh(2.2233) = 0.9768, ĉ = 0.0574 + 0.2442 = 0.3016 (event)
+    t2 = 0.75 * (0.75 * 0.25 * math.tanh(2)) + 0.25 * math.tanh(2)
+    assert seq[:3] == pytest.approx([0.0, 0.0, t2]) and t2 == pytest.approx(0.37657, abs=1e-5)
+    assert states[2] == pytest.approx(t2 - 0.3)
+    assert seq[3] == pytest.approx(0.30164, abs=1e-4)
     out, recurrent_in = unit.eval()(torch.tensor(s).view(4, 1, 1), return_recurrent_input=True)
     assert out[:, 0, 0].tolist() == pytest.approx(seq)
     assert recurrent_in[:, 0, 0].tolist() == pytest.approx(prev)      # e[t−1], zeros at t = 0
     assert torch.equal(recurrent_in[1:], out[:-1])
-    e, (c_new, _) = egru_step(torch.tensor([[math.log(3), 0.0, 2.0]]), unit.recurrent,
-                              (torch.zeros(1, 1), torch.zeros(1, 1)), unit.threshold)
-    assert float(c_new.detach()) == pytest.approx(0.25 * math.tanh(2))
+    # the step function alone: silent from rest, then firing from c = 1 (ĉ = 0.75 + 0.2410)
+    proj = torch.tensor([[math.log(3), 0.0, 2.0]])
+    e, (c_new, _) = egru_step(proj, unit.recurrent, (torch.zeros(1, 1), torch.zeros(1, 1)), unit.threshold)
+    assert float(e.detach()) == 0.0 and float(c_new.detach()) == pytest.approx(0.25 * math.tanh(2))
+    e, (c_new, e2) = egru_step(proj, unit.recurrent, (torch.ones(1, 1), torch.zeros(1, 1)), unit.threshold)
+    fired = 0.75 + 0.25 * math.tanh(2)
+    assert float(e.detach()) == pytest.approx(fired) and float(c_new.detach()) == pytest.approx(fired - 0.3)
+    assert e2 is e
+
+
+def test_egru_step_jacobian_is_contracting():
+    # ∂c[t]/∂c[t−1] = u·(1 − ϑ·γ·max(0, 1 − |ĉ − ϑ|)) with no recurrent weights: a firing unit
+    # with ĉ = ϑ (largest pseudo-derivative) still shrinks the gradient; the EGU's reset
+    # (u − o − ĉ·o') would give 0.75 − 1 − 0.3·0.7 = −0.46 here and below −1 for u → 0.
+    unit = EGRU(1, 1, theta_init=0.3)
+    with torch.no_grad():
+        unit.recurrent.weight.zero_()
+        unit.recurrent.bias.zero_()
+    c0 = torch.tensor([[0.3 / 0.75]], dtype=torch.float64, requires_grad=True)   # ĉ = 0.75·c0 = ϑ
+    proj = torch.tensor([[math.log(3), 0.0, 0.0]], dtype=torch.float64)          # u = 0.75, z = 0
+    rec = unit.recurrent.double()
+    _, (c1, _) = egru_step(proj, rec, (c0, torch.zeros(1, 1, dtype=torch.float64)),
+                           unit.threshold.double())
+    ĉ = 0.75 * c0.item()
+    c1.backward()
+    assert c0.grad.item() == pytest.approx(0.75 * (1 - 0.3 * DAMPENING * max(0.0, 1 - abs(ĉ - 0.3))))
 
 
 def test_thresholds_are_per_unit_trainable_and_clamped():

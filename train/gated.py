@@ -1,9 +1,11 @@
 """Event-based gated units of the fusion layer: EGU (the paper's) and EGRU (Subramoney et al.).
 
 Both emit sparse, real-valued (graded) events ``e = c·H(c − ϑ)``: the internal state ``c``
-itself where it reaches the unit's threshold ``ϑ``, zero elsewhere. The state is reset by
-subtracting the last event, ``c[t] = … − e[t−1]`` (the paper's EGU equation; docs/units.md
-compares this with the EvNN code). ``H`` has the triangular pseudo-derivative of the EGRU
+itself where it reaches the unit's threshold ``ϑ``, zero elsewhere. Both reset by
+subtraction: the EGU subtracts its last event after gating, ``c[t] = … − e[t−1]`` (the
+paper's EGU equation); the EGRU subtracts its threshold right after the event, before the
+next gating (the EvNN code), which keeps its gradients through long sequences bounded
+(docs/units.md compares the two and has the measurement). ``H`` has the triangular pseudo-derivative of the EGRU
 authors' code, ``dH/dx ≈ γ·max(0, 1 − |x|/w)`` (:data:`DAMPENING` γ, :data:`SUPPORT` w).
 
 Norse style as :mod:`eevact.train.neurons`: a pure step function ``(input, state, params) ->
@@ -81,10 +83,18 @@ def egru_step(x_proj: torch.Tensor, recurrent: nn.Linear, state: tuple[torch.Ten
         [h_u, h_r, h_z] = R·e[t−1] + b_R            (``recurrent``: its own previous events)
         u[t] = σ(a_u + h_u),   r[t] = σ(a_r + h_r)  update and reset gates
         z[t] = tanh(a_z + r[t]·h_z)                 candidate (reset gate after the product)
-        c[t] = u[t]·c[t−1] + (1 − u[t])·z[t] − e[t−1]
-        e[t] = c[t]·H(c[t] − ϑ)
+        ĉ[t] = u[t]·c[t−1] + (1 − u[t])·z[t]        state before the event
+        o[t] = H(ĉ[t] − ϑ),   e[t] = ĉ[t]·o[t]      graded events
+        c[t] = ĉ[t] − ϑ·o[t]                        reset by subtracting the threshold
 
-    ``state = (c, e)`` of the last step (zeros at the start). Returns ``(e, (c, e))``.
+    The reset is the EvNN code's (``output_gate``): it subtracts ``ϑ``, not the event, and
+    before the next gating. Its step Jacobian ``∂c[t]/∂c[t−1] = u·(1 − ϑ·o')`` (recurrent
+    path aside) stays inside (0, 1); the EGU's ``− e[t−1]`` after gating gives
+    ``u − o − ĉ·o'``, below −1 for a unit that fires, which made gradients through 500
+    steps grow without bound (docs/units.md has the measurement).
+
+    ``state = (c, e)`` of the last step, ``c`` after its reset (zeros at the start).
+    Returns ``(e, (c, e))``.
     """
     c, e = state
     a_u, a_r, a_z = x_proj.chunk(3, dim=-1)
@@ -92,9 +102,10 @@ def egru_step(x_proj: torch.Tensor, recurrent: nn.Linear, state: tuple[torch.Ten
     u = torch.sigmoid(a_u + h_u)
     r = torch.sigmoid(a_r + h_r)
     z = torch.tanh(a_z + r * h_z)
-    c = u * c + (1 - u) * z - e
-    e = events(c, theta)
-    return e, (c, e)
+    c = u * c + (1 - u) * z
+    fired = EventStep.apply(c - theta)
+    e = c * fired
+    return e, (c - theta * fired, e)
 
 
 def _init_linear(layer: nn.Linear) -> nn.Linear:
