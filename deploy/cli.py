@@ -21,6 +21,11 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mean-threshold", type=float, default=None, metavar="Y",
                         help="trigger level on the running mean of the readout membrane, in float "
                              "membrane units (default: off)")
+    parser.add_argument("--weight-bits", type=int, default=8, metavar="B",
+                        help="signed weight mantissa width of every synapse layer, readout "
+                             "included, 2..8 (default 8: Loihi 2's full mantissa, [-128, 127]); "
+                             "B maps the largest |weight| to 2^(B-1)-1 and clips to "
+                             "[-2^(B-1), 2^(B-1)-1]")
     parser.add_argument("--report-json", default=None, metavar="PATH",
                         help="also write the per-layer quantization report as JSON")
     parser.set_defaults(func=export_lava)
@@ -45,6 +50,8 @@ def _command(args: argparse.Namespace) -> str:
                         ("--mean-threshold", args.mean_threshold), ("--report-json", args.report_json)):
         if value is not None:
             argv += [flag, str(value)]
+    if args.weight_bits != 8:
+        argv += ["--weight-bits", str(args.weight_bits)]
     return shlex.join(argv)
 
 
@@ -56,7 +63,8 @@ def summary(net, report, out) -> str:
                  for n in net.nodes.values() if isinstance(n, (LIF, LIReadout)))
     lines = [f"{len(net.nodes)} nodes, {len(net.edges)} edges, {weights:,} integer weights, "
              f"{biases:,} biases, {len(net.class_names)} classes, dt {net.dt_us} us",
-             f"weights clipped: {report.weights_clipped}, biases saturated: {report.biases_saturated}"]
+             f"weights clipped: {report.weights_clipped}, biases saturated: {report.biases_saturated}"
+             + ("" if report.weight_bits == 8 else f", {report.weight_bits}-bit weights")]
     lines += [f"warning: {w}" for w in report.warnings]
     lines.append(f"wrote {out}")
     return "\n".join(lines)
@@ -76,7 +84,8 @@ def export_lava(args: argparse.Namespace) -> int:
                   "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                   "created_by": f"eevact {__version__} export-lava"}
     net, report = quantize_checkpoint(args.model, early_threshold=args.early_threshold,
-                                      mean_threshold=args.mean_threshold, provenance=provenance)
+                                      mean_threshold=args.mean_threshold,
+                                      weight_bits=args.weight_bits, provenance=provenance)
     report_dict = report.to_dict()
     write_artifact(args.out, net, report=report_dict)
     if args.report_json:

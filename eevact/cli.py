@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "eevact.deploy.cli",
     "eevact.sim.cli",
     "eevact.sim.evaluate_cli",
+    "eevact.sim.report_cli",
 )
 
 

@@ -13,7 +13,7 @@ mean membrane. The integer semantics are Lava's stock LIF (``eevact.quantize.ir.
 
 Matching the two with a state scale ``s_l`` per layer (``v_int ≈ s_l·v_float``)::
 
-    W_int    = rint(W·(1 − α)·s_l / 64)          8-bit mantissa, [−128, 127]
+    W_int    = rint(W·(1 − α)·s_l / 64)          B-bit mantissa, [−2^(B−1), 2^(B−1)−1]
     bias     = rint((1 − α)·b·s_l)               = bias_mant << bias_exp (13-bit, 3-bit)
     vth      = rint(s_l·θ / 64)                  17-bit unsigned
     dv       = clip(rint((1 − α)·4096), 0, 4095) 12-bit;  du = 4095
@@ -23,16 +23,30 @@ where BN (running statistics) is folded first: ``W ← W·γ/√(σ²+ε)``,
 independent of its predecessor's; the first conv sees graded event counts, which scale
 identically (an integer count multiplies an integer weight).
 
-Scale choice. ``s_l = 64·127 / P(|W·(1 − α)|)`` with ``P`` the ``weight_percentile``-th
-percentile, so the largest (P = 100, the default) weight lands exactly on 127: 8 bits are the
-scarcest resource, and with the maximum no weight is clipped, so there is no systematic
-error on the strongest synapses, which in a spiking layer decide most spikes. A lower
-percentile trades clipping of the few largest weights for finer steps on the rest; clipped
-weights are counted. The scale is capped so ``vth`` fits 17 bits (``s_l ≤ 64·(2¹⁷−1)/θ``);
-when the cap binds the largest mantissa is below 127 and the report says so. One scale per
-layer, not per channel: Lava's LIF threshold is a scalar.
+Weight bits. ``B = weight_bits`` (2..8, default 8: Loihi 2's and Lava's 8-bit mantissa)
+sets the signed mantissa range ``[W_lo, W_hi] = [−2^(B−1), 2^(B−1)−1]`` (B = 8: [−128, 127];
+B = 4: [−8, 7]); Loihi 2 synapses can store fewer weight bits, which is what the
+accuracy-vs-quantization report (``eevact report``) sweeps. ``B`` applies to every synapse
+layer, the readout's ``readout.dense`` included: each is a synapse matrix in the same
+memory. Only the mantissa range changes: the state (24 bits), the bias (13+3 bits), ``vth``
+(17 bits) and the decays (12 bits) keep their widths, and the IR, the artifact and the Lava
+graph still carry the mantissas as 8-bit values (a B-bit mantissa is one of them), so the
+integer reference and Lava stay bit-exact at every ``B``. At ``B = 8`` every number is what
+it was before the knob existed.
 
-Dense layers use ``weight_exp = 0``: the 8-bit mantissa, not the 24-bit state, limits the
+Scale choice. ``s_l = 64·W_hi / P(|W·(1 − α)|)`` (state units per float unit) with ``P``
+the ``weight_percentile``-th percentile, so the largest (P = 100, the default) weight lands
+exactly on ``W_hi`` (127 at 8 bits): the mantissa is the scarcest resource, and with the
+maximum no weight is clipped, so there is no systematic error on the strongest synapses,
+which in a spiking layer decide most spikes. A lower percentile trades clipping of the few
+largest weights for finer steps on the rest; clipped weights are counted. The scale is
+capped so ``vth`` fits 17 bits (``s_l ≤ 64·(2¹⁷−1)/θ``); when the cap binds the largest
+mantissa is below ``W_hi`` and the report says so (fewer weight bits give a smaller scale,
+so the cap binds less often). The readout has no threshold to cap; its trigger levels are
+checked against their ranges instead. One scale per layer, not per channel: Lava's LIF
+threshold is a scalar.
+
+Dense layers use ``weight_exp = 0``: the B-bit mantissa, not the 24-bit state, limits the
 precision, so a positive exponent would only coarsen the mantissa, and a negative one floors
 the weighted sum (an extra rounding per step) while the scale can carry the same factor
 exactly. Conv layers have no exponent at all (Lava's Conv ignores ``weight_exp``).
@@ -60,8 +74,10 @@ from eevact.train.events import Encoding
 from eevact.train.network import ConvPLIF, DensePLIF, Readout, SequenceDropout, load_checkpoint
 from eevact.train.neurons import LI, PLIF
 
-W_MAX = 2 ** (WEIGHT_BITS - 1) - 1                  # 127
+W_MAX = 2 ** (WEIGHT_BITS - 1) - 1                  # 127: the largest mantissa at 8 bits
 W_MIN = -(2 ** (WEIGHT_BITS - 1))                   # -128
+#: The fewest weight bits ``weight_bits`` may ask for (sign + one magnitude bit: [−2, 1]).
+WEIGHT_BITS_MIN = 2
 DECAY_ONE = 2 ** DECAY_BITS                         # 4096 = a decay factor of 1
 DV_MAX = DECAY_ONE - 1                              # 4095
 VTH_MAX = 2 ** VTH_BITS - 1                         # 131071
@@ -73,6 +89,22 @@ BIAS_EXP_MAX = 2 ** BIAS_EXP_BITS - 1               # 7
 DU_FULL = DECAY_ONE - 1
 #: The largest |a| whose ``a << 6`` cannot wrap Lava's 24-bit current ``u``.
 A_SAFE_MAX = STATE_MAX >> ACT_SHIFT
+
+
+def weight_range(weight_bits: int = WEIGHT_BITS) -> tuple[int, int]:
+    """The signed ``weight_bits``-bit mantissa range ``(−2^(b−1), 2^(b−1) − 1)``:
+    8 → ``(−128, 127)``, 4 → ``(−8, 7)``, 2 → ``(−2, 1)``. InputError outside 2..8."""
+    check_weight_bits(weight_bits)
+    return -(1 << (weight_bits - 1)), (1 << (weight_bits - 1)) - 1
+
+
+def check_weight_bits(weight_bits) -> int:
+    """``weight_bits`` as an int in ``WEIGHT_BITS_MIN..WEIGHT_BITS`` (2..8), else InputError."""
+    if isinstance(weight_bits, bool) or not isinstance(weight_bits, (int, np.integer)) \
+            or not WEIGHT_BITS_MIN <= int(weight_bits) <= WEIGHT_BITS:
+        raise InputError(f"weight bits must be an integer in {WEIGHT_BITS_MIN}..{WEIGHT_BITS}, "
+                         f"got {weight_bits!r}")
+    return int(weight_bits)
 
 
 @dataclass
@@ -109,9 +141,12 @@ class LayerReport:
 @dataclass
 class QuantReport:
     """Per-layer quantization statistics, keyed by layer name (``"common"``, ``"ventral.0"``,
-    …, ``"fusion"``, ``"readout"``), and human-readable warnings."""
+    …, ``"fusion"``, ``"readout"``), human-readable warnings, and the ``weight_bits`` /
+    ``weight_percentile`` the network was quantized with."""
     layers: dict[str, LayerReport] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    weight_bits: int = WEIGHT_BITS
+    weight_percentile: float = 100.0
 
     @property
     def weights_clipped(self) -> int:
@@ -123,6 +158,8 @@ class QuantReport:
 
     def to_dict(self) -> dict:
         return {"layers": {k: asdict(v) for k, v in self.layers.items()},
+                "weight_bits": int(self.weight_bits),
+                "weight_percentile": float(self.weight_percentile),
                 "weights_clipped": self.weights_clipped,
                 "biases_saturated": self.biases_saturated,
                 "warnings": list(self.warnings)}
@@ -169,21 +206,27 @@ def decay_of(alpha: np.ndarray) -> np.ndarray:
     return np.clip(np.rint((1.0 - np.asarray(alpha, np.float64)) * DECAY_ONE), 0, DV_MAX).astype(np.int64)
 
 
-def weight_scale(weights: np.ndarray, percentile: float) -> float:
+def weight_scale(weights: np.ndarray, percentile: float, weight_bits: int = WEIGHT_BITS) -> float:
     """The state scale that puts the ``percentile``-th |weight| on the largest mantissa.
 
-    A weight enters the state as ``W_int << 6``, hence the factor 64. All-zero weights give
-    ``inf`` (any scale is exact; the caller caps it).
+    ``s = 64·W_hi / P(|W|)`` state units per float unit, ``W_hi = 2^(b−1) − 1`` for
+    ``b = weight_bits`` (127 at 8 bits, 7 at 4). A weight enters the state as
+    ``W_int << 6``, hence the factor 64. All-zero weights give ``inf`` (any scale is
+    exact; the caller caps it).
     """
+    w_hi = weight_range(weight_bits)[1]
     ref = float(np.percentile(np.abs(weights), percentile)) if weights.size else 0.0
-    return math.inf if ref == 0.0 else (1 << ACT_SHIFT) * W_MAX / ref
+    return math.inf if ref == 0.0 else (1 << ACT_SHIFT) * w_hi / ref
 
 
-def quantize_weights(weights: np.ndarray, scale: float) -> tuple[np.ndarray, int, float, float]:
-    """``rint(W·s/64)`` clipped to 8 bits → ``(W_int int64, n_clipped, rel_err_max, rel_err_mean)``."""
+def quantize_weights(weights: np.ndarray, scale: float,
+                     weight_bits: int = WEIGHT_BITS) -> tuple[np.ndarray, int, float, float]:
+    """``rint(W·s/64)`` clipped to the ``weight_bits``-bit range ``[−2^(b−1), 2^(b−1) − 1]``
+    → ``(W_int int64, n_clipped, rel_err_max, rel_err_mean)`` (errors as in LayerReport)."""
+    w_lo, w_hi = weight_range(weight_bits)
     raw = np.rint(weights * scale / (1 << ACT_SHIFT))
-    clipped = int(np.count_nonzero((raw < W_MIN) | (raw > W_MAX)))
-    w_int = np.clip(raw, W_MIN, W_MAX).astype(np.int64)
+    clipped = int(np.count_nonzero((raw < w_lo) | (raw > w_hi)))
+    w_int = np.clip(raw, w_lo, w_hi).astype(np.int64)
     ref = float(np.abs(weights).max()) if weights.size else 0.0
     if ref == 0.0:
         return w_int, clipped, 0.0, 0.0
@@ -227,8 +270,9 @@ class _Quantized:
 
 def quantize_plif_layer(weight: np.ndarray, bias: np.ndarray, alpha: float, theta: float, *,
                         synapse: str, neuron: str, shape: tuple[int, ...], max_input: int,
-                        weight_percentile: float = 100.0) -> _Quantized:
-    """One synapse + PLIF layer with folded float ``weight`` (out, ...) and ``bias`` (out,)."""
+                        weight_percentile: float = 100.0, weight_bits: int = WEIGHT_BITS) -> _Quantized:
+    """One synapse + PLIF layer with folded float ``weight`` (out, ...) and ``bias`` (out,);
+    mantissas of ``weight_bits`` bits (module docstring)."""
     if not math.isfinite(theta) or theta < 0:
         raise InputError(f"layer {neuron}: threshold θ={theta} is not representable "
                          f"(Lava's vth is an unsigned integer)")
@@ -236,13 +280,13 @@ def quantize_plif_layer(weight: np.ndarray, bias: np.ndarray, alpha: float, thet
         raise InputError(f"layer {neuron}: decay α={alpha} outside (0, 1)")
     w_eff = weight * (1.0 - alpha)
     b_eff = bias * (1.0 - alpha)
-    scale = weight_scale(w_eff, weight_percentile)
+    scale = weight_scale(w_eff, weight_percentile, weight_bits)
     scale_cap = (1 << VTH_SHIFT) * VTH_MAX / theta if theta > 0 else math.inf
     capped = scale > scale_cap
     scale = min(scale, scale_cap)
     if math.isinf(scale):  # all-zero weights and θ = 0: nothing to resolve, unit step
         scale = float(1 << ACT_SHIFT)
-    w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale)
+    w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale, weight_bits)
     bias_mant, bias_exp, saturated = split_bias(b_eff * scale)
     vth = int(np.clip(np.rint(scale * theta / (1 << VTH_SHIFT)), 0, VTH_MAX))
     dv = int(decay_of(alpha))
@@ -271,17 +315,19 @@ def _trigger_level(value: float | None, scale: float, shift: int, hi: int, what:
 
 def quantize_readout(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray, *, synapse: str,
                      neuron: str, early_threshold: float | None, mean_threshold: float | None,
-                     weight_percentile: float = 100.0) -> tuple[np.ndarray, LIReadout, LayerReport]:
+                     weight_percentile: float = 100.0,
+                     weight_bits: int = WEIGHT_BITS) -> tuple[np.ndarray, LIReadout, LayerReport]:
     """The LI readout: one scale for all classes (so argmax is preserved), ``(1 − α_c)`` folded
-    into each class's row, ``dv_c = rint((1 − α_c)·4096)``, bias in state units (24 bits)."""
+    into each class's row, ``dv_c = rint((1 − α_c)·4096)``, bias in state units (24 bits),
+    ``weight_bits``-bit weight mantissas like every other synapse layer."""
     if np.any(alpha <= 0) or np.any(alpha >= 1):
         raise InputError(f"layer {neuron}: decays α outside (0, 1)")
     w_eff = weight * (1.0 - alpha)[:, None]
     b_eff = bias * (1.0 - alpha)
-    scale = weight_scale(w_eff, weight_percentile)
+    scale = weight_scale(w_eff, weight_percentile, weight_bits)
     if math.isinf(scale):
         scale = float(1 << ACT_SHIFT)
-    w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale)
+    w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale, weight_bits)
     raw_bias = np.rint(b_eff * scale)
     saturated = int(np.count_nonzero(np.abs(raw_bias) > STATE_MAX))
     bias_int = np.clip(raw_bias, -STATE_MAX, STATE_MAX).astype(np.int64)
@@ -351,12 +397,13 @@ def _conv_geometry(conv: nn.Conv2d, name: str, in_shape: tuple[int, int, int]):
 class _Builder:
     """Collects nodes, edges, scales and layer reports in graph order."""
 
-    def __init__(self, weight_percentile: float):
+    def __init__(self, weight_percentile: float, weight_bits: int = WEIGHT_BITS):
         self.nodes: dict = {}
         self.edges: list[tuple[str, str]] = []
         self.scales: dict[str, float] = {}
-        self.report = QuantReport()
+        self.report = QuantReport(weight_bits=weight_bits, weight_percentile=weight_percentile)
         self.weight_percentile = weight_percentile
+        self.weight_bits = weight_bits
 
     def add(self, name: str, node, source: str | None) -> str:
         self.nodes[name] = node
@@ -375,7 +422,8 @@ class _Builder:
         alpha, theta = _plif_params(block.plif, f"{name}.plif")
         q = quantize_plif_layer(weight, bias, alpha, theta, synapse=f"{name}.conv", neuron=f"{name}.lif",
                                 shape=out_shape, max_input=max_input,
-                                weight_percentile=self.weight_percentile)
+                                weight_percentile=self.weight_percentile,
+                                weight_bits=self.weight_bits)
         conv = Conv(weight=q.weight, stride=stride, padding=padding, in_shape=tuple(in_shape),
                     out_shape=out_shape)
         self.add(f"{name}.conv", conv, source)
@@ -394,7 +442,8 @@ class _Builder:
         alpha, theta = _plif_params(block.plif, f"{name}.plif")
         q = quantize_plif_layer(weight, bias, alpha, theta, synapse=f"{name}.dense", neuron=f"{name}.lif",
                                 shape=(linear.out_features,), max_input=1,
-                                weight_percentile=self.weight_percentile)
+                                weight_percentile=self.weight_percentile,
+                                weight_bits=self.weight_bits)
         self.add(f"{name}.dense", Dense(weight=q.weight, weight_exp=0, num_message_bits=0), source)
         self._record(name, q.report)
         return self.add(f"{name}.lif", q.lif, f"{name}.dense"), linear.out_features
@@ -404,7 +453,7 @@ class _Builder:
         self.scales[report.neuron] = report.scale
         if report.weights_clipped:
             self.report.warnings.append(f"{layer}: {report.weights_clipped} of {report.weights_total} "
-                                        f"weights clipped to 8 bits")
+                                        f"weights clipped to {self.weight_bits} bits")
         if report.biases_saturated:
             self.report.warnings.append(f"{layer}: {report.biases_saturated} of {report.biases_total} "
                                         f"biases saturated")
@@ -448,7 +497,8 @@ def _check_variant(config) -> None:
 def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, dt_us: int,
                    provenance: dict, early_threshold: float | None = None,
                    mean_threshold: float | None = None,
-                   weight_percentile: float = 100.0) -> tuple[IntNetwork, QuantReport]:
+                   weight_percentile: float = 100.0,
+                   weight_bits: int = WEIGHT_BITS) -> tuple[IntNetwork, QuantReport]:
     """A float :class:`~eevact.train.network.TwoStreamNet` → validated :class:`IntNetwork`.
 
     ``encoding`` is an :class:`~eevact.train.events.Encoding` dict; its ``frame_shape`` must
@@ -456,10 +506,15 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     largest count per pixel and step) is the first conv's graded input range.
     ``early_threshold`` / ``mean_threshold`` are user-chosen trigger levels of the
     early-recognition readout in float membrane units (``None``: the largest representable
-    level, so the trigger is off). ``weight_percentile`` (0, 100] picks the |weight| that maps
-    to mantissa 127 (see the module docstring). ``provenance`` goes into ``metadata``.
+    level, so the trigger is off). ``weight_bits`` (2..8, default 8) is the signed weight
+    mantissa width of every synapse layer, readout included; ``weight_percentile`` (0, 100]
+    picks the |weight| that maps to the largest mantissa ``2^(b−1) − 1`` (127 at 8 bits; see
+    the module docstring). ``provenance`` goes into ``metadata``, with ``quantization``
+    (``weight_bits``, ``weight_percentile``, trigger levels) added.
     """
-    if not 0.0 < weight_percentile <= 100.0:
+    weight_bits = check_weight_bits(weight_bits)
+    if not isinstance(weight_percentile, (int, float, np.number)) or isinstance(weight_percentile, bool) \
+            or not 0.0 < weight_percentile <= 100.0:
         raise InputError(f"weight percentile must be in (0, 100], got {weight_percentile}")
     for attr in ("common", "ventral", "dorsal", "fusion", "readout", "config"):
         if not hasattr(model, attr):
@@ -482,7 +537,7 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     if len(class_names) != n_classes:
         raise InputError(f"{len(class_names)} class names for a readout of {n_classes} classes")
 
-    b = _Builder(weight_percentile)
+    b = _Builder(weight_percentile, weight_bits)
     src = b.add("input", Input(shape=in_shape, max_count=enc.max_count), None)
     common, shape = b.conv_layer(model.common, "common", src, in_shape, enc.max_count)
 
@@ -523,13 +578,13 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     w_int, li_node, report = quantize_readout(
         linear.weight.detach().double().numpy(), bias, alpha, synapse="readout.dense",
         neuron="readout.li", early_threshold=early_threshold, mean_threshold=mean_threshold,
-        weight_percentile=weight_percentile)
+        weight_percentile=weight_percentile, weight_bits=weight_bits)
     b.add("readout.dense", Dense(weight=w_int, weight_exp=0, num_message_bits=0), src)
     b._record("readout", report)
     b.add("readout.li", li_node, "readout.dense")
 
     metadata = _plain(dict(provenance))
-    metadata["quantization"] = {"weight_percentile": weight_percentile,
+    metadata["quantization"] = {"weight_bits": weight_bits, "weight_percentile": weight_percentile,
                                 "early_threshold": early_threshold, "mean_threshold": mean_threshold}
     net = IntNetwork(nodes=b.nodes, edges=b.edges, dt_us=int(dt_us), class_names=[str(c) for c in class_names],
                      encoding=enc.to_dict(), scales=b.scales, metadata=metadata)
@@ -547,9 +602,13 @@ def sha256_of(path: str | Path) -> str:
 
 def quantize_checkpoint(path: str | Path, *, early_threshold: float | None = None,
                         mean_threshold: float | None = None, weight_percentile: float = 100.0,
+                        weight_bits: int = WEIGHT_BITS,
                         provenance: dict | None = None) -> tuple[IntNetwork, QuantReport]:
     """``model.pt`` → ``(IntNetwork, QuantReport)``; provenance records the file's SHA-256,
-    the eevact version and the checkpoint's config and metadata (``provenance`` adds to it)."""
+    the eevact version and the checkpoint's config and metadata (``provenance`` adds to it).
+    ``weight_bits`` / ``weight_percentile``: as in :func:`quantize_model`, checked before the
+    file is read."""
+    weight_bits = check_weight_bits(weight_bits)
     model, ckpt = load_checkpoint(path)
     try:
         encoding = Encoding.from_dict(ckpt["encoding"]).to_dict()
@@ -561,4 +620,4 @@ def quantize_checkpoint(path: str | Path, *, early_threshold: float | None = Non
     return quantize_model(model, class_names=list(ckpt["class_names"]), encoding=encoding,
                           dt_us=int(encoding["bin_us"]), provenance=record,
                           early_threshold=early_threshold, mean_threshold=mean_threshold,
-                          weight_percentile=weight_percentile)
+                          weight_percentile=weight_percentile, weight_bits=weight_bits)

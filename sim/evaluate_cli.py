@@ -7,7 +7,9 @@ quantizing ``model.pt`` in memory exactly as ``export-lava`` does, or reading an
 ``.h5`` artifact directly. The fixed backend's mean-membrane scores are the readout's
 running sums ``S`` (same argmax as the mean membrane), its last-membrane scores the readout
 membrane ``v``; both lag the float model by the pipeline's
-latency (one step per synapse layer), as they would on the chip.
+latency (one step per synapse layer), as they would on the chip. :func:`score_network` is
+the one loop that scores an integer network on a dataset; ``eevact report``
+(:mod:`eevact.sim.report`) calls it for every point of its quantization grid.
 """
 from __future__ import annotations
 
@@ -92,29 +94,53 @@ def network_parameters(net) -> int:
     return int(total)
 
 
-def run_fixed_evaluation(model: Path, data_dir: Path, out_dir: Path, batch_size: int = 8,
-                         progress: bool = True, data_format: str = "folder", readout: str = "mean") -> dict:
+def open_test_split(net, data_dir: Path, data_format: str = "folder", source: str | Path | None = None):
+    """The test split of the dataset at ``data_dir``, encoded as ``net`` expects.
+
+    InputError when its classes are not the network's (``source`` names the network in the
+    message) or when the split is empty.
+    """
+    from eevact.train.dataset import EventDataset
+    from eevact.train.events import Encoding
+    from eevact.train.formats import open_dataset
+
+    data = open_dataset(data_dir, data_format)
+    if list(data.class_names) != list(net.class_names):
+        raise InputError(f"dataset {data_dir} has classes {data.class_names}, but "
+                         f"{source if source is not None else 'the network'} "
+                         f"was built for {net.class_names}")
+    dataset = EventDataset(data, "test", Encoding.from_dict(net.encoding))
+    if len(dataset) == 0:
+        raise InputError(f"the test split of {data_dir} holds no recordings")
+    return dataset
+
+
+def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", progress: bool = True,
+                  info: dict | None = None) -> dict:
+    """Early-recognition report of an :class:`~eevact.quantize.ir.IntNetwork` on ``dataset``.
+
+    Runs the batched integer reference (:func:`eevact.sim.reference.run_reference`) over
+    whole recordings from their start, ``batch_size`` at a time, and scores it with
+    :func:`eevact.train.evaluate.early_recognition_report` (``backend = "fixed"``):
+    ``readout = "mean"`` scores the readout's running sums ``S`` (the mean membrane times
+    ``t``, same argmax), ``"last"`` its membrane ``v`` (state units, ``v_int ≈ s·v_float``).
+    ``params``: the network's integer parameters (:func:`network_parameters`); ``synops``:
+    per-sample mean MACs and ACs counted by the reference over each batch's padded length.
+    ``info`` is added to the report's provenance. Writes nothing; the one scoring loop of
+    ``eevact evaluate --backend fixed`` and ``eevact report``.
+    """
     import torch
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
     from eevact.sim.reference import run_reference, scores_mean
-    from eevact.train.dataset import EventDataset, collate_padded
-    from eevact.train.evaluate import early_recognition_report, write_report
-    from eevact.train.events import Encoding
-    from eevact.train.formats import open_dataset
+    from eevact.train.dataset import collate_padded
+    from eevact.train.evaluate import early_recognition_report
 
     if readout not in READOUT_CHOICES:
         raise InputError(f"unknown readout {readout!r} (choose from {', '.join(READOUT_CHOICES)})")
-    net = load_network(model)
-    source = open_dataset(data_dir, data_format)
-    if list(source.class_names) != list(net.class_names):
-        raise InputError(f"dataset {data_dir} has classes {source.class_names}, but {model} "
-                         f"was built for {net.class_names}")
-    encoding = Encoding.from_dict(net.encoding)
-    dataset = EventDataset(source, "test", encoding)
-    if len(dataset) == 0:
-        raise InputError(f"the test split of {data_dir} holds no recordings")
+    if batch_size < 1:
+        raise InputError(f"batch size must be positive, got {batch_size}")
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_padded)
     chunks, labels, lengths, macs, acs = [], [], [], 0.0, 0.0
     for frames, y, n in tqdm(loader, desc="evaluate (fixed)", unit="batch", disable=not progress):
@@ -127,12 +153,28 @@ def run_fixed_evaluation(model: Path, data_dir: Path, out_dir: Path, batch_size:
     t_max = max(c.shape[0] for c in chunks)
     scores = torch.cat([torch.nn.functional.pad(c, (0, 0, 0, 0, 0, t_max - c.shape[0])) for c in chunks], 1)
     n_samples = scores.shape[1]
-    report = early_recognition_report(
+    return early_recognition_report(
         scores, torch.cat(labels), torch.cat(lengths), dt_s=net.dt_us * 1e-6,
         params=network_parameters(net), synops={"macs": macs / n_samples, "acs": acs / n_samples},
         backend="fixed", readout=readout, class_names=net.class_names,
-        info={"model": str(model), "data": str(data_dir), "format": data_format, "split": "test",
-              "pipeline_latency_steps": net.latency()[net.output_name],
+        info={**(info or {}), "pipeline_latency_steps": net.latency()[net.output_name],
               "synops_note": "counted by the integer reference over each batch's padded length"})
+
+
+def run_fixed_evaluation(model: Path, data_dir: Path, out_dir: Path, batch_size: int = 8,
+                         progress: bool = True, data_format: str = "folder", readout: str = "mean") -> dict:
+    """The whole fixed evaluation: ``model.pt`` (quantized in memory at 8 bits, percentile 100,
+    as ``export-lava`` does) or an exported ``.h5`` + dataset → ``eval.json`` + PNG in
+    ``out_dir``: :func:`load_network`, :func:`open_test_split`, :func:`score_network`,
+    :func:`eevact.train.evaluate.write_report`."""
+    from eevact.train.evaluate import write_report
+
+    if readout not in READOUT_CHOICES:
+        raise InputError(f"unknown readout {readout!r} (choose from {', '.join(READOUT_CHOICES)})")
+    net = load_network(model)
+    dataset = open_test_split(net, data_dir, data_format, source=model)
+    report = score_network(net, dataset, batch_size, readout=readout, progress=progress,
+                           info={"model": str(model), "data": str(data_dir), "format": data_format,
+                                 "split": "test"})
     write_report(report, out_dir)
     return report

@@ -6,27 +6,12 @@ import pytest
 import torch
 
 from eevact.cli import export_lava_main, main
-from eevact.train.dataset import EventDataset, collate_padded, read_meta
-from eevact.train.events import Encoding
-from eevact.train.network import TwoStreamNet, preset_config, save_checkpoint
-from eevact.train.synth import generate
+from eevact.train.dataset import EventDataset, collate_padded
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    root = tmp_path_factory.mktemp("evaluate")
-    data = generate(root / "data", seed=3, n_subjects=2, test_subjects=1, repeats=1,
-                    duration_us=(400_000, 500_000))
-    meta = read_meta(data)
-    encoding = Encoding.from_dict(meta["encoding"])
-    torch.manual_seed(0)
-    config = preset_config("tiny").replace(n_classes=len(meta["class_names"]),
-                                           input_size=encoding.frame_shape[1:])
-    model = TwoStreamNet(config).eval()
-    with torch.no_grad():  # make the fusion layer and readout active without training
-        model.fusion.linear.weight.mul_(20.0)
-    model_path = save_checkpoint(root / "run" / "model.pt", model, config, meta["class_names"],
-                                 encoding.to_dict(), {"seed": 0})
+def setup(active_tiny_model):
+    root, data, model_path, model, encoding = active_tiny_model
     assert export_lava_main([str(model_path), "--out", str(root / "net.h5")]) == 0
     return root, data, model, encoding
 

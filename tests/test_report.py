@@ -1,0 +1,222 @@
+"""`eevact report` and the quantizer's weight_bits knob: hand-worked b-bit mantissas, the
+report's rows against `eevact evaluate`, mantissa ranges, Lava bit-exactness at 4 bits, and
+bad-input exits."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from eevact.cli import export_lava_main, main
+from eevact.deploy.artifact import read_artifact, read_report
+from eevact.errors import InputError
+from eevact.quantize.convert import (WEIGHT_BITS_MIN, check_weight_bits, quantize_checkpoint,
+                                     quantize_plif_layer, quantize_readout, quantize_weights,
+                                     weight_range, weight_scale)
+from eevact.quantize.ir import SYNAPSES, WEIGHT_BITS
+from eevact.sim.report import OUTPUTS
+from eevact.train.dataset import read_meta
+from eevact.train.events import Encoding
+from eevact.train.network import TwoStreamNet, preset_config, save_checkpoint
+
+# w_eff = W·(1 − α) with α = 0.5 below: [[0.4, −0.2, 0.05], [−0.4, 0.125, 0.025]]
+HAND_W = np.array([[0.8, -0.4, 0.1], [-0.8, 0.25, 0.05]])
+
+
+def test_hand_worked_4_bit_mantissas():
+    w_eff = HAND_W * 0.5
+    # 4 bits: range [−8, 7]; max |w_eff| = 0.4 → s = 64·7/0.4 = 1120; W·s/64 = W·17.5
+    assert weight_range(4) == (-8, 7) and weight_range(8) == (-128, 127) and weight_range(2) == (-2, 1)
+    assert weight_scale(w_eff, 100.0, 4) == pytest.approx(1120.0, rel=1e-12)
+    # rint([[7.0, −3.5, 0.875], [−7.0, 2.1875, 0.4375]]) (−3.5 → −4: half to even)
+    q = quantize_plif_layer(HAND_W, np.zeros(2), 0.5, 1.0, synapse="s", neuron="n", shape=(2,),
+                            max_input=1, weight_percentile=100.0, weight_bits=4)
+    np.testing.assert_array_equal(q.weight, [[7, -4, 1], [-7, 2, 0]])
+    assert q.lif.vth == 18                      # rint(1120·1.0/64) = rint(17.5) = 18 (even)
+    assert q.report.weight_mantissa_max == 7 and q.report.weights_clipped == 0
+    # the readout takes the same bits: α_c = 0.5 for both classes gives the same w_eff
+    w_int, _, report = quantize_readout(HAND_W, np.zeros(2), np.array([0.5, 0.5]), synapse="r",
+                                        neuron="li", early_threshold=None, mean_threshold=None,
+                                        weight_bits=4)
+    np.testing.assert_array_equal(w_int, [[7, -4, 1], [-7, 2, 0]])
+    assert report.scale == pytest.approx(1120.0, rel=1e-12)
+    # a scale twice as large (s = 2240: W·35) clips the two ±0.4: [[14, −7, 1.75], [−14, 4.375, 0.875]]
+    w_int, clipped, err_max, err_mean = quantize_weights(w_eff, 2240.0, 4)
+    np.testing.assert_array_equal(w_int, [[7, -7, 2], [-8, 4, 1]])
+    assert clipped == 2
+    # dequantized W_int·64/2240 against w_eff, over 0.4: 0.4 → 0.2 is the worst (0.5)
+    deq = np.array([[7, -7, 2], [-8, 4, 1]]) * 64 / 2240
+    assert err_max == pytest.approx(0.5)
+    assert err_mean == pytest.approx(float(np.mean(np.abs(deq - w_eff) / 0.4)))
+    # 8 bits: s = 64·127/0.4 = 20320, W·317.5 → rint([[127, −63.5, 15.875], [−127, 39.6875, 7.9375]])
+    w8, clipped8, _, _ = quantize_weights(w_eff, weight_scale(w_eff, 100.0), 8)
+    np.testing.assert_array_equal(w8, [[127, -64, 16], [-127, 40, 8]])
+    assert clipped8 == 0
+
+
+@pytest.mark.parametrize("bits", [1, 9, 0, 2.5, True, "4"])
+def test_weight_bits_outside_2_to_8_is_input_error(bits):
+    with pytest.raises(InputError, match="weight bits") as info:
+        check_weight_bits(bits)
+    assert "\n" not in str(info.value)
+
+
+def test_cli_constants_agree_with_the_quantizer():
+    from eevact.sim.report_cli import WEIGHT_BITS_RANGE
+    assert WEIGHT_BITS_RANGE == (WEIGHT_BITS_MIN, WEIGHT_BITS) == (2, 8)
+
+
+def test_report_help_explains_every_flag_and_imports_no_torch():
+    code = ("import sys; from eevact.cli import build_parser; p = build_parser(); "
+            "print('torch' in sys.modules, 'numpy' in sys.modules)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert run.stdout.split() == ["False", "False"], run.stderr
+    run = subprocess.run([sys.executable, "-m", "eevact", "report", "--help"], capture_output=True,
+                         text=True, timeout=60)
+    assert run.returncode == 0
+    for flag in ("MODEL", "--data", "--out", "--format", "--weight-bits", "--percentiles",
+                 "--readout", "--batch-size"):
+        assert flag in run.stdout, flag
+
+
+@pytest.fixture(scope="module")
+def setup(active_tiny_model):
+    """A small synthetic dataset, an untrained tiny model on it, and one report."""
+    root, data, model_path, _, _ = active_tiny_model
+    assert main(["report", str(model_path), "--data", str(data), "--out", str(root / "rep"),
+                 "--weight-bits", "8,4", "--percentiles", "100,99", "--batch-size", "4"]) == 0
+    report = json.loads((root / "rep" / "report.json").read_text())
+    return root, data, model_path, report
+
+
+def test_report_writes_every_output(setup):
+    root, _, _, report = setup
+    for name in OUTPUTS:
+        assert (root / "rep" / name).stat().st_size > 0, name
+    assert [r["label"] for r in report["rows"]] == ["float", "8 bits, P100", "8 bits, P99",
+                                                    "4 bits, P100", "4 bits, P99"]
+    assert report["grid"] == {"weight_bits": [8, 4], "percentiles": [100.0, 99.0]}
+    assert list(root.joinpath("rep").glob(".*.tmp")) == []
+    md = (root / "rep" / "report.md").read_text()
+    table = [line for line in md.splitlines() if line.startswith("| ")]
+    assert len(table) == 1 + 5                                     # header + one line per row
+    row = next(r for r in report["rows"] if r["label"] == "4 bits, P99")
+    cell = " / ".join(f"{100 * row['table']['0.3'][k]:.1f}" for k in ("1", "3", "5"))
+    assert table[-1].startswith("| integer | 4 | 99 | " + cell + " |")
+    # the 0.4–0.5 s recordings reach the 0.3 s table time only: that is the plots' reference
+    assert report["reference_time_s"] == 0.3
+    for r in report["rows"]:
+        assert r["top1_at_reference"] == r["table"]["0.3"]["1"]
+
+
+def test_rows_equal_what_evaluate_reports(setup):
+    root, data, model_path, report = setup
+    for backend in ("float", "fixed"):
+        assert main(["evaluate", str(model_path), "--data", str(data), "--out", str(root / backend),
+                     "--backend", backend, "--batch-size", "4"]) == 0
+    float_eval = json.loads((root / "float" / "eval.json").read_text())
+    fixed_eval = json.loads((root / "fixed" / "eval.json").read_text())
+    rows = {r["label"]: r for r in report["rows"]}
+    for row, evaluation in ((rows["float"], float_eval), (rows["8 bits, P100"], fixed_eval)):
+        assert row["table"] == evaluation["table"]
+        assert row["final"] == evaluation["final"] and row["topk"] == evaluation["topk"]
+        assert row["synops"] == {k: evaluation["synops"][k] for k in ("macs", "acs")}
+        assert row["params"] == evaluation["params"]
+    assert report["observation_times_s"] == float_eval["observation_times_s"]
+    assert report["n_samples"] == fixed_eval["n_samples"] == 12
+
+
+def test_mantissas_lie_in_range_and_reach_the_top(setup):
+    _, _, model_path, report = setup
+    for bits in range(2, 9):
+        lo, hi = -(2 ** (bits - 1)), 2 ** (bits - 1) - 1
+        net, qreport = quantize_checkpoint(model_path, weight_bits=bits)
+        assert net.metadata["quantization"]["weight_bits"] == bits
+        assert qreport.to_dict()["weight_bits"] == bits
+        synapses = {n: node for n, node in net.nodes.items() if isinstance(node, SYNAPSES)}
+        assert len(synapses) == 11                                 # 9 conv + fusion + readout
+        for layer, r in qreport.layers.items():
+            w = synapses[r.synapse].weight
+            assert w.min() >= lo and w.max() <= hi, (bits, layer)
+            assert r.weight_mantissa_max == int(np.abs(w).max())
+            if not r.scale_capped_by_threshold:
+                assert r.weight_mantissa_max == hi, (bits, layer)
+            assert r.weights_clipped == 0                          # percentile 100 clips nothing
+    for row in report["rows"][1:]:
+        hi = 2 ** (row["weight_bits"] - 1) - 1
+        for layer, r in row["layers"].items():
+            assert r["weight_mantissa_max"] <= hi + 1          # −2^(b−1) is a mantissa too
+            if row["percentile"] == 100.0 and not r["scale_capped_by_threshold"]:
+                assert r["weight_mantissa_max"] == hi, (row["label"], layer)
+        assert row["scale_capped_layers"] == [n for n, r in row["layers"].items()
+                                              if r["scale_capped_by_threshold"]]
+        if row["percentile"] == 100.0:
+            assert row["weights_clipped"] == 0
+        assert row["weight_rel_error_max"] == max(r["weight_rel_error_max"] for r in row["layers"].values())
+    # fewer bits, coarser steps: the mean relative error grows from 8 to 4 bits
+    rows = {r["label"]: r for r in report["rows"]}
+    # at 8 bits the 1 % largest |weights| lie beyond 127.5 steps of the 99th percentile and clip
+    # (at 4 bits they may round back onto 7: 7·w/P99(|w|) < 7.5)
+    assert rows["8 bits, P99"]["weights_clipped"] > 0
+    assert rows["4 bits, P100"]["weight_rel_error_mean"] > rows["8 bits, P100"]["weight_rel_error_mean"]
+
+
+def test_4_bit_export_is_bit_exact_on_lava(setup):
+    root, data, model_path, _ = setup
+    out = root / "net4.h5"
+    assert export_lava_main([str(model_path), "--out", str(out), "--weight-bits", "4"]) == 0
+    net = read_artifact(out)
+    assert net.metadata["quantization"]["weight_bits"] == 4
+    assert "--weight-bits 4" in net.metadata["command"] and read_report(out)["weight_bits"] == 4
+    assert max(int(np.abs(n.weight).max()) for n in net.nodes.values() if isinstance(n, SYNAPSES)) == 7
+    verdict = root / "verify4.json"
+    assert main(["verify", str(out), "--data", str(data), "--samples", "2", "--steps", "8",
+                 "--json", str(verdict)]) == 0
+    result = json.loads(verdict.read_text())
+    assert result["bit_exact"] and result["mismatches"] == 0 and result["values_compared"] > 0
+
+
+def test_bad_inputs_exit_2_without_output(setup, tmp_path, capsys):
+    root, data, model_path, _ = setup
+    text = tmp_path / "notes.pt"
+    text.write_text("not a checkpoint")
+    artifact = tmp_path / "net.h5"
+    artifact.write_bytes(b"an exported network is not a float model")
+    # a variant the integer pipeline does not map (adLIF neurons)
+    meta = read_meta(data)
+    encoding = Encoding.from_dict(meta["encoding"])
+    config = preset_config("tiny").replace(n_classes=len(meta["class_names"]), neuron="adlif",
+                                           input_size=encoding.frame_shape[1:])
+    adlif = save_checkpoint(tmp_path / "adlif.pt", TwoStreamNet(config), config, meta["class_names"],
+                            encoding.to_dict(), {})
+    model, out = str(model_path), str(tmp_path / "out")
+    cases = [
+        ([str(tmp_path / "missing.pt")], "missing.pt"),
+        ([str(text)], "notes.pt"),
+        ([str(artifact)], "net.h5"),
+        ([str(adlif)], "neuron=adlif"),
+        ([model, "--format", "csv"], "format"),
+        ([model, "--weight-bits", "8,9"], "--weight-bits"),
+        ([model, "--weight-bits", "1"], "--weight-bits"),
+        ([model, "--weight-bits", "four"], "--weight-bits"),
+        ([model, "--weight-bits", "8,,4"], "--weight-bits"),
+        ([model, "--percentiles", "0"], "--percentiles"),
+        ([model, "--percentiles", "100,100.5"], "--percentiles"),
+        ([model, "--percentiles", "nan"], "--percentiles"),
+        ([model, "--readout", "max"], "readout"),
+        ([model, "--batch-size", "0"], "--batch-size"),
+        ([model, "--data", str(tmp_path / "nowhere")], "nowhere"),
+    ]
+    for argv, message in cases:
+        full = ["report", *argv[:1], "--data", str(data), "--out", out, *argv[1:]]
+        assert main(full) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("eevact: error: ") and "\n" not in err and message in err, (argv, err)
+        assert not (tmp_path / "out").exists(), argv
+    # export-lava refuses bits outside 2..8 the same way
+    assert export_lava_main([model, "--out", str(tmp_path / "never.h5"), "--weight-bits", "9"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("export-lava: error: ") and err.count("\n") == 1 and "weight bits" in err
+    assert not (tmp_path / "never.h5").exists()
