@@ -90,8 +90,8 @@ def egru_step(x_proj: torch.Tensor, recurrent: nn.Linear, state: tuple[torch.Ten
     The reset is the EvNN code's (``output_gate``): it subtracts ``ϑ``, not the event, and
     before the next gating. Its step Jacobian ``∂c[t]/∂c[t−1] = u·(1 − ϑ·o')`` (recurrent
     path aside) stays inside (0, 1); the EGU's ``− e[t−1]`` after gating gives
-    ``u − o − ĉ·o'``, below −1 for a unit that fires, which made gradients through 500
-    steps grow without bound (docs/units.md has the measurement).
+    ``u − o − ĉ·o'``, below −1 for a unit that fired whenever ``u < ĉ·o'``, which made
+    gradients through 500 steps grow without bound (docs/units.md has the measurement).
 
     ``state = (c, e)`` of the last step, ``c`` after its reset (zeros at the start).
     Returns ``(e, (c, e))``.
