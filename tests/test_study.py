@@ -139,13 +139,15 @@ def test_dry_run_of_paper_study_matches_table_i_params(tmp_path):
 
 
 def test_paper_studies_parse():
-    for name in ("study-paper", "study-tiny", "study-time-bin", "study-arch"):
+    for name in ("study-paper", "study-tiny", "study-time-bin", "study-time-bin-tiny", "study-arch"):
         study = load_study(REPO / "configs" / f"{name}.toml")
         assert study.rows and all(f.rows for f in study.figures)
     tiny = load_study(REPO / "configs" / "study-tiny.toml")
     assert len(tiny.rows) == 10 and {r.preset for r in tiny.rows} == {"tiny"}
-    bins = [r.encoding["bin_us"] for r in load_study(REPO / "configs" / "study-time-bin.toml").rows]
-    assert bins == [1000, 2000, 5000, 10000, 20000]
+    for name, preset in (("study-time-bin", "paper"), ("study-time-bin-tiny", "tiny")):
+        rows = load_study(REPO / "configs" / f"{name}.toml").rows
+        assert [r.encoding["bin_us"] for r in rows] == [1000, 2000, 5000, 10000, 20000]
+        assert {r.preset for r in rows} == {preset}
 
 
 # --- a real mini study --------------------------------------------------------------------
