@@ -65,46 +65,37 @@ def register(subparsers) -> None:
     p.set_defaults(func=report)
 
 
+def parse_list(text: str, flag: str, number: type, what: str, accept, bounds: str) -> tuple:
+    """``"a,b,c"`` → the values as ``number`` (int or float), in order: InputError naming
+    ``flag`` for an empty item, an item that is not ``what``, one that ``accept`` rejects
+    (outside ``bounds``), or a value given twice."""
+    items = [item.strip() for item in str(text).split(",")]
+    if any(not item for item in items):
+        raise InputError(f"{flag} must be a comma-separated list of values, got {text!r}")
+    values = []
+    for item in items:
+        try:
+            value = number(item)
+        except ValueError:
+            raise InputError(f"{flag}: {item!r} is not {what}") from None
+        if not accept(value):
+            raise InputError(f"{flag}: {item} is outside {bounds}")
+        values.append(value)
+    if len(set(values)) != len(values):
+        raise InputError(f"{flag} lists a value twice: {','.join(str(v) for v in values)}")
+    return tuple(values)
+
+
 def parse_weight_bits(text: str) -> tuple[int, ...]:
     """``"8,6,4"`` → ``(8, 6, 4)``: integers in 2..8, each once, in the given order."""
-    values = []
-    for item in _items(text, "--weight-bits"):
-        try:
-            value = int(item)
-        except ValueError:
-            raise InputError(f"--weight-bits: {item!r} is not an integer") from None
-        lo, hi = WEIGHT_BITS_RANGE
-        if not lo <= value <= hi:
-            raise InputError(f"--weight-bits: {value} is outside {lo}..{hi}")
-        values.append(value)
-    return _unique(values, "--weight-bits")
+    lo, hi = WEIGHT_BITS_RANGE
+    return parse_list(text, "--weight-bits", int, "an integer", lambda b: lo <= b <= hi, f"{lo}..{hi}")
 
 
 def parse_percentiles(text: str) -> tuple[float, ...]:
     """``"100,99.9"`` → ``(100.0, 99.9)``: finite numbers in (0, 100], each once, in order."""
-    values = []
-    for item in _items(text, "--percentiles"):
-        try:
-            value = float(item)
-        except ValueError:
-            raise InputError(f"--percentiles: {item!r} is not a number") from None
-        if not math.isfinite(value) or not 0.0 < value <= 100.0:
-            raise InputError(f"--percentiles: {item} is outside (0, 100]")
-        values.append(value)
-    return _unique(values, "--percentiles")
-
-
-def _items(text: str, flag: str) -> list[str]:
-    items = [s.strip() for s in str(text).split(",")]
-    if not items or any(not s for s in items):
-        raise InputError(f"{flag} must be a comma-separated list of values, got {text!r}")
-    return items
-
-
-def _unique(values: list, flag: str) -> tuple:
-    if len(set(values)) != len(values):
-        raise InputError(f"{flag} lists a value twice: {','.join(str(v) for v in values)}")
-    return tuple(values)
+    return parse_list(text, "--percentiles", float, "a number",
+                      lambda p: math.isfinite(p) and 0.0 < p <= 100.0, "(0, 100]")
 
 
 def report(args: argparse.Namespace) -> int:
