@@ -36,10 +36,10 @@ def _setup(tmp: Path, preset: str):
 
     import eevact
     from eevact.quantize.convert import quantize_model
-    from eevact.train.dataset import EventDataset
-    from eevact.train.events import Encoding
+    from eevact.eventdata.dataset import EventDataset
+    from eevact.eventdata.events import Encoding
     from eevact.train.network import TwoStreamNet, preset_config
-    from eevact.train.synth import generate
+    from eevact.eventdata.synth import generate
 
     frame_size = GRAPHS[preset][0]
     data = generate(tmp / "data", seed=SEED, n_subjects=2, test_subjects=1, repeats=1,

@@ -29,8 +29,8 @@ REPORT_STEPS = (0, 50, 100, 200, 300, 400, -1)
 def probe(checkpoint: str, data: str, data_format: str, loss: str, batch: int, seed: int, crop_ms: int) -> dict:
     import torch
 
-    from eevact.train.dataset import EventDataset, collate_padded
-    from eevact.train.formats import open_dataset
+    from eevact.eventdata.dataset import EventDataset, collate_padded
+    from eevact.eventdata.formats import open_dataset
     from eevact.train.losses import make_loss
     from eevact.train.network import load_checkpoint
 

@@ -15,9 +15,9 @@ from eevact.errors import InputError
 
 #: Modules whose ``register(subparsers)`` adds commands, in the order ``--help`` lists them.
 COMMAND_MODULES = (
-    "eevact.train.data_cli",
+    "eevact.eventdata.cli",
     "eevact.train.cli",
-    "eevact.train.study_cli",
+    "eevact.early.study_cli",
     "eevact.deploy.cli",
     "eevact.sim.cli",
     "eevact.sim.evaluate_cli",

@@ -70,7 +70,7 @@ from eevact.errors import InputError
 from eevact.quantize.ir import (ACT_SHIFT, BIAS_EXP_BITS, BIAS_MANT_BITS, DECAY_BITS, STATE_BITS,
                                 VTH_BITS, VTH_SHIFT, WEIGHT_BITS, Concat, Conv, Dense, Flatten,
                                 Input, IntNetwork, LIF, LIReadout)
-from eevact.train.events import Encoding
+from eevact.eventdata.events import Encoding
 from eevact.train.network import ConvPLIF, DensePLIF, Readout, SequenceDropout, load_checkpoint
 from eevact.train.neurons import LI, PLIF
 
@@ -501,7 +501,7 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
                    weight_bits: int = WEIGHT_BITS) -> tuple[IntNetwork, QuantReport]:
     """A float :class:`~eevact.train.network.TwoStreamNet` → validated :class:`IntNetwork`.
 
-    ``encoding`` is an :class:`~eevact.train.events.Encoding` dict; its ``frame_shape`` must
+    ``encoding`` is an :class:`~eevact.eventdata.events.Encoding` dict; its ``frame_shape`` must
     equal the model's input ``(in_channels, *config.input_size)``, and its ``max_count`` (the
     largest count per pixel and step) is the first conv's graded input range.
     ``early_threshold`` / ``mean_threshold`` are user-chosen trigger levels of the

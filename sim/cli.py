@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 
 from eevact.errors import InputError
-from eevact.train.data_cli import add_format_argument
+from eevact.eventdata.cli import add_format_argument
 
 SPLITS = ("test", "train", "all")
 
@@ -37,8 +37,8 @@ def _load_network(path):
 def _load_dataset(net, root, split: str, data_format: str = "folder"):
     """The ``split`` of the dataset at ``root`` (read as ``data_format``), encoded as the
     network expects."""
-    from eevact.train.dataset import EventDataset
-    from eevact.train.events import Encoding
+    from eevact.eventdata.dataset import EventDataset
+    from eevact.eventdata.events import Encoding
 
     if not net.encoding:
         raise InputError("the artifact has no input encoding; cannot read a dataset for it")

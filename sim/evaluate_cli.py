@@ -1,6 +1,6 @@
 """``eevact evaluate``: early-recognition evaluation of the float model or its integer twin.
 
-The metrics live in :mod:`eevact.train.evaluate` and take plain score tensors; this command
+The metrics live in :mod:`eevact.early.evaluate` and take plain score tensors; this command
 only chooses the scorer. ``--backend float`` runs the PyTorch model; ``--backend fixed``
 runs the batched integer reference (:mod:`eevact.sim.reference`) on the quantized network,
 quantizing ``model.pt`` in memory exactly as ``export-lava`` does, or reading an exported
@@ -17,9 +17,9 @@ import argparse
 from pathlib import Path
 
 from eevact.errors import InputError
-from eevact.train.data_cli import add_format_argument
+from eevact.eventdata.cli import add_format_argument
 
-#: eevact.train.evaluate.READOUTS, spelled out so that ``--help`` does not import torch
+#: eevact.early.evaluate.READOUTS, spelled out so that ``--help`` does not import torch
 #: (tests/test_evaluate_cli.py checks that the two agree).
 READOUT_CHOICES = ("mean", "last")
 
@@ -57,7 +57,7 @@ def evaluate(args: argparse.Namespace) -> int:
         if args.model.suffix in ARTIFACT_SUFFIXES:
             raise InputError(f"{args.model} is an exported integer network: evaluate it with "
                              "--backend fixed (--backend float needs the model.pt)")
-        from eevact.train.evaluate import run_float_evaluation
+        from eevact.train.float_eval import run_float_evaluation
         report = run_float_evaluation(args.model, args.data, args.out, args.batch_size,
                                       readout=args.readout, data_format=args.format)
     else:
@@ -100,9 +100,9 @@ def open_test_split(net, data_dir: Path, data_format: str = "folder", source: st
     InputError when its classes are not the network's (``source`` names the network in the
     message) or when the split is empty.
     """
-    from eevact.train.dataset import EventDataset
-    from eevact.train.events import Encoding
-    from eevact.train.formats import open_dataset
+    from eevact.eventdata.dataset import EventDataset
+    from eevact.eventdata.events import Encoding
+    from eevact.eventdata.formats import open_dataset
 
     data = open_dataset(data_dir, data_format)
     if list(data.class_names) != list(net.class_names):
@@ -121,7 +121,7 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
 
     Runs the batched integer reference (:func:`eevact.sim.reference.run_reference`) over
     whole recordings from their start, ``batch_size`` at a time, and scores it with
-    :func:`eevact.train.evaluate.early_recognition_report` (``backend = "fixed"``):
+    :func:`eevact.early.evaluate.early_recognition_report` (``backend = "fixed"``):
     ``readout = "mean"`` scores the readout's running sums ``S`` (the mean membrane times
     ``t``, same argmax), ``"last"`` its membrane ``v`` (state units, ``v_int ≈ s·v_float``).
     ``params``: the network's integer parameters (:func:`network_parameters`); ``synops``:
@@ -134,8 +134,8 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
     from tqdm import tqdm
 
     from eevact.sim.reference import run_reference, scores_mean
-    from eevact.train.dataset import collate_padded
-    from eevact.train.evaluate import early_recognition_report
+    from eevact.eventdata.dataset import collate_padded
+    from eevact.early.evaluate import early_recognition_report
 
     if readout not in READOUT_CHOICES:
         raise InputError(f"unknown readout {readout!r} (choose from {', '.join(READOUT_CHOICES)})")
@@ -166,8 +166,8 @@ def run_fixed_evaluation(model: Path, data_dir: Path, out_dir: Path, batch_size:
     """The whole fixed evaluation: ``model.pt`` (quantized in memory at 8 bits, percentile 100,
     as ``export-lava`` does) or an exported ``.h5`` + dataset → ``eval.json`` + PNG in
     ``out_dir``: :func:`load_network`, :func:`open_test_split`, :func:`score_network`,
-    :func:`eevact.train.evaluate.write_report`."""
-    from eevact.train.evaluate import write_report
+    :func:`eevact.early.evaluate.write_report`."""
+    from eevact.early.evaluate import write_report
 
     if readout not in READOUT_CHOICES:
         raise InputError(f"unknown readout {readout!r} (choose from {', '.join(READOUT_CHOICES)})")

@@ -10,7 +10,7 @@ included, the state scale is
 
 and the bit-exact integer reference is scored on the test split, from each recording's start,
 by :func:`eevact.sim.evaluate_cli.score_network` — the loop ``eevact evaluate --backend
-fixed`` runs — while the float row is :func:`eevact.train.evaluate.evaluate_checkpoint`, the
+fixed`` runs — while the float row is :func:`eevact.train.float_eval.evaluate_checkpoint`, the
 code of ``eevact evaluate --backend float``. So the row ``b = 8, P = 100`` is exactly what
 ``eevact evaluate --backend fixed`` reports for the same model.
 
@@ -83,7 +83,7 @@ def reference_key(evaluation: dict) -> str | None:
 def make_row(evaluation: dict, *, weight_bits: int | None = None, percentile: float | None = None,
              quantization: dict | None = None) -> dict:
     """One row of the report from an early-recognition report
-    (:func:`eevact.train.evaluate.early_recognition_report`) and, for an integer row, its
+    (:func:`eevact.early.evaluate.early_recognition_report`) and, for an integer row, its
     :func:`quantization_summary`."""
     key = reference_key(evaluation)
     row = {
@@ -141,7 +141,8 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     from eevact.quantize.convert import quantize_checkpoint, sha256_of
     from eevact.sim.evaluate_cli import (ARTIFACT_SUFFIXES, READOUT_CHOICES, open_test_split,
                                          score_network)
-    from eevact.train.evaluate import TABLE_TIMES_S, evaluate_checkpoint
+    from eevact.early.evaluate import TABLE_TIMES_S
+    from eevact.train.float_eval import evaluate_checkpoint
 
     model, data_dir, out_dir = Path(model), Path(data_dir), Path(out_dir)
     if readout not in READOUT_CHOICES:
@@ -213,7 +214,7 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
 def write_outputs(result: dict, evaluations: dict, out_dir: Path) -> None:
     """The plots, then ``report.md``, then ``report.json`` (last: its presence means the
     report is complete), each atomically."""
-    from eevact.train.evaluate import plot_comparison
+    from eevact.early.evaluate import plot_comparison
 
     out_dir = Path(out_dir)
     plot_accuracy_vs_quantization(result, out_dir / VS_QUANT_PNG)

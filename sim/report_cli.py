@@ -14,7 +14,7 @@ from pathlib import Path
 
 from eevact.errors import InputError
 from eevact.sim.evaluate_cli import READOUT_CHOICES
-from eevact.train.data_cli import FORMAT_CHOICES, FORMAT_HELP
+from eevact.eventdata.cli import FORMAT_CHOICES, FORMAT_HELP
 
 #: The grid ``eevact report`` sweeps when no flag says otherwise.
 DEFAULT_WEIGHT_BITS = "8,6,4"

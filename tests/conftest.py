@@ -31,10 +31,10 @@ def active_tiny_model(tmp_path_factory, single_threaded):
     fusion weights scaled ×20 so that the fusion layer and the readout are active, saved as
     ``root/run/model.pt``; one per test module, which runs single-threaded.
     ``(root, data, model_path, model, encoding)``."""
-    from eevact.train.dataset import read_meta
-    from eevact.train.events import Encoding
+    from eevact.eventdata.dataset import read_meta
+    from eevact.eventdata.events import Encoding
     from eevact.train.network import TwoStreamNet, preset_config, save_checkpoint
-    from eevact.train.synth import generate
+    from eevact.eventdata.synth import generate
 
     root = tmp_path_factory.mktemp("tiny-model")
     data = generate(root / "data", seed=3, n_subjects=2, test_subjects=1, repeats=1,

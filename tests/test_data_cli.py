@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from eevact.cli import build_parser, main
-from eevact.train.data_cli import FORMAT_CHOICES, convert_dataset, inspect_dataset
-from eevact.train.events import Encoding, make_events
-from eevact.train.formats import FORMATS, THU_ENCODING, open_dataset
+from eevact.eventdata.cli import FORMAT_CHOICES, convert_dataset, inspect_dataset
+from eevact.eventdata.events import Encoding, make_events
+from eevact.eventdata.formats import FORMATS, THU_ENCODING, open_dataset
 
 ENC = Encoding((8, 8), (8, 8), 1, bin_us=1000)
 

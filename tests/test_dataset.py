@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from eevact.errors import InputError
-from eevact.train.dataset import (Augmentation, EventDataset, Record, augment_events, collate_padded,
+from eevact.eventdata.dataset import (Augmentation, EventDataset, Record, augment_events, collate_padded,
                                   load_events, read_index, read_meta)
-from eevact.train.events import EVENT_DTYPE, Encoding, make_events
+from eevact.eventdata.events import EVENT_DTYPE, Encoding, make_events
 
 # Sensor 16×16, no crop, downsample 2 → 8×8 frames, 1 ms bins.
 ENC = Encoding((16, 16), (16, 16), 2, bin_us=1000)

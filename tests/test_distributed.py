@@ -14,11 +14,11 @@ import time
 import pytest
 import torch
 
-from eevact.train.dataset import EventDataset, collate_padded
-from eevact.train.events import Encoding
+from eevact.eventdata.dataset import EventDataset, collate_padded
+from eevact.eventdata.events import Encoding
 from eevact.train.losses import cem_loss
 from eevact.train.network import NetworkConfig, TwoStreamNet, load_checkpoint
-from eevact.train.synth import generate
+from eevact.eventdata.synth import generate
 from eevact.train.training import (GRAD_CLIP_NORM, TRAIN_PRESETS, EpochSampler, calibrate_fusion,
                                    calibration_batch)
 

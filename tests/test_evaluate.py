@@ -6,11 +6,9 @@ import torch
 from torch import nn
 
 from eevact.errors import InputError
-from eevact.train.evaluate import (DEFAULT_KS, cumulative_mean, early_recognition_report,
-                                   plot_accuracy_over_synops, plot_comparison, readout_scores,
-                                   topk_over_time, write_report)
+from eevact.early.evaluate import DEFAULT_KS, cumulative_mean, early_recognition_report, plot_accuracy_over_synops, plot_comparison, readout_scores, topk_over_time, write_report
 from eevact.train.network import PRESETS, TwoStreamNet
-from eevact.train.synops import (conv_fanout, dense_fanout, layer_call_ops, model_synops,
+from eevact.early.synops import (conv_fanout, dense_fanout, layer_call_ops, model_synops,
                                  split_macs_acs)
 
 
@@ -240,7 +238,7 @@ def data_and_model(tmp_path_factory):
     import numpy as np
 
     from eevact.train.network import save_checkpoint
-    from eevact.train.synth import CLASS_NAMES, generate
+    from eevact.eventdata.synth import CLASS_NAMES, generate
 
     root = tmp_path_factory.mktemp("evaluate")
     data = generate(root / "data", seed=1, n_subjects=2, test_subjects=1, repeats=1,
@@ -262,9 +260,9 @@ def data_and_model(tmp_path_factory):
 
 
 def test_float_scores_batched_equals_one_by_one(data_and_model):
-    from eevact.train.dataset import EventDataset
-    from eevact.train.events import Encoding
-    from eevact.train.evaluate import float_scores
+    from eevact.eventdata.dataset import EventDataset
+    from eevact.eventdata.events import Encoding
+    from eevact.train.float_eval import float_scores
     from eevact.train.network import load_checkpoint
 
     data, path, expected_lengths = data_and_model
@@ -291,7 +289,7 @@ def test_float_scores_batched_equals_one_by_one(data_and_model):
 
 
 def test_run_float_evaluation_writes_report(data_and_model, tmp_path):
-    from eevact.train.evaluate import run_float_evaluation
+    from eevact.train.float_eval import run_float_evaluation
     from eevact.train.network import count_parameters, load_checkpoint
 
     data, path, lengths = data_and_model
@@ -319,9 +317,9 @@ def test_run_float_evaluation_writes_report(data_and_model, tmp_path):
 
 
 def test_both_readouts_from_one_forward_pass(data_and_model):
-    from eevact.train.dataset import EventDataset
-    from eevact.train.events import Encoding
-    from eevact.train.evaluate import evaluate_checkpoint, float_outputs, float_scores
+    from eevact.eventdata.dataset import EventDataset
+    from eevact.eventdata.events import Encoding
+    from eevact.train.float_eval import evaluate_checkpoint, float_outputs, float_scores
     from eevact.train.network import load_checkpoint
 
     data, path, _ = data_and_model
@@ -346,7 +344,7 @@ def test_both_readouts_from_one_forward_pass(data_and_model):
 
 
 def test_run_float_evaluation_rejects_other_classes(data_and_model, tmp_path):
-    from eevact.train.evaluate import run_float_evaluation
+    from eevact.train.float_eval import run_float_evaluation
 
     data, path, _ = data_and_model
     checkpoint = torch.load(path, weights_only=True)
@@ -361,7 +359,7 @@ def test_run_float_evaluation_rejects_other_classes(data_and_model, tmp_path):
 
 
 def test_resolve_device():
-    from eevact.train.evaluate import resolve_device
+    from eevact.train.float_eval import resolve_device
 
     assert resolve_device("cpu") == torch.device("cpu")
     assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")

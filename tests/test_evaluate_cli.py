@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from eevact.cli import export_lava_main, main
-from eevact.train.dataset import EventDataset, collate_padded
+from eevact.eventdata.dataset import EventDataset, collate_padded
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_bad_inputs_exit_2_without_output(setup, capsys):
 def test_last_membrane_readout_on_both_backends(setup):
     from eevact.sim.evaluate_cli import READOUT_CHOICES
     from eevact.sim.reference import run_reference
-    from eevact.train.evaluate import READOUTS
+    from eevact.early.evaluate import READOUTS
     assert READOUT_CHOICES == READOUTS
     root, data, model, encoding = setup
     frames, labels, lengths = collate_padded(list(EventDataset(data, "test", encoding)))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from eevact.errors import InputError
-from eevact.train.events import (EVENT_DTYPE, Encoding, default_encoding, encode, make_events,
+from eevact.eventdata.events import (EVENT_DTYPE, Encoding, default_encoding, encode, make_events,
                                  reverse_time, sort_events, validate_events)
 
 

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from eevact.errors import InputError
-from eevact.train.dataset import EventDataset
-from eevact.train.events import EVENT_DTYPE, Encoding, make_events
-from eevact.train.formats import (CHL_ENCODING, FORMATS, THU_ENCODING, DatasetSource, Record, load_chl_npy,
+from eevact.eventdata.dataset import EventDataset
+from eevact.eventdata.events import EVENT_DTYPE, Encoding, make_events
+from eevact.eventdata.formats import (CHL_ENCODING, FORMATS, THU_ENCODING, DatasetSource, Record, load_chl_npy,
                                   load_thu_csv, open_dataset, read_index, read_int_csv, scan_dataset,
                                   subject_of, thu_class_names)
 

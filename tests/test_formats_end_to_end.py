@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from eevact.cli import main
-from eevact.train.formats import thu_class_names
+from eevact.eventdata.formats import thu_class_names
 
 # A small network and a coarse encoding (600x600 crop / 20 -> 30x30 frames, 10 ms bins)
 # so that one epoch on six recordings takes seconds; every other setting is the default.

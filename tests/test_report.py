@@ -17,8 +17,8 @@ from eevact.quantize.convert import (WEIGHT_BITS_MIN, check_weight_bits, quantiz
                                      weight_range, weight_scale)
 from eevact.quantize.ir import SYNAPSES, WEIGHT_BITS
 from eevact.sim.report import OUTPUTS
-from eevact.train.dataset import read_meta
-from eevact.train.events import Encoding
+from eevact.eventdata.dataset import read_meta
+from eevact.eventdata.events import Encoding
 from eevact.train.network import TwoStreamNet, preset_config, save_checkpoint
 
 # w_eff = W·(1 − α) with α = 0.5 below: [[0.4, −0.2, 0.05], [−0.4, 0.125, 0.025]]

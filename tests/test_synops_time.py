@@ -2,7 +2,7 @@
 import torch
 
 from eevact.train.network import PRESETS, TwoStreamNet
-from eevact.train.synops import SynOpsCounter, cumulative_macs_acs, layer_call_ops, split_macs_acs, dense_fanout
+from eevact.early.synops import SynOpsCounter, cumulative_macs_acs, layer_call_ops, split_macs_acs, dense_fanout
 
 
 def test_cumulative_macs_acs_hand_example():

@@ -11,9 +11,9 @@ import pytest
 
 from eevact.cli import main
 from eevact.errors import InputError
-from eevact.train import synth
-from eevact.train.dataset import load_events, read_index, read_meta
-from eevact.train.events import Encoding, encode
+from eevact.eventdata import synth
+from eevact.eventdata.dataset import load_events, read_index, read_meta
+from eevact.eventdata.events import Encoding, encode
 
 SMALL = dict(seed=3, n_subjects=3, test_subjects=1, repeats=1, duration_us=(300_000, 400_000))
 N_CLASSES = len(synth.CLASS_NAMES)

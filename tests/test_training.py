@@ -12,7 +12,7 @@ import torch
 from eevact.cli import main
 from eevact.errors import InputError
 from eevact.train.network import PRESETS, NetworkConfig, TwoStreamNet, count_parameters, load_checkpoint
-from eevact.train.synth import CLASS_NAMES, generate
+from eevact.eventdata.synth import CLASS_NAMES, generate
 from eevact.train.training import (TRAIN_PRESETS, calibrate_fusion, cem_loss, load_train_config,
                                    mean_membrane, train_model)
 

@@ -16,7 +16,7 @@ from eevact.sim.cli import _verdict, trigger_events
 from eevact.sim.lava_runner import LavaRunError, run_graph
 from eevact.sim.reference import run_reference
 from eevact.sim.verify import compare_traces
-from eevact.train.events import make_events
+from eevact.eventdata.events import make_events
 
 ENCODING = {"sensor_size": [8, 8], "crop_size": [8, 8], "downsample": 2, "bin_us": 1000,
             "max_count": 3}

@@ -28,8 +28,8 @@ import torch
 from torch.nn import functional as F
 
 from eevact.errors import InputError
-from eevact.train.events import positive_int
-from eevact.train.synops import valid_steps
+from eevact.eventdata.events import positive_int
+from eevact.early.synops import valid_steps
 
 #: TET samples every this many steps unless told otherwise (20 ms at 2 ms bins, see above).
 DEFAULT_TET_EVERY = 10

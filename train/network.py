@@ -375,7 +375,7 @@ class TwoStreamNet(nn.Module):
     ``inputs`` maps each synapse layer's module name (``"common.conv"``,
     ``"ventral.0.conv"``, …, ``"fusion.linear"``, for EGRU ``"fusion.recurrent"`` (its own
     events of the previous step, zeros at t = 0), ``"readout.linear"``) to the tensor that
-    layer received, ``(T, B, ...)``: what SynOps counting needs (:mod:`eevact.train.synops`).
+    layer received, ``(T, B, ...)``: what SynOps counting needs (:mod:`eevact.early.synops`).
     Recording only keeps references to tensors the forward pass computes anyway; to avoid
     holding all of them at once, pass a callable instead: ``forward(x, record=fn)`` calls
     ``fn(name, input)`` for each layer as it runs and returns ``v`` alone.

@@ -2,7 +2,7 @@
 
 The loss is CEM, TET or their sum Comb on the LI readout membrane (:mod:`eevact.train.losses`);
 Adam, cosine learning-rate decay per batch, gradient-norm clipping (``GRAD_CLIP_NORM``),
-augmentation on (random shift, zoom, horizontal flip, :mod:`eevact.train.dataset`), random
+augmentation on (random shift, zoom, horizontal flip, :mod:`eevact.eventdata.dataset`), random
 ``crop_ms`` training crops, the network's dropout after each spiking layer.
 
 Reproducibility: a run is a function of its settings and seed. The model initialisation
@@ -45,10 +45,10 @@ from torch.utils.data import Dataset, DistributedSampler
 import eevact
 from eevact.atomic import atomic_path, write_text
 from eevact.errors import InputError
-from eevact.train.events import positive_int
+from eevact.eventdata.events import positive_int
 from eevact.train.losses import DEFAULT_TET_EVERY, LOSSES, cem_loss, make_loss, mean_membrane
 from eevact.train.network import TwoStreamNet, count_parameters, network_config, plain, save_checkpoint
-from eevact.train.synops import valid_steps
+from eevact.early.synops import valid_steps
 
 __all__ = ["TRAIN_PRESETS", "TRAIN_KEYS", "EVAL_KEYS", "READOUTS", "ENCODING_KEYS", "EpochSampler",
            "calibrate_fusion", "calibration_batch", "cem_loss", "load_train_config",
@@ -143,7 +143,7 @@ def clipped_step(parameters, optimizer: torch.optim.Optimizer, max_norm: float =
 def calibration_batch(dataset, batch_size: int):
     """The batch :func:`calibrate_fusion` sees: ``min(batch_size, N)`` items spread evenly
     over the dataset, epoch 0's crops; ``(frames, labels, lengths)`` as :func:`collate_padded`."""
-    from eevact.train.dataset import collate_padded
+    from eevact.eventdata.dataset import collate_padded
     dataset.set_epoch(0)
     spread = torch.linspace(0, len(dataset) - 1, min(batch_size, len(dataset))).long().tolist()
     return collate_padded([dataset[i] for i in spread])
@@ -193,7 +193,7 @@ def load_train_config(path: str | Path) -> dict:
 
 
 def _resolve_encoding(base, overrides: dict | None):
-    from eevact.train.events import Encoding
+    from eevact.eventdata.events import Encoding
     overrides = dict(overrides or {})
     bad = sorted(set(overrides) - set(ENCODING_KEYS))
     if bad:
@@ -238,9 +238,9 @@ def _launch() -> _Dist:
 
 
 def _device(name: str, launch: _Dist) -> torch.device:
-    """:func:`~eevact.train.evaluate.resolve_device`, with a CUDA device pinned to an index:
+    """:func:`~eevact.train.float_eval.resolve_device`, with a CUDA device pinned to an index:
     under torchrun ``"cuda"`` means ``cuda:LOCAL_RANK``."""
-    from eevact.train.evaluate import resolve_device
+    from eevact.train.float_eval import resolve_device
 
     device = resolve_device(name)
     if device.type == "cuda":
@@ -363,7 +363,7 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
     ``batch_size`` (per process), ``lr`` (Adam), ``crop_ms`` (training crop, ms) override
     them). ``loss``: ``"cem"``, ``"tet"`` or ``"comb"`` with TET sampling every
     ``tet_every`` steps (:mod:`eevact.train.losses`). ``data_format`` names how
-    ``data_dir`` is laid out (:mod:`eevact.train.formats`); ``encoding`` overrides fields of
+    ``data_dir`` is laid out (:mod:`eevact.eventdata.formats`); ``encoding`` overrides fields of
     the format's default encoding (``{"bin_us": 1000}``); the input size, channel and class
     count always come from the data. ``device``: ``"auto"``, ``"cpu"``, ``"cuda[:N]"``;
     ``threads``: torch CPU threads; ``workers``: DataLoader worker processes (0 = load in
@@ -380,8 +380,8 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
-    from eevact.train.dataset import EventDataset, collate_padded
-    from eevact.train.formats import open_dataset
+    from eevact.eventdata.dataset import EventDataset, collate_padded
+    from eevact.eventdata.formats import open_dataset
 
     if preset not in TRAIN_PRESETS:
         raise InputError(f"unknown preset {preset!r} (choose from {', '.join(TRAIN_PRESETS)})")

@@ -4,7 +4,7 @@
 names, the sensor size ``(W, H)`` in pixels, the format's default :class:`Encoding`, the
 recordings (:class:`Record`: absolute path, label, subject, split) and
 :meth:`DatasetSource.load_events`, which returns one recording as a sorted
-:data:`~eevact.train.events.EVENT_DTYPE` array (``t`` in µs, ``p`` True = ON), with events
+:data:`~eevact.eventdata.events.EVENT_DTYPE` array (``t`` in µs, ``p`` True = ON), with events
 off the sensor dropped. Formats (:data:`FORMATS`; docs/data-formats.md has the evidence):
 
 ``folder``
@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from eevact.errors import InputError
-from eevact.train.events import Encoding, size_pair, validate_events
+from eevact.eventdata.events import Encoding, size_pair, validate_events
 
 FORMATS = ("folder", "thu-eact-50", "thu-eact-50-chl")
 
@@ -180,7 +180,7 @@ def read_index(root) -> list[Record]:
 
 def load_events(path, sensor_size=None) -> np.ndarray:
     """One ``.npy`` recording: ``np.load(allow_pickle=False)``, then
-    :func:`~eevact.train.events.validate_events` (out-of-sensor events dropped when
+    :func:`~eevact.eventdata.events.validate_events` (out-of-sensor events dropped when
     ``sensor_size`` is given). Errors name the path."""
     return _load_npy_structured(path, sensor_size)[0]
 
@@ -385,7 +385,7 @@ def load_chl_npy(path, sensor_size=CHL_SENSOR) -> tuple[np.ndarray, dict]:
 
 def thu_class_names() -> list[str]:
     """The 50 THU E-ACT-50 class names (``thu_eact_50_classes.txt``: ``id<TAB>name``, ids 0..49)."""
-    text = resources.files("eevact.train").joinpath(CLASSES_RESOURCE).read_text(encoding="utf-8")
+    text = resources.files("eevact.eventdata").joinpath(CLASSES_RESOURCE).read_text(encoding="utf-8")
     names = {}
     for line in text.splitlines():
         if line.strip() and not line.startswith("#"):
@@ -451,7 +451,7 @@ def _scan_lists(root: Path, fmt: str, n_classes: int) -> tuple[list[tuple[Record
 
 @dataclass
 class DatasetSource:
-    """An opened dataset (module docstring): what :class:`~eevact.train.dataset.EventDataset`,
+    """An opened dataset (module docstring): what :class:`~eevact.eventdata.dataset.EventDataset`,
     training, evaluation and ``eevact data inspect`` read. ``meta`` is ``dataset.json``
     for the folder format and the same keys (sensor_size, class_names, encoding,
     flip_labels, format) for the others; ``where[i]`` is the list line of ``records[i]``."""

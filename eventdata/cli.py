@@ -1,7 +1,7 @@
 """``eevact data …``: dataset commands.
 
 ``data synth`` writes the synthetic benchmark; ``data inspect`` reads a dataset in any
-format (:data:`eevact.train.formats.FORMATS`) one recording at a time and reports what it
+format (:data:`eevact.eventdata.formats.FORMATS`) one recording at a time and reports what it
 holds and what is wrong with it; ``data convert`` rewrites a dataset in the folder format
 (one ``.npy`` per recording), so training reads binary arrays instead of parsing CSV every
 epoch. Nothing here imports torch.
@@ -16,7 +16,7 @@ from eevact.errors import InputError
 
 #: How many problems ``inspect`` prints and writes; the rest are only counted.
 MAX_PROBLEMS = 20
-#: :data:`eevact.train.formats.FORMATS`, spelled out so that building the parser imports no numpy
+#: :data:`eevact.eventdata.formats.FORMATS`, spelled out so that building the parser imports no numpy
 #: (tests/test_data_cli.py checks that they agree).
 FORMAT_CHOICES = ("folder", "thu-eact-50", "thu-eact-50-chl")
 
@@ -69,7 +69,7 @@ def _register_synth(sub) -> None:
 
 def cmd_synth(args) -> int:
     # Not via dataset.read_index: that module imports torch, which would double the run time.
-    from eevact.train.synth import CLASS_NAMES, generate
+    from eevact.eventdata.synth import CLASS_NAMES, generate
 
     out = generate(args.out, seed=args.seed, sensor_size=tuple(args.sensor_size), n_subjects=args.subjects,
                    test_subjects=args.test_subjects, repeats=args.repeats, noise=not args.no_noise,
@@ -143,8 +143,8 @@ def inspect_dataset(root, format: str = "folder", *, limit: int | None = None, w
     """
     from tqdm import tqdm
 
-    from eevact.train.events import positive_int
-    from eevact.train.formats import SPLITS, scan_dataset
+    from eevact.eventdata.events import positive_int
+    from eevact.eventdata.formats import SPLITS, scan_dataset
 
     workers = positive_int("--workers", workers)
     if limit is not None:
@@ -311,9 +311,9 @@ def convert_dataset(root, format: str, out, *, skip_bad: bool = False, force: bo
     from tqdm import tqdm
 
     from eevact.atomic import atomic_path, write_text
-    from eevact.train.events import positive_int
-    from eevact.train.formats import INDEX_FILE, META_FILE, scan_dataset
-    from eevact.train.synth import _index_csv
+    from eevact.eventdata.events import positive_int
+    from eevact.eventdata.formats import INDEX_FILE, META_FILE, scan_dataset
+    from eevact.eventdata.synth import _index_csv
 
     workers = positive_int("--workers", workers)
     out = Path(out)

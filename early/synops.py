@@ -80,7 +80,7 @@ def cumulative_macs_acs(ops: torch.Tensor, binary: torch.Tensor,
     over the MAC calls (``A`` likewise over the AC calls).
 
     Steps at and after a recording's end add nothing, so a recording that ended holds its
-    total from then on (as its scores are held, :func:`eevact.train.evaluate.held_scores`).
+    total from then on (as its scores are held, :func:`eevact.early.evaluate.held_scores`).
     """
     mask = valid_steps(lengths, *ops.shape, device=ops.device)
     ops = ops * mask

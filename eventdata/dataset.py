@@ -1,11 +1,11 @@
 """Recordings as torch samples, crops, augmentation and batching (formats: formats.py).
 
-A dataset folder (the ``folder`` format of :mod:`eevact.train.formats`, which also reads
+A dataset folder (the ``folder`` format of :mod:`eevact.eventdata.formats`, which also reads
 THU E-ACT-50 and its CHL part as released) holds ``index.csv`` (``path,label,subject,split``; paths relative to the
 folder; ``split`` is ``train`` or ``test``), ``dataset.json`` (``sensor_size [W, H]``,
 ``class_names``, ``encoding`` (:meth:`Encoding.to_dict`), optionally ``flip_labels``:
 the label each class takes when mirrored left–right, identity if absent) and one ``.npy``
-:data:`~eevact.train.events.EVENT_DTYPE` recording per row.
+:data:`~eevact.eventdata.events.EVENT_DTYPE` recording per row.
 
 Augmentation (training) acts on the events of the cropped window, before encoding, in
 sensor pixel coordinates with pixel centres at ``x + 0.5``:
@@ -29,9 +29,9 @@ import numpy as np
 import torch
 
 from eevact.errors import InputError
-from eevact.train.events import Encoding, encode
+from eevact.eventdata.events import Encoding, encode
 # The torch-free parts (formats, index, metadata, loading) live in formats.py; re-exported here.
-from eevact.train.formats import (INDEX_COLUMNS, INDEX_FILE, META_FILE, SPLITS, DatasetSource,  # noqa: F401
+from eevact.eventdata.formats import (INDEX_COLUMNS, INDEX_FILE, META_FILE, SPLITS, DatasetSource,  # noqa: F401
                                   Record, load_events, open_dataset, read_index, read_meta)
 
 #: Default bound of an EventDataset's in-memory event cache, bytes (per process).
@@ -76,8 +76,8 @@ def augment_events(events: np.ndarray, sensor_size, flip: bool, zoom: float = 1.
 class EventDataset(torch.utils.data.Dataset):
     """Recordings of one split as ``(frames torch.uint8 (T, 2, H', W'), label)``.
 
-    ``root`` is a dataset path read in ``format`` (:data:`eevact.train.formats.FORMATS`)
-    or an opened :class:`~eevact.train.formats.DatasetSource`; ``encoding=None`` takes
+    ``root`` is a dataset path read in ``format`` (:data:`eevact.eventdata.formats.FORMATS`)
+    or an opened :class:`~eevact.eventdata.formats.DatasetSource`; ``encoding=None`` takes
     the format's default (folder: ``dataset.json``'s). ``crop_us=None``: the whole
     recording from its first event, ``T = ceil((t_last − t_first + 1) / bin_us)``.
     Otherwise a window of ``crop_us`` µs (``T = ceil(crop_us / bin_us)``) starting

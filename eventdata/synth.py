@@ -3,7 +3,7 @@
 Its difficulty has the structure of THU EACT-50's hard cases:
 
 * a **reversed pair**: "bar up (stand up)" is exactly "bar down (sit down)" played
-  backwards (:func:`eevact.train.events.reverse_time`: ``t → D − 1 − t``, polarity flipped);
+  backwards (:func:`eevact.eventdata.events.reverse_time`: ``t → D − 1 − t``, polarity flipped);
 * a **sequential triplet**: "bar down and up (sit and stand)" is the first half of
   "bar down" followed by that half played backwards, so its first half *is* "bar down";
 * a **periodic** action (a hand waving), **small-object** motion (a hand moving down)
@@ -45,7 +45,7 @@ import numpy as np
 
 from eevact.atomic import atomic_path, write_text
 from eevact.errors import InputError
-from eevact.train.events import (EVENT_DTYPE, Encoding, default_encoding, positive_int, reverse_time,
+from eevact.eventdata.events import (EVENT_DTYPE, Encoding, default_encoding, positive_int, reverse_time,
                                  size_pair, sort_events)
 
 CANVAS = 128                  #: canvas side in canvas pixels (= sensor pixels at 128×128)
@@ -315,7 +315,7 @@ def generate(out_dir, *, seed: int = 0, sensor_size=(128, 128), n_subjects: int 
     ``index.csv`` (``path,label,subject,split``; subjects ``s00``…), ``dataset.json``
     (``sensor_size``, ``class_names``, ``encoding``, plus ``flip_labels``: the class each
     class becomes under a horizontal flip, and the generator's parameters). The encoding
-    defaults to :func:`eevact.train.events.default_encoding` (``frame_size²`` frames:
+    defaults to :func:`eevact.eventdata.events.default_encoding` (``frame_size²`` frames:
     128×128 → crop 128, /4; 1280×800 → crop 800×800, /25). ``noise=False`` leaves out the
     background noise (exact tests). The same arguments give the same bytes. The folder is
     built beside ``out_dir`` and renamed into place when complete, so an interrupted run
@@ -361,7 +361,7 @@ def generate(out_dir, *, seed: int = 0, sensor_size=(128, 128), n_subjects: int 
             "class_names": list(CLASS_NAMES),
             "encoding": encoding.to_dict(),
             "flip_labels": list(FLIP_LABELS),
-            "generator": {"name": "eevact.train.synth", "seed": int(seed), "subjects": n_subjects,
+            "generator": {"name": "eevact.eventdata.synth", "seed": int(seed), "subjects": n_subjects,
                           "test_subjects": test_subjects, "repeats": repeats,
                           "duration_us": list(duration_us), "noise": bool(noise),
                           "noise_rate_hz": float(noise_rate_hz) if noise else 0.0},

@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 def register(subparsers) -> None:
-    from eevact.train.data_cli import add_format_argument
+    from eevact.eventdata.cli import add_format_argument
 
     p = subparsers.add_parser(
         "study", help="train + evaluate a list of variants: Table I (markdown, JSON) and figures",
@@ -45,8 +45,8 @@ def register(subparsers) -> None:
 def run_study_command(args: argparse.Namespace) -> int:
     from eevact.atomic import write_text
     from eevact.errors import InputError
-    from eevact.train.events import positive_int
-    from eevact.train.study import TABLE_MD, dry_run, load_study, run_study
+    from eevact.eventdata.events import positive_int
+    from eevact.early.study import TABLE_MD, dry_run, load_study, run_study
 
     study = load_study(args.config, preset=args.preset)
     if args.dry_run:

@@ -31,8 +31,8 @@ from typing import Callable
 
 from eevact.atomic import write_text
 from eevact.errors import InputError
-from eevact.train.evaluate import DEFAULT_KS, READOUTS, TABLE_TIMES_S, plot_comparison, time_key
-from eevact.train.events import positive_int
+from eevact.early.evaluate import DEFAULT_KS, READOUTS, TABLE_TIMES_S, plot_comparison, time_key
+from eevact.eventdata.events import positive_int
 
 STUDY_KEYS = ("name", "title", "preset", "seed", "network", "train", "encoding", "eval", "row", "figure")
 ROW_KEYS = ("config", "name", "preset", "seed", "network", "train", "encoding", "eval")
@@ -232,7 +232,7 @@ def load_study(path: str | Path, *, preset: str | None = None) -> Study:
 
 def resolve_encoding(source, overrides: dict):
     """The dataset format's default encoding with the row's ``[encoding]`` overrides."""
-    from eevact.train.events import Encoding
+    from eevact.eventdata.events import Encoding
     return Encoding.from_dict({**source.encoding.to_dict(), **overrides})
 
 
@@ -257,7 +257,7 @@ def dry_run(study: Study, data_dir: str | Path | None = None, data_format: str =
 
     source = None
     if data_dir is not None:
-        from eevact.train.formats import open_dataset
+        from eevact.eventdata.formats import open_dataset
         source = open_dataset(data_dir, data_format)
     return [{"name": row.name, "params": count_parameters(TwoStreamNet(build_config(row, source)))}
             for row in study.rows]
@@ -325,7 +325,7 @@ def execute_run(run: Run, run_dir: Path, data_dir: Path, data_format: str, *, de
                 threads: int = 2, eval_batch_size: int = 8, progress: bool = True,
                 log: Callable[[str], None] | None = None) -> dict[str, dict]:
     """Trains (or resumes) one run and evaluates its missing readouts; ``{readout: report}``."""
-    from eevact.train.evaluate import evaluate_checkpoint
+    from eevact.train.float_eval import evaluate_checkpoint
     from eevact.train.training import MODEL_FILE, train_model
 
     write_text(run_dir / SPEC_FILE, json.dumps(run.spec, indent=2, sort_keys=True) + "\n")
@@ -441,7 +441,7 @@ def run_study(study: Study, data_dir: str | Path, out_dir: str | Path, *, data_f
     """
     from tqdm import tqdm
 
-    from eevact.train.formats import open_dataset
+    from eevact.eventdata.formats import open_dataset
 
     say = log or (lambda msg: None)
     data_dir, out = Path(data_dir), Path(out_dir)
