@@ -9,7 +9,7 @@ OUT     ?= out
 venv: $(STAMP)
 
 # The venv is rebuilt only when the pinned stack changes; a second run reuses it.
-$(STAMP): requirements/stack.txt requirements/lava.txt pyproject.toml
+$(STAMP): requirements/stack.txt requirements/lava.txt pyproject.toml setup.py
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q -r requirements/stack.txt
 	$(VPY) -m pip install -q --no-deps --ignore-requires-python -r requirements/lava.txt

@@ -2,12 +2,13 @@
 
 Layout (``docs/artifact-format.md`` is the full specification)::
 
-    /                 attrs format="eevact-ir", format_version=1, dt_us, tool_version,
+    /                 attrs format="eevact-ir", format_version=2, dt_us, tool_version,
                       source_sha256, created_by
     /nodes/<name>     one group per node; attrs type (IR class name), order (position in
                       the node list); every array field a dataset (int64), every integer or
                       shape field an attribute (int64 scalar or 1-D int64 array)
     /edges            (E, 2) UTF-8 strings: (source, target), in order (concat order!)
+    /recurrent_edges  (R, 2) UTF-8 strings: edges that close a cycle (version 2; R may be 0)
     /meta/class_names (N,) UTF-8 strings
     /meta/encoding, /meta/scales, /meta/metadata, /meta/quant_report
                       scalar UTF-8 strings holding JSON (quant_report only when given)
@@ -15,9 +16,15 @@ Layout (``docs/artifact-format.md`` is the full specification)::
 Reading validates the file completely (format, version, every field, every integer range
 through :meth:`IntNetwork.validate`) and raises :class:`InputError` naming the file and the
 problem; a round trip is exact (node and edge order, int64 arrays, ints, tuples).
+
+Version 1 files (eevact before recurrent edges) still load: they have no
+``/recurrent_edges``, and a node field added since (e.g. ``LIReadout.early_on``) takes the
+value that reproduces version 1's behaviour, its dataclass default.
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import os
 import typing
@@ -33,15 +40,20 @@ from eevact.quantize import ir
 from eevact.quantize.ir import NODE_TYPES, IntNetwork, node_fields
 
 FORMAT = "eevact-ir"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Versions this eevact reads.
+READ_VERSIONS = (1, 2)
 _STR = h5py.string_dtype(encoding="utf-8")
 _JSON_FIELDS = ("encoding", "scales", "metadata")
 
 
+@functools.cache
 def _field_kinds(cls: type) -> dict[str, str]:
     """``{field: "array" | "tuple" | "int"}`` from the IR dataclass's type hints."""
     kinds = {}
-    for name, hint in typing.get_type_hints(cls, vars(ir)).items():
+    hints = typing.get_type_hints(cls, vars(ir))
+    for name in (f.name for f in dataclasses.fields(cls)):
+        hint = hints[name]
         if hint is np.ndarray:
             kinds[name] = "array"
         elif typing.get_origin(hint) is tuple:
@@ -53,7 +65,12 @@ def _field_kinds(cls: type) -> dict[str, str]:
     return kinds
 
 
-_KINDS = {name: _field_kinds(cls) for name, cls in NODE_TYPES.items()}
+def _kinds(type_name: str) -> dict[str, str]:
+    return _field_kinds(NODE_TYPES[type_name])
+
+
+def _edge_table(edges) -> np.ndarray:
+    return np.array(edges, dtype=object).reshape(-1, 2)
 
 
 def write_artifact(path: str | os.PathLike, net: IntNetwork, *, report: dict | None) -> Path:
@@ -78,15 +95,15 @@ def write_artifact(path: str | os.PathLike, net: IntNetwork, *, report: dict | N
                 g.attrs["type"] = type_name
                 g.attrs["order"] = np.int64(order)
                 for key, value in node_fields(node).items():
-                    kind = _KINDS[type_name][key]
+                    kind = _kinds(type_name)[key]
                     if kind == "array":
                         g.create_dataset(key, data=np.asarray(value, dtype=np.int64))
                     elif kind == "tuple":
                         g.attrs[key] = np.asarray(value, dtype=np.int64).reshape(-1)
                     else:
                         g.attrs[key] = np.int64(value)
-            edges = np.array(net.edges, dtype=object).reshape(-1, 2)
-            f.create_dataset("edges", data=edges, dtype=_STR)
+            f.create_dataset("edges", data=_edge_table(net.edges), dtype=_STR)
+            f.create_dataset("recurrent_edges", data=_edge_table(net.recurrent_edges), dtype=_STR)
             m = f.create_group("meta")
             m.create_dataset("class_names", data=np.array(net.class_names, dtype=object), dtype=_STR)
             for key in _JSON_FIELDS:
@@ -105,14 +122,18 @@ def _read_int(g: h5py.Group, key: str, where: str) -> int:
     return int(value)
 
 
-def _read_node(g: h5py.Group, name: str):
+def _read_node(g: h5py.Group, name: str, version: int):
     where = f"node {name!r}"
     type_name = g.attrs.get("type")
     if not isinstance(type_name, str) or type_name not in NODE_TYPES:
         raise ValueError(f"{where} has unknown type {type_name!r} (known: {', '.join(NODE_TYPES)})")
     values = {}
-    for key, kind in _KINDS[type_name].items():
-        if kind == "array":
+    defaults = {f.name: f.default for f in dataclasses.fields(NODE_TYPES[type_name])
+                if f.default is not dataclasses.MISSING}
+    for key, kind in _kinds(type_name).items():
+        if version == 1 and key in defaults and key not in g and key not in g.attrs:
+            values[key] = defaults[key]  # a field added after version 1
+        elif kind == "array":
             if key not in g or not isinstance(g[key], h5py.Dataset):
                 raise KeyError(f"{where} lacks dataset {key!r}")
             data = np.asarray(g[key][()])
@@ -131,6 +152,15 @@ def _read_node(g: h5py.Group, name: str):
     return NODE_TYPES[type_name](**values)
 
 
+def _read_edges(f: h5py.File, key: str) -> np.ndarray:
+    raw = f[key].asstr()[()]
+    if raw.size == 0:
+        return np.zeros((0, 2), dtype=object)
+    if raw.ndim != 2 or raw.shape[1] != 2:
+        raise ValueError(f"/{key} has shape {raw.shape}, expected (E, 2)")
+    return raw
+
+
 def _read_json(m: h5py.Group, key: str):
     if key not in m:
         raise KeyError(f"meta lacks {key!r}")
@@ -147,13 +177,15 @@ def _open(path: Path) -> h5py.File:
                          f"({str(exc).splitlines()[0] if str(exc) else 'corrupt'})") from exc
 
 
-def _check_header(f: h5py.File, path: Path) -> None:
+def _check_header(f: h5py.File, path: Path) -> int:
     fmt = f.attrs.get("format")
     if fmt != FORMAT:
         raise InputError(f"artifact {path} has format {fmt!r}, expected {FORMAT!r}")
     version = f.attrs.get("format_version")
-    if version is None or np.asarray(version).dtype.kind not in "iu" or int(version) != FORMAT_VERSION:
-        raise InputError(f"artifact {path} has format_version {version!r}, this eevact reads {FORMAT_VERSION}")
+    if version is None or np.asarray(version).dtype.kind not in "iu" or int(version) not in READ_VERSIONS:
+        raise InputError(f"artifact {path} has format_version {version!r}, this eevact reads "
+                         f"{', '.join(str(v) for v in READ_VERSIONS)}")
+    return int(version)
 
 
 def read_artifact(path: str | os.PathLike) -> IntNetwork:
@@ -162,21 +194,22 @@ def read_artifact(path: str | os.PathLike) -> IntNetwork:
     f = _open(path)
     try:
         with f:
-            _check_header(f, path)
+            version = _check_header(f, path)
             dt_us = _read_int(f, "dt_us", "root")
             if "nodes" not in f:
                 raise KeyError("no /nodes group")
             entries = []
             for name, g in f["nodes"].items():
-                entries.append((_read_int(g, "order", f"node {name!r}"), name, _read_node(g, name)))
+                entries.append((_read_int(g, "order", f"node {name!r}"), name, _read_node(g, name, version)))
             entries.sort(key=lambda e: e[0])
             if [e[0] for e in entries] != list(range(len(entries))):
                 raise ValueError("node order attributes are not 0..N-1")
             if "edges" not in f:
                 raise KeyError("no /edges dataset")
-            edges_raw = f["edges"].asstr()[()]
-            if edges_raw.ndim != 2 or edges_raw.shape[1] != 2:
-                raise ValueError(f"/edges has shape {edges_raw.shape}, expected (E, 2)")
+            edges_raw = _read_edges(f, "edges")
+            if version >= 2 and "recurrent_edges" not in f:
+                raise KeyError("no /recurrent_edges dataset")
+            recurrent_raw = _read_edges(f, "recurrent_edges") if version >= 2 else []
             if "meta" not in f:
                 raise KeyError("no /meta group")
             m = f["meta"]
@@ -186,7 +219,8 @@ def read_artifact(path: str | os.PathLike) -> IntNetwork:
             extra = {key: _read_json(m, key) for key in _JSON_FIELDS}
             net = IntNetwork(nodes={name: node for _, name, node in entries},
                              edges=[(str(s), str(t)) for s, t in edges_raw], dt_us=dt_us,
-                             class_names=class_names, **extra)
+                             class_names=class_names,
+                             recurrent_edges=[(str(s), str(t)) for s, t in recurrent_raw], **extra)
     except InputError:
         raise
     except (KeyError, ValueError, TypeError, OSError, json.JSONDecodeError) as exc:

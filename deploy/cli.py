@@ -57,10 +57,15 @@ def _command(args: argparse.Namespace) -> str:
 
 def summary(net, report, out) -> str:
     """A few lines: nodes, integer parameters, saturations and warnings, output path."""
-    from eevact.quantize.ir import LIF, LIReadout, SYNAPSES
-    weights = sum(n.weight.size for n in net.nodes.values() if isinstance(n, SYNAPSES))
-    biases = sum(n.bias_mant.size if isinstance(n, LIF) else n.bias.size
-                 for n in net.nodes.values() if isinstance(n, (LIF, LIReadout)))
+    import numpy as np
+
+    from eevact.quantize.ir import parameter_fields
+
+    def count(role):
+        return sum(int(np.size(getattr(n, k))) for n in net.nodes.values()
+                   for k, m in parameter_fields(n).items() if m["role"] == role)
+
+    weights, biases = count("weight"), count("bias")
     lines = [f"{len(net.nodes)} nodes, {len(net.edges)} edges, {weights:,} integer weights, "
              f"{biases:,} biases, {len(net.class_names)} classes, dt {net.dt_us} us",
              f"weights clipped: {report.weights_clipped}, biases saturated: {report.biases_saturated}"

@@ -15,11 +15,14 @@ agree bit for bit. How each node maps, and why:
   ``(out, kw, kh, in)`` *and* flipped in both spatial axes; stride and padding go in
   Lava's ``(x, y)`` order. A conv fed by the input gets graded messages
   (``num_message_bits`` = bits of ``max_count``): its inputs are event counts, not spikes.
-* ``Dense`` -> ``lava.proc.dense.process.Dense`` with the IR's ``weight_exp`` and
-  ``num_message_bits``. Lava's bit-accurate Dense clips weights to 8 bits and, for
-  mixed-sign matrices, clears the lowest weight bit unless ``num_weight_bits = 9``
-  (``truncate_weights`` drops ``8 − num_weight_bits + 1`` bits when mixed), so mixed-sign
-  matrices get 9 and single-sign ones 8: the IR's [-128, 127] mantissas arrive unchanged.
+* ``Dense`` -> ``lava.proc.dense.process.Dense`` with ``num_weight_bits = 8`` (Loihi's
+  8-bit weight field) and the IR's ``num_message_bits``. For a mixed-sign matrix the sign
+  shares the 8-bit field: Lava keeps even values in [−256, 254] (``truncate_weights``
+  clears the lowest bit), so an IR mantissa m in [−128, 127] is stored as 2m with
+  ``weight_exp`` one lower: ``(Σ 2m·x) >> 1`` is ``Σ m·x`` exactly (the sum of even
+  numbers is even; for a negative IR exponent, ``floor(2Σ / 2^(k+1)) = floor(Σ / 2^k)``).
+  A single-sign matrix keeps its 8-bit magnitudes [0, 255] and is stored as it is
+  (:func:`lava_dense_weights`).
 * ``Flatten``: Lava flattens its ``(W, H, C)`` tensors in C order (``ReshapePort``,
   ``.flatten()``), the IR flattens ``(C, H, W)``; the Dense columns are permuted so that
   Lava's flatten order meets the IR's weights.
@@ -32,7 +35,10 @@ agree bit for bit. How each node maps, and why:
   floor each part separately, so such a Dense is rejected.
 * ``LIF`` -> ``lava.proc.lif.process.LIF`` (``PyLifModelBitAcc``), shape ``(W, H, C)``
   behind a conv, ``(N,)`` behind a dense; a per-channel bias is broadcast over ``(H, W)``.
-* ``LIReadout`` -> :class:`eevact.deploy.readout.process.LIReadout` (ours: per-class decay).
+* Every other neuron type -> the Process of our own that :data:`eevact.deploy.processes.OWN_PROCESSES`
+  names for it (the readout: :class:`eevact.deploy.readout.process.LIReadout`), built by one
+  generic rule (``_Builder._own``): its parameters under their IR names, input ``a_in``,
+  recurrent input ``r_in``, events ``s_out``.
 
 Every synapse process delays by one step, exactly as the IR says, so no re-alignment is
 needed anywhere; the streams into a Concat have equal latency (``IntNetwork.validate``).
@@ -51,9 +57,10 @@ from lava.proc.io.source import RingBuffer
 from lava.proc.lif.process import LIF as LavaLIF
 from lava.utils.weightutils import SignMode, determine_sign_mode
 
+from eevact.deploy.processes import OWN_PROCESSES
 from eevact.deploy.readout.process import LIReadout as LavaLIReadout
 from eevact.errors import InputError
-from eevact.quantize.ir import Concat, Conv, Dense, Flatten, Input, IntNetwork, LIF, LIReadout
+from eevact.quantize.ir import Concat, Conv, Dense, Flatten, Input, IntNetwork, LIF, parameter_fields
 
 
 @dataclass(frozen=True)
@@ -131,10 +138,15 @@ def message_bits(max_count: int) -> int:
     return max(1, int(max_count).bit_length())
 
 
-def dense_weight_bits(weight: np.ndarray) -> int:
-    """``num_weight_bits`` that makes Lava keep 8-bit mantissas as they are: 9 for a
-    mixed-sign matrix (Lava drops one bit more when the sign shares the field), else 8."""
-    return 9 if determine_sign_mode(np.asarray(weight)) == SignMode.MIXED else 8
+def lava_dense_weights(weight: np.ndarray, weight_exp: int) -> tuple[np.ndarray, int]:
+    """IR mantissas and exponent -> what Lava's Dense stores with ``num_weight_bits = 8``:
+    ``(2·weight, weight_exp − 1)`` for a mixed-sign matrix (Loihi's 8-bit field holds even
+    values in [−256, 254] when the sign shares it), ``(weight, weight_exp)`` for a
+    single-sign one (magnitudes [0, 255])."""
+    w = np.asarray(weight, dtype=np.int64)
+    if determine_sign_mode(w) == SignMode.MIXED:
+        return 2 * w, int(weight_exp) - 1
+    return w, int(weight_exp)
 
 
 def prepare_frames(net: IntNetwork, frames) -> np.ndarray:
@@ -182,12 +194,16 @@ class _Builder:
         for name in order:
             node = self.net.nodes[name]
             handler = {Input: self._input, Conv: self._conv, Dense: self._dense,
-                       Flatten: self._flatten, Concat: self._concat, LIF: self._lif,
-                       LIReadout: self._readout}.get(type(node))
+                       Flatten: self._flatten, Concat: self._concat,
+                       LIF: self._lif}.get(type(node))
+            if handler is None and type(node) in OWN_PROCESSES:
+                handler = self._own
             if handler is None:
                 raise InputError(f"node {name!r}: Lava has no mapping for "
                                  f"{type(node).__name__}")
             handler(name, node)
+            if type(node).DELAY:
+                self._connect_recurrent(name)
         source = self.processes[self.net.input_name][0]
         readout = self.processes[self.net.output_name][0]
         return LavaGraph(net=self.net, source=source, readout=readout,
@@ -270,15 +286,16 @@ class _Builder:
         if sum(sizes) != w.shape[1]:
             raise InputError(f"dense {name!r}: weight has {w.shape[1]} columns, its input "
                              f"has {sum(sizes)} values")
-        if len(sources) > 1 and int(node.weight_exp) < 0:
-            raise InputError(f"dense {name!r} after a concat has weight_exp "
-                             f"{node.weight_exp} < 0, which Lava cannot split exactly")
+        if len(sources) > 1 and (int(node.weight_exp) < 0 or int(node.num_message_bits) > 0):
+            raise InputError(f"dense {name!r} after a concat has weight_exp {node.weight_exp} "
+                             f"and num_message_bits {node.num_message_bits}: Lava can split "
+                             f"only a binary Dense with weight_exp >= 0 exactly")
         parts, start = [], 0
         for i, (src, size) in enumerate(zip(sources, sizes)):
-            block = dense_columns_to_lava(w[:, start:start + size], self.shape[src])
+            block, exp = lava_dense_weights(
+                dense_columns_to_lava(w[:, start:start + size], self.shape[src]), node.weight_exp)
             start += size
-            dense = LavaDense(weights=block, weight_exp=int(node.weight_exp),
-                              num_weight_bits=dense_weight_bits(block),
+            dense = LavaDense(weights=block, weight_exp=exp, num_weight_bits=8,
                               num_message_bits=int(node.num_message_bits),
                               name=name if len(sources) == 1 else f"{name}[{i}]")
             port = self.out_port[src]
@@ -326,23 +343,45 @@ class _Builder:
         self.processes[name] = [lif]
         self.out_port[name] = lif.s_out
 
-    def _readout(self, name: str, node: LIReadout) -> None:
-        n = int(node.n_classes)
-        inputs = self._neuron_input(name, (n,))
-        per_class = {}
-        for what in ("dv", "bias"):
-            arr = np.asarray(getattr(node, what), dtype=np.int64).reshape(-1)
-            if arr.size not in (1, n):
-                raise InputError(f"readout {name!r}: {what} has {arr.size} entries, "
-                                 f"expected n_classes = {n}")
-            per_class[what] = np.broadcast_to(arr, (n,)).copy()
-        ro = LavaLIReadout(shape=(n,), dv=per_class["dv"], bias=per_class["bias"],
-                           vth_early=int(node.vth_early), vth_mean=int(node.vth_mean),
-                           name=name)
-        for port in inputs:
-            port.connect(ro.a_in)
-        self.processes[name] = [ro]
-        self._set_layout(name, (n,))
+    def _own(self, name: str, node) -> None:
+        """A node type with a Process of our own (:data:`eevact.deploy.processes.OWN_PROCESSES`):
+        the Process takes ``shape`` (Lava layout) and every parameter field of the node under
+        its IR name, a per-channel parameter broadcast to the Lava layout; the synapse before
+        it sends into ``a_in``, the one on its recurrent edge (connected when that synapse is
+        built) into ``r_in``; graded or binary events leave through ``s_out``."""
+        cls = OWN_PROCESSES[type(node)]
+        pred = self._pred(name)
+        if not isinstance(self.net.nodes[pred], (Conv, Dense)):
+            raise InputError(f"neuron {name!r} reads {pred!r} "
+                             f"({type(self.net.nodes[pred]).__name__}); it must read a "
+                             f"Conv or Dense")
+        shape = tuple(int(d) for d in node.output_shape(name, [self.shape[pred]]))
+        self._set_layout(name, shape)
+        kwargs = {}
+        for key, meta in parameter_fields(node).items():
+            value = getattr(node, key)
+            if meta["per"] == "channel":
+                value = np.ascontiguousarray(self.layout[name].to_lava(
+                    _per_neuron(value, shape, f"{type(node).__name__} {name!r} {key}")))
+            elif meta["per"] == "scalar":
+                value = int(value)
+            else:
+                value = np.asarray(value, dtype=np.int64).copy()
+            kwargs[key] = value
+        proc = cls(shape=lava_shape(shape), name=name, **kwargs)
+        for port in self._synapse_outputs(pred):
+            port.connect(proc.a_in)
+        self.processes[name] = [proc]
+        if type(node).EVENTS is not None:
+            self.out_port[name] = proc.s_out
+
+    def _connect_recurrent(self, synapse: str) -> None:
+        """Sends a synapse on a recurrent edge into its target's ``r_in`` (the target comes
+        first in the order: the synapse reads it)."""
+        for src, dst in self.net.recurrent_edges:
+            if src == synapse:
+                for port in self._synapse_outputs(src):
+                    port.connect(self.processes[dst][0].r_in)
 
 
 def build_lava_graph(net: IntNetwork, frames: np.ndarray) -> LavaGraph:

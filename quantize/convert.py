@@ -339,7 +339,8 @@ def quantize_readout(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray, *,
         saturated, dv, alpha, bias_exp=None,
         thresholds={"vth_early": vth_early, "vth_mean": vth_mean}, threshold_rel_error=None)
     node = LIReadout(n_classes=int(w_int.shape[0]), dv=dv, bias=bias_int,
-                     vth_early=vth_early, vth_mean=vth_mean)
+                     vth_early=vth_early, vth_mean=vth_mean,
+                     early_on=int(early_threshold is not None), mean_on=int(mean_threshold is not None))
     return w_int, node, report
 
 
@@ -505,8 +506,8 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     equal the model's input ``(in_channels, *config.input_size)``, and its ``max_count`` (the
     largest count per pixel and step) is the first conv's graded input range.
     ``early_threshold`` / ``mean_threshold`` are user-chosen trigger levels of the
-    early-recognition readout in float membrane units (``None``: the largest representable
-    level, so the trigger is off). ``weight_bits`` (2..8, default 8) is the signed weight
+    early-recognition readout in float membrane units (``None``: the trigger is off,
+    ``early_on`` / ``mean_on`` = 0, and its level is the largest representable one). ``weight_bits`` (2..8, default 8) is the signed weight
     mantissa width of every synapse layer, readout included; ``weight_percentile`` (0, 100]
     picks the |weight| that maps to the largest mantissa ``2^(b−1) − 1`` (127 at 8 bits; see
     the module docstring). ``provenance`` goes into ``metadata``, with ``quantization``

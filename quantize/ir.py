@@ -17,14 +17,14 @@ Conventions (the reference's; ``deploy/`` translates them to Lava's):
   ``PyConvModelFixed`` / ``PyDenseModelBitAcc`` do; :meth:`IntNetwork.latency` gives each
   node's delay from the input, and the inputs of a :class:`Concat` must have equal
   latency.
-* Neuron arithmetic is that of Lava's ``PyLifModelBitAcc`` (``docs/fixed-point.md``):
+* Neuron arithmetic is that of Lava's ``PyLifModelBitAcc`` (``docs/artifact-format.md``):
   24-bit states, 12-bit decays applied as ``sign(x)·((|x|·(4096 − d)) >> 12)``, synaptic
   input added as ``a_in << 6``, threshold compared as ``v > vth << 6``.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
-from typing import Union
+from typing import ClassVar, Union
 
 import numpy as np
 
@@ -40,8 +40,108 @@ VTH_SHIFT = 6            # threshold is compared as vth << 6
 DECAY_SHIFT = 12         # decays are in units of 2**-12
 
 
+#: The state range of Lava's 24-bit signed states, ``±(2²³ − 1)`` (Lava's voltage limits).
+STATE_MAX = (1 << (STATE_BITS - 1)) - 1
+#: The largest event payload a graded message may carry (Lava's graded spikes: 24 bits).
+PAYLOAD_BITS_MAX = 24
+
+
+# --- declared semantics -------------------------------------------------------------------
+#
+# Every node type declares, in its own class and nowhere else, what the generic machinery
+# (validation, the artifact, parameter counts, the reference's traces, the Lava probes)
+# needs: its fields, with the integer range and the role of every parameter as field
+# metadata (:func:`param`); how many inputs it takes (``ARITY``); whether it delays by a
+# step (``DELAY``); the variables it records per step (``TRACE``: the reference's trace
+# keys and, one for one, the names of the Lava Vars/OutPorts that hold them); and its output
+# shape given its input shapes (:meth:`output_shape`), which is also its shape check.
+
+#: Roles of a parameter field; ``weight``, ``bias`` and ``decay`` are what the chip stores
+#: per synapse or neuron and what parameter counts count.
+ROLES = ("weight", "bias", "decay", "threshold", "exponent", "table", "config")
+COUNTED_ROLES = ("weight", "bias", "decay")
+
+
+def param(role: str, lo: int, hi: int, per: str = "scalar", default=None):
+    """A parameter field: integers in ``[lo, hi]``; ``per`` says which shapes it may have:
+    ``"scalar"`` (a Python int), ``"channel"`` (a scalar, one value per channel ``(C,)`` of a
+    ``(C, H, W)`` layer, or one per neuron), ``"unit"`` (exactly one per unit, ``(n,)``),
+    ``"table"`` (a 1-D table), ``"any"`` (a weight tensor; its shape is the node's own check)."""
+    if role not in ROLES:
+        raise ValueError(f"unknown parameter role {role!r}")
+    meta = {"role": role, "lo": int(lo), "hi": int(hi), "per": per}
+    if default is None:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def signed(bits: int) -> tuple[int, int]:
+    """``[−2^(bits−1), 2^(bits−1) − 1]``."""
+    return -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+
+
+def unsigned(bits: int) -> tuple[int, int]:
+    """``[0, 2^bits − 1]``."""
+    return 0, (1 << bits) - 1
+
+
+def parameter_fields(cls_or_node) -> dict[str, dict]:
+    """``{field name: its param metadata}`` of a node type, in field order."""
+    return {f.name: dict(f.metadata) for f in fields(cls_or_node) if "role" in f.metadata}
+
+
+class NodeBase:
+    """What every node type declares (class attributes) and what follows from it."""
+    #: Forward inputs: an int, or None for "one or more" (Concat).
+    ARITY: ClassVar[int | None] = 1
+    #: Steps of delay from its input to its output (1 for every synapse: Lava's send-then-compute).
+    DELAY: ClassVar[int] = 0
+    #: Per-step variables in a trace; the same names as the Lava Vars/OutPorts that hold them.
+    TRACE: ClassVar[tuple[str, ...]] = ()
+    #: The trace variable holding the node's output events (spikes or graded payloads), if any.
+    EVENTS: ClassVar[str | None] = None
+    #: Whether the node takes one recurrent input (an edge in ``IntNetwork.recurrent_edges``).
+    RECURRENT_INPUT: ClassVar[bool] = False
+
+    def output_shape(self, name: str, inputs: list[tuple[int, ...]]) -> tuple[int, ...]:
+        raise NotImplementedError
+
+    def n_units(self) -> int | None:
+        """Units a ``"unit"`` parameter has one value for (None: no such parameters)."""
+        return None
+
+    def check_recurrent_shape(self, name: str, shape: tuple[int, ...]) -> None:
+        """Checks the shape its recurrent input delivers (types with ``RECURRENT_INPUT``)."""
+        raise ValueError(f"node {name!r} ({type(self).__name__}) takes no recurrent input")
+
+    def parameter_count(self) -> int:
+        """Stored integers of the counted roles (weights, biases, decays)."""
+        return int(sum(np.size(getattr(self, n)) for n, m in parameter_fields(self).items()
+                       if m["role"] in COUNTED_ROLES))
+
+    def check_parameters(self, name: str, shape: tuple[int, ...] | None = None) -> None:
+        """Every parameter within its range and of an allowed shape; ValueError names it."""
+        for key, meta in parameter_fields(self).items():
+            value = getattr(self, key)
+            arr = np.asarray(value)
+            per = meta["per"]
+            if per == "scalar" and arr.ndim != 0:
+                raise ValueError(f"node {name!r}: {key} must be a scalar, has shape {arr.shape}")
+            if per == "unit" and arr.shape != (self.n_units(),):
+                raise ValueError(f"node {name!r}: {key} has shape {arr.shape}, expected "
+                                 f"({self.n_units()},)")
+            if per == "table" and (arr.ndim != 1 or arr.size < 2):
+                raise ValueError(f"node {name!r}: {key} must be a 1-D table of at least 2 "
+                                 f"entries, has shape {arr.shape}")
+            if per == "channel" and shape is not None and arr.ndim and \
+                    arr.shape not in (tuple(shape), tuple(shape[:1])):
+                raise ValueError(f"node {name!r}: {key} shape {arr.shape} fits neither "
+                                 f"{tuple(shape)} nor per-channel {tuple(shape[:1])}")
+            _in_range(name, key, value, meta["lo"], meta["hi"])
+
+
 @dataclass
-class Input:
+class Input(NodeBase):
     """Event-count frames entering the network: ``(C, H, W)`` = ``(2, H, W)`` per step.
 
     ``max_count`` bounds a pixel's count per step (larger counts are clipped by the
@@ -49,10 +149,16 @@ class Input:
     """
     shape: tuple[int, int, int]
     max_count: int
+    ARITY: ClassVar = 0
+    TRACE: ClassVar = ("s",)
+    EVENTS: ClassVar = "s"
+
+    def output_shape(self, name, inputs):
+        return tuple(self.shape)
 
 
 @dataclass
-class Conv:
+class Conv(NodeBase):
     """2-D convolution: ``a[o] = sum_{i,ky,kx} weight[o,i,ky,kx] · s[i, y·stride+ky−pad, ...]``.
 
     ``weight``: int, ``(out, in, kh, kw)``, each in [-128, 127] (8-bit mantissa). No
@@ -62,38 +168,61 @@ class Conv:
     the quantizer keeps sums inside 24 bits so that the wrap never fires in practice.
     ``in_shape``/``out_shape``: ``(C, H, W)``.
     """
-    weight: np.ndarray
+    weight: np.ndarray = param("weight", *signed(WEIGHT_BITS), per="any")
     stride: tuple[int, int]
     padding: tuple[int, int]
     in_shape: tuple[int, int, int]
     out_shape: tuple[int, int, int]
+    DELAY: ClassVar = 1
+    TRACE: ClassVar = ("a",)
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], tuple(self.in_shape))
+        _expect(name, "weight", self.weight.shape[:2], (self.out_shape[0], self.in_shape[0]))
+        return tuple(self.out_shape)
 
 
 @dataclass
-class Dense:
+class Dense(NodeBase):
     """Fully connected synapses: ``a = (weight @ s) << weight_exp`` (``>>`` if negative).
 
     ``weight``: int, ``(out, in)``, each in [-128, 127]. ``num_message_bits``: 0 for binary
     input spikes, > 0 for graded (integer-payload) input.
     """
-    weight: np.ndarray
-    weight_exp: int = 0
-    num_message_bits: int = 0
+    weight: np.ndarray = param("weight", *signed(WEIGHT_BITS), per="any")
+    weight_exp: int = param("exponent", -23, 23, default=0)
+    num_message_bits: int = param("config", 0, PAYLOAD_BITS_MAX, default=0)
+    DELAY: ClassVar = 1
+    TRACE: ClassVar = ("a",)
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input width", inputs[0], (self.weight.shape[1],))
+        return (self.weight.shape[0],)
 
 
 @dataclass
-class Flatten:
+class Flatten(NodeBase):
     """``(C, H, W)`` -> ``(C·H·W,)`` in C order (channel slowest). Pure wiring, no delay."""
     in_shape: tuple[int, int, int]
 
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], tuple(self.in_shape))
+        return (int(np.prod(self.in_shape)),)
+
 
 @dataclass
-class Concat:
+class Concat(NodeBase):
     """Concatenates 1-D inputs in the order of the edges into this node. Pure wiring."""
+    ARITY: ClassVar = None
+
+    def output_shape(self, name, inputs):
+        if any(len(s) != 1 for s in inputs):
+            raise ValueError(f"concat {name!r} needs flat inputs, got {inputs}")
+        return (sum(s[0] for s in inputs),)
 
 
 @dataclass
-class LIF:
+class LIF(NodeBase):
     """Lava's stock LIF (``PyLifModelBitAcc``), one process per layer; PLIF maps onto it.
 
     Per step, with ``a`` the synaptic input (signed integer)::
@@ -107,48 +236,87 @@ class LIF:
     ``shape``: ``(C, H, W)`` or ``(N,)``. PLIF uses ``du = 4095`` (u = this step's input).
     """
     shape: tuple[int, ...]
-    du: int
-    dv: int
-    vth: int
-    bias_mant: np.ndarray
-    bias_exp: int = 0
+    du: int = param("decay", *unsigned(DECAY_BITS))
+    dv: int = param("decay", *unsigned(DECAY_BITS))
+    vth: int = param("threshold", *unsigned(VTH_BITS))
+    bias_mant: np.ndarray = param("bias", *signed(BIAS_MANT_BITS), per="channel")
+    bias_exp: int = param("exponent", *unsigned(BIAS_EXP_BITS), default=0)
+    TRACE: ClassVar = ("u", "v", "s")
+    EVENTS: ClassVar = "s"
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], tuple(self.shape))
+        return tuple(self.shape)
 
 
 @dataclass
-class LIReadout:
+class LIReadout(NodeBase):
     """Per-class-decay leaky integrator with the early-recognition accumulators.
 
     Per step, for class ``c`` (integers; states signed 24-bit unless noted)::
 
         v_c = clip(sign(v_c)·((|v_c|·(4096 − dv_c)) >> 12) + (a_c << 6) + bias_c, ±(2²³−1))
         S_c = S_c + v_c                         (64-bit running sum; mean = S_c / t)
-        early_c = v_c > (vth_early << 6)        (fast, approximate trigger)
-        mean_c  = S_c > vth_mean · t            (slow, accurate trigger; t = steps so far,
-                                                 kept as a second accumulator M += vth_mean)
+        M   = M + vth_mean                      (= vth_mean · t, t = steps so far)
+        early_c = early_on and v_c > (vth_early << 6)   (fast, approximate trigger)
+        mean_c  = mean_on and S_c > M                   (slow, accurate trigger)
 
     ``dv``: ``(n_classes,)`` 12-bit. ``bias``: ``(n_classes,)``, already scaled (fits 24
-    bits). ``vth_early`` (17-bit) and ``vth_mean`` (24-bit): thresholds in state units.
-    The mean-membrane prediction at step t is ``argmax_c S_c``.
+    bits). ``vth_early`` (17-bit) and ``vth_mean`` (23-bit unsigned): thresholds in state
+    units. ``early_on`` / ``mean_on`` (0 or 1) switch a trigger off entirely: a trigger
+    level alone cannot, since a saturated membrane (2²³ − 1) exceeds every 17-bit
+    ``vth_early << 6``. The mean-membrane prediction at step t is ``argmax_c S_c``.
     """
     n_classes: int
-    dv: np.ndarray
-    bias: np.ndarray
-    vth_early: int
-    vth_mean: int
+    dv: np.ndarray = param("decay", *unsigned(DECAY_BITS), per="unit")
+    bias: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="unit")
+    vth_early: int = param("threshold", *unsigned(VTH_BITS))
+    vth_mean: int = param("threshold", 0, STATE_MAX)
+    early_on: int = param("config", 0, 1, default=1)
+    mean_on: int = param("config", 0, 1, default=1)
+    TRACE: ClassVar = ("v", "S", "early", "mean")
+
+    def n_units(self):
+        return int(self.n_classes)
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], (self.n_classes,))
+        return (self.n_classes,)
 
 
 Node = Union[Input, Conv, Dense, Flatten, Concat, LIF, LIReadout]
-NODE_TYPES: dict[str, type] = {t.__name__: t for t in (Input, Conv, Dense, Flatten, Concat, LIF, LIReadout)}
-SYNAPSES = (Conv, Dense)
+NODE_TYPES: dict[str, type] = {}
+SYNAPSES: tuple[type, ...] = ()
+
+
+def register_node_type(cls: type) -> type:
+    """Adds a node type to :data:`NODE_TYPES` (the artifact reads types by name) and, if it
+    delays, to :data:`SYNAPSES`. Node types defined outside this module register themselves."""
+    global SYNAPSES
+    if not issubclass(cls, NodeBase):
+        raise TypeError(f"{cls.__name__} is not a NodeBase")
+    NODE_TYPES[cls.__name__] = cls
+    if cls.DELAY and cls not in SYNAPSES:
+        SYNAPSES = SYNAPSES + (cls,)
+    return cls
+
+
+for _cls in (Input, Conv, Dense, Flatten, Concat, LIF, LIReadout):
+    register_node_type(_cls)
 
 
 @dataclass
 class IntNetwork:
     """An integer network: named nodes, directed edges, and what a deployment needs to know.
 
-    ``scales`` maps a neuron node's name to the float→integer factor of its state
-    (``v_int ≈ scale · v_float``), kept for reports and debugging only; interpreters never
-    read it.
+    ``edges``: the forward graph, a DAG of ``(source, target)``; the order of the edges into a
+    :class:`Concat` is the order of concatenation. ``recurrent_edges``: edges that close a
+    cycle, ``(source, target)`` with ``source`` a synapse node that reads (through forward
+    edges) the output of ``target``: ``target`` receives at step t what that synapse sent at
+    step t, which its one-step delay computed from step t − 1 (an EGRU's own events feed
+    its gates one step later). ``scales`` maps a neuron node's name to the float→integer
+    factor of its state (``v_int ≈ scale · v_float``), kept for reports and debugging only;
+    interpreters never read it.
     """
     nodes: dict[str, Node]
     edges: list[tuple[str, str]]
@@ -157,13 +325,20 @@ class IntNetwork:
     encoding: dict = field(default_factory=dict)
     scales: dict[str, float] = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
+    recurrent_edges: list[tuple[str, str]] = field(default_factory=list)
 
     # --- graph queries -------------------------------------------------------------
     def predecessors(self, name: str) -> list[str]:
+        """Forward inputs of ``name``, in edge order."""
         return [s for s, t in self.edges if t == name]
 
     def successors(self, name: str) -> list[str]:
         return [t for s, t in self.edges if s == name]
+
+    def recurrent_input(self, name: str) -> str | None:
+        """The synapse node feeding ``name`` through a recurrent edge, if any."""
+        found = [s for s, t in self.recurrent_edges if t == name]
+        return found[0] if found else None
 
     @property
     def input_name(self) -> str:
@@ -176,7 +351,8 @@ class IntNetwork:
         return name
 
     def topological_order(self) -> list[str]:
-        """Node names, every node after all of its predecessors (stable w.r.t. insertion)."""
+        """Node names, every node after all of its forward predecessors (stable w.r.t.
+        insertion); recurrent edges are not part of the order."""
         indegree = {n: 0 for n in self.nodes}
         for _, t in self.edges:
             indegree[t] += 1
@@ -189,21 +365,22 @@ class IntNetwork:
                 if indegree[t] == 0:
                     ready.append(t)
         if len(order) != len(self.nodes):
-            raise ValueError("the integer network has a cycle")
+            raise ValueError("the integer network has a cycle in its forward edges "
+                             "(a cycle must be closed by a recurrent edge)")
         return order
 
     def latency(self) -> dict[str, int]:
-        """Steps of delay from the input to each node's output (one per synapse node)."""
+        """Steps of delay from the input to each node's output (``DELAY`` per node)."""
         lat: dict[str, int] = {}
         for n in self.topological_order():
             preds = self.predecessors(n)
             base = max((lat[p] for p in preds), default=0)
-            lat[n] = base + (1 if isinstance(self.nodes[n], SYNAPSES) else 0)
+            lat[n] = base + type(self.nodes[n]).DELAY
         return lat
 
     def validate(self) -> None:
         """Checks structure and integer ranges; raises ValueError naming the offending node."""
-        for s, t in self.edges:
+        for s, t in list(self.edges) + list(self.recurrent_edges):
             for n in (s, t):
                 if n not in self.nodes:
                     raise ValueError(f"edge ({s!r}, {t!r}) names unknown node {n!r}")
@@ -211,62 +388,64 @@ class IntNetwork:
         lat = self.latency()
         for name, node in self.nodes.items():
             preds = self.predecessors(name)
-            if isinstance(node, Input):
-                if preds:
-                    raise ValueError(f"input node {name!r} has predecessors")
-                continue
-            if not preds:
+            arity = type(node).ARITY
+            if arity == 0 and preds:
+                raise ValueError(f"input node {name!r} has predecessors")
+            if arity != 0 and not preds:
                 raise ValueError(f"node {name!r} has no input")
-            if isinstance(node, Concat):
+            if arity is None:
                 if len({lat[p] for p in preds}) != 1:
                     raise ValueError(f"concat {name!r} joins streams of different latency "
                                      f"{[lat[p] for p in preds]}")
-            elif len(preds) != 1:
+            elif len(preds) != arity:
                 raise ValueError(f"node {name!r} of type {type(node).__name__} has {len(preds)} inputs")
-            _check_ranges(name, node)
-        self._check_shapes()
+        self._check_recurrent()
+        shapes = self.output_shapes()
+        for name, node in self.nodes.items():
+            preds = self.predecessors(name)
+            node.check_parameters(name, shapes[preds[0]] if preds else None)
+        if len(self.class_names) != self.nodes[self.output_name].n_classes:
+            raise ValueError(f"{len(self.class_names)} class names for "
+                             f"{self.nodes[self.output_name].n_classes} readout classes")
+
+    def _check_recurrent(self) -> None:
+        seen = set()
+        for src, dst in self.recurrent_edges:
+            if not type(self.nodes[dst]).RECURRENT_INPUT:
+                raise ValueError(f"recurrent edge ({src!r}, {dst!r}): {type(self.nodes[dst]).__name__} "
+                                 f"takes no recurrent input")
+            if dst in seen:
+                raise ValueError(f"node {dst!r} has more than one recurrent input")
+            seen.add(dst)
+            if not type(self.nodes[src]).DELAY:
+                raise ValueError(f"recurrent edge ({src!r}, {dst!r}) must start at a synapse "
+                                 f"(its one-step delay makes the cycle causal)")
+            if dst not in self._ancestors(src):
+                raise ValueError(f"recurrent edge ({src!r}, {dst!r}) closes no cycle: {src!r} "
+                                 f"does not read {dst!r}")
+
+    def _ancestors(self, name: str) -> set[str]:
+        out, todo = set(), [name]
+        while todo:
+            for p in self.predecessors(todo.pop()):
+                if p not in out:
+                    out.add(p)
+                    todo.append(p)
+        return out
 
     def output_shapes(self) -> dict[str, tuple[int, ...]]:
         """Each node's output shape, derived from the graph (raises ValueError on a mismatch)."""
         out: dict[str, tuple[int, ...]] = {}
         for name in self.topological_order():
-            node = self.nodes[name]
             ins = [out[p] for p in self.predecessors(name)]
-            if isinstance(node, Input):
-                out[name] = tuple(node.shape)
-            elif isinstance(node, Conv):
-                _expect(name, "input", ins[0], tuple(node.in_shape))
-                _expect(name, "weight", node.weight.shape[:2], (node.out_shape[0], node.in_shape[0]))
-                out[name] = tuple(node.out_shape)
-            elif isinstance(node, Dense):
-                _expect(name, "input width", ins[0], (node.weight.shape[1],))
-                out[name] = (node.weight.shape[0],)
-            elif isinstance(node, Flatten):
-                _expect(name, "input", ins[0], tuple(node.in_shape))
-                out[name] = (int(np.prod(node.in_shape)),)
-            elif isinstance(node, Concat):
-                if any(len(s) != 1 for s in ins):
-                    raise ValueError(f"concat {name!r} needs flat inputs, got {ins}")
-                out[name] = (sum(s[0] for s in ins),)
-            elif isinstance(node, LIF):
-                _expect(name, "input", ins[0], tuple(node.shape))
-                bias = np.asarray(node.bias_mant)
-                if bias.size != 1 and bias.shape not in (tuple(node.shape), tuple(node.shape[:1])):
-                    raise ValueError(f"node {name!r}: bias_mant shape {bias.shape} fits neither "
-                                     f"{tuple(node.shape)} nor per-channel {tuple(node.shape[:1])}")
-                out[name] = tuple(node.shape)
-            elif isinstance(node, LIReadout):
-                _expect(name, "input", ins[0], (node.n_classes,))
-                _expect(name, "dv", np.shape(node.dv), (node.n_classes,))
-                _expect(name, "bias", np.shape(node.bias), (node.n_classes,))
-                out[name] = (node.n_classes,)
+            out[name] = tuple(self.nodes[name].output_shape(name, ins))
+        for src, dst in self.recurrent_edges:
+            self.nodes[dst].check_recurrent_shape(dst, out[src])
         return out
 
-    def _check_shapes(self) -> None:
-        self.output_shapes()
-        if len(self.class_names) != self.nodes[self.output_name].n_classes:
-            raise ValueError(f"{len(self.class_names)} class names for "
-                             f"{self.nodes[self.output_name].n_classes} readout classes")
+    def parameter_count(self) -> int:
+        """Integer parameters the network stores: weights, biases and decays."""
+        return sum(node.parameter_count() for node in self.nodes.values())
 
 
 def _expect(name: str, what: str, got, want) -> None:
@@ -279,26 +458,6 @@ def _in_range(name: str, what: str, value, lo: int, hi: int) -> None:
     if arr.size and (arr.min() < lo or arr.max() > hi):
         raise ValueError(f"node {name!r}: {what} outside [{lo}, {hi}] "
                          f"(min {arr.min()}, max {arr.max()})")
-
-
-def _check_ranges(name: str, node: Node) -> None:
-    w_lo, w_hi = -(2 ** (WEIGHT_BITS - 1)), 2 ** (WEIGHT_BITS - 1) - 1
-    d_hi = 2 ** DECAY_BITS - 1
-    s_hi = 2 ** (STATE_BITS - 1) - 1
-    if isinstance(node, (Conv, Dense)):
-        _in_range(name, "weight", node.weight, w_lo, w_hi)
-    if isinstance(node, LIF):
-        _in_range(name, "du", node.du, 0, d_hi)
-        _in_range(name, "dv", node.dv, 0, d_hi)
-        _in_range(name, "vth", node.vth, 0, 2 ** VTH_BITS - 1)
-        _in_range(name, "bias_mant", node.bias_mant,
-                  -(2 ** (BIAS_MANT_BITS - 1)), 2 ** (BIAS_MANT_BITS - 1) - 1)
-        _in_range(name, "bias_exp", node.bias_exp, 0, 2 ** BIAS_EXP_BITS - 1)
-    if isinstance(node, LIReadout):
-        _in_range(name, "dv", node.dv, 0, d_hi)
-        _in_range(name, "bias", node.bias, -s_hi, s_hi)
-        _in_range(name, "vth_early", node.vth_early, 0, 2 ** VTH_BITS - 1)
-        _in_range(name, "vth_mean", node.vth_mean, 0, s_hi)
 
 
 def node_fields(node: Node) -> dict:

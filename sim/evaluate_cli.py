@@ -81,17 +81,9 @@ def load_network(model: Path):
 
 
 def network_parameters(net) -> int:
-    """Integer parameters of a network: weights, biases and decays (what the chip stores)."""
-    from eevact.quantize.ir import Conv, Dense, LIF, LIReadout
-    total = 0
-    for node in net.nodes.values():
-        if isinstance(node, (Conv, Dense)):
-            total += node.weight.size
-        elif isinstance(node, LIF):
-            total += node.bias_mant.size + 2  # per-channel bias + the layer's du, dv
-        elif isinstance(node, LIReadout):
-            total += node.dv.size + node.bias.size
-    return int(total)
+    """Integer parameters of a network: weights, biases and decays (what the chip stores;
+    :meth:`eevact.quantize.ir.IntNetwork.parameter_count`)."""
+    return int(net.parameter_count())
 
 
 def open_test_split(net, data_dir: Path, data_format: str = "folder", source: str | Path | None = None):

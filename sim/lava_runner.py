@@ -51,8 +51,8 @@ from lava.proc.io.extractor import Extractor, PyLoihiExtractorModel, VarWire
 
 from eevact.deploy.graph import LavaGraph, build_lava_graph
 from eevact.errors import InputError
-from eevact.quantize.ir import Conv, Dense, Input, IntNetwork, LIF, LIReadout
-from eevact.sim.reference import TRACE_VARS, wrap_int32
+from eevact.quantize.ir import IntNetwork, LIReadout
+from eevact.sim.reference import trace_vars, wrap_int32
 
 #: Seconds between two looks at the simulator's processes while a run is in flight.
 POLL_S = 0.005
@@ -148,7 +148,7 @@ def run_graph(graph: LavaGraph, *, record: bool = True) -> LavaRun:
 
     trace = _to_trace(graph, probes)
     readout_name = graph.net.output_name
-    readout = {k: trace[readout_name][k] for k in TRACE_VARS[LIReadout]}
+    readout = {k: trace[readout_name][k] for k in trace_vars(LIReadout)}
     return LavaRun(readout=readout, trace=trace if record else None, steps=graph.steps,
                    run_s=run_s, steps_per_s=graph.steps / max(run_s, 1e-9),
                    wall_s=time.perf_counter() - t0, probed=sorted(probes))
@@ -157,21 +157,25 @@ def run_graph(graph: LavaGraph, *, record: bool = True) -> LavaRun:
 # --- probes ----------------------------------------------------------------------------
 
 def _targets(graph: LavaGraph, name: str) -> dict[str, list]:
-    """The Lava Vars/OutPorts holding each trace variable (``TRACE_VARS``) of ``name``."""
+    """The Lava Vars/OutPorts holding each trace variable of ``name`` (its node type's
+    ``TRACE``): on every process that implements the node, the Var of that name or else the
+    OutPort ``<var>_out``, the naming every process of this graph follows (Lava's own LIF:
+    ``u``, ``v``, ``s_out``; Dense and Conv: ``a_out``; RingBuffer: ``s_out``)."""
     node, procs = graph.net.nodes[name], graph.processes.get(name, [])
-    if isinstance(node, Input):
-        found = {"s": [procs[0].s_out]}
-    elif isinstance(node, (Conv, Dense)):
-        found = {"a": [p.a_out for p in procs]}
-    elif isinstance(node, LIF):
-        (lif,) = procs
-        found = {"u": [lif.u], "v": [lif.v], "s": [lif.s_out]}
-    elif isinstance(node, LIReadout):
-        (ro,) = procs
-        found = {"v": [ro.v], "S": [ro.S], "early": [ro.early_out], "mean": [ro.mean_out]}
-    else:
-        found = {}  # wiring: nothing of its own to record
-    return {var: found[var] for var in TRACE_VARS.get(type(node), ())}
+    found = {}
+    for var in trace_vars(type(node)):
+        targets = []
+        for proc in procs:
+            target = getattr(proc, var, None)
+            if not isinstance(target, Var):
+                target = getattr(proc, f"{var}_out", None)
+            if target is None:
+                raise LavaRunError(f"node {name!r}: its Lava process {type(proc).__name__} has "
+                                   f"neither a Var {var!r} nor an OutPort {var}_out")
+            targets.append(target)
+        if targets:
+            found[var] = targets
+    return found
 
 
 class _Probe:

@@ -218,11 +218,14 @@ class ReadoutState:
 @dataclass(frozen=True)
 class ReadoutConstants:
     """``keep = 4096 − dv`` (int64 ``(n,)``, 12-bit ``dv``), ``bias`` (int64 ``(n,)``,
-    24-bit), ``vth_early << 6`` (17-bit → 23-bit), ``vth_mean`` (24-bit)."""
+    24-bit), ``vth_early << 6`` (17-bit → 23-bit), ``vth_mean`` (24-bit), and whether each
+    trigger is on."""
     keep: torch.Tensor
     bias: torch.Tensor
     vth_early: int
     vth_mean: int
+    early_on: bool = True
+    mean_on: bool = True
 
     @classmethod
     def of(cls, p: LIReadout) -> "ReadoutConstants":
@@ -231,7 +234,8 @@ class ReadoutConstants:
         if keep.numel() != n or bias.numel() != n:
             raise InputError(f"LIReadout dv/bias have {keep.numel()}/{bias.numel()} entries, "
                              f"expected n_classes = {n}")
-        return cls(keep, bias, int(p.vth_early) << VTH_SHIFT, int(p.vth_mean))
+        return cls(keep, bias, int(p.vth_early) << VTH_SHIFT, int(p.vth_mean),
+                   bool(p.early_on), bool(p.mean_on))
 
 
 def li_readout_step(a: torch.Tensor, state: ReadoutState, p: LIReadout,
@@ -244,8 +248,8 @@ def li_readout_step(a: torch.Tensor, state: ReadoutState, p: LIReadout,
         v' = clip(sign(v)·((|v|·(4096 − dv_c)) >> 12) + (a << 6) + bias_c, −(2²³−1), 2²³−1)
         S' = S + v'            (64-bit; S'/t is the running mean of v)
         M' = M + vth_mean      (= vth_mean·t without a multiply; 24-bit vth_mean)
-        early = v' > (vth_early << 6)     (17-bit vth_early)
-        mean  = S' > M'
+        early = early_on and v' > (vth_early << 6)     (17-bit vth_early)
+        mean  = mean_on and S' > M'
 
     ``dv_c`` 12-bit per class, ``bias_c`` already scaled (24-bit). No spike, no reset.
     Returns ``early`` and ``mean`` as int64 0/1 and the new state.
@@ -254,7 +258,9 @@ def li_readout_step(a: torch.Tensor, state: ReadoutState, p: LIReadout,
     v = (decay(state.v, c.keep) + (a << ACT_SHIFT) + c.bias).clamp_(-V_LIMIT, V_LIMIT)
     S = state.S + v
     M = state.M + c.vth_mean
-    return (v > c.vth_early).to(torch.int64), (S > M).to(torch.int64), ReadoutState(v, S, M)
+    early = (v > c.vth_early) if c.early_on else torch.zeros_like(v, dtype=torch.bool)
+    mean = (S > M) if c.mean_on else torch.zeros_like(v, dtype=torch.bool)
+    return early.to(torch.int64), mean.to(torch.int64), ReadoutState(v, S, M)
 
 
 # --- synapses ----------------------------------------------------------------------------
@@ -367,6 +373,9 @@ class _DenseOp:
         self.row_l1 = int(w.abs().sum(dim=1).max()) if w.numel() else 0
         self.exp = int(p.weight_exp)
         self.graded = int(p.num_message_bits) > 0
+        # Lava stores a mixed-sign matrix as 2·w with weight_exp − 1 (8-bit weights, the sign
+        # sharing the field; eevact.deploy.graph.lava_dense_weights)
+        self.doubled = bool((w > 0).any() and (w < 0).any())
 
     def _apply(self, xf: torch.Tensor) -> torch.Tensor:
         return xf @ (self.wt32 if xf.dtype == torch.float32 else self.wt64)
@@ -383,19 +392,22 @@ class _DenseOp:
                            else np.right_shift(a_accum, -self.weight_exp))
 
         so binary input is ``x != 0``, a negative exponent is an arithmetic (floor, toward
-        −∞) shift, and the result is stored into the int32 ``a_out`` port. Lava's
-        ``clip_weights`` / ``truncate_weights`` leave IR weights ([-128, 127]) unchanged
-        only when the builder passes ``num_weight_bits = 9`` for mixed-sign weights (8
-        otherwise); the IR's weights are what is applied here.
+        −∞) shift, and the result is stored into the int32 ``a_out`` port. The builder
+        stores a mixed-sign matrix as ``2·w`` with ``weight_exp − 1`` (Loihi's 8-bit
+        field), so Lava's accumulator holds ``2·(w @ s)``: the same result after the shift,
+        except where the graded int32 product wraps, which is modelled here as Lava does it.
         """
         if not self.graded:
             x, x_max = (x != 0), 1
             if self.exp == 0 and self.row_l1 < (1 << 31):  # no shift, no int32 wrap possible
                 return exact_linear(x, self._apply, self.row_l1, 1, as_float)
         acc = exact_linear(x, self._apply, self.row_l1, x_max)
+        exp = self.exp
+        if self.doubled:
+            acc, exp = acc * 2, exp - 1
         if self.graded:
             acc = wrap_int32(acc)
-        acc = acc << self.exp if self.exp > 0 else acc >> -self.exp
+        acc = acc << exp if exp > 0 else acc >> -exp
         return wrap_int32(acc)
 
     def fanout(self) -> torch.Tensor:
@@ -462,11 +474,39 @@ def _check_shape(got, expected, what: str) -> None:
 
 # --- running a network ----------------------------------------------------------------------
 
-#: The variables each node type records in a trace (``docs/design.md``).
-TRACE_VARS: dict[type, tuple[str, ...]] = {
-    Input: ("s",), Conv: ("a",), Dense: ("a",), LIF: ("u", "v", "s"),
-    LIReadout: ("v", "S", "early", "mean"),
-}
+def trace_vars(node_type: type) -> tuple[str, ...]:
+    """The variables a node type records in a trace: its declared ``TRACE``
+    (:class:`eevact.quantize.ir.NodeBase`); the same names as its Lava Vars/OutPorts."""
+    return tuple(node_type.TRACE)
+
+
+@dataclass(frozen=True)
+class NeuronRule:
+    """How the reference runs one neuron node type (every node that is not wiring, a
+    synapse or the input): the integer rule written once in torch, behind four calls.
+
+    ``prepare(program, name, node) -> consts``: the node's parameters as the step uses them
+    (once per run; may record static facts on ``program``). ``zeros(node, batch) -> state``.
+    ``run(program, name, node, a, state, consts, record, recurrent) -> (out, recorded,
+    state)``: one chunk of steps, ``a`` the synaptic input ``(n, B, *shape)``, ``recurrent``
+    the operator of the synapse on the node's recurrent edge (None without one);
+    ``recorded`` holds the node's ``TRACE`` variables of the chunk (all of them when
+    ``record``; at least what the readout needs otherwise). ``output_bound``: a static
+    bound on ``max|out|`` (None: unknown), ``binary_output``: outputs only in {0, 1}.
+    """
+    prepare: Callable
+    zeros: Callable
+    run: Callable
+    output_bound: int | None = None
+    binary_output: bool = False
+
+
+#: Neuron node type -> its rule. A unit module adds its entry with :func:`register_rule`.
+NEURON_RULES: dict[type, NeuronRule] = {}
+
+
+def register_rule(node_type: type, rule: NeuronRule) -> None:
+    NEURON_RULES[node_type] = rule
 
 
 @dataclass
@@ -475,7 +515,7 @@ class ReferenceResult:
 
     ``readout``: the LIReadout's ``v``, ``S``, ``early``, ``mean``, int64 ``(T, B, n)``.
     ``trace``: with ``record=True``, ``{node: {var: int64 (T, B, *shape)}}`` in the IR's
-    layout (:data:`TRACE_VARS`), else None. ``synops``: per synapse node,
+    layout (each node type's declared ``TRACE``), else None. ``synops``: per synapse node,
     ``{"macs": (B,), "acs": (B,)}`` int64 counts over the whole run (NeuroBench style: a
     non-zero input element times a non-zero weight it meets is one op; ACs when the node's
     input can only hold values in {−1, 0, 1}, MACs otherwise; every input step the synapse
@@ -512,6 +552,7 @@ class _Program:
         self.input_max: dict[str, int | None] = {}
         self.a_bound: dict[str, int] = {}
         self.float_out: set[str] = set()  # synapses whose (non-recorded) output stays float
+        self.recurrent = {dst: src for src, dst in net.recurrent_edges}
         for name in self.order:
             self._prepare(name, net.nodes[name])
 
@@ -540,40 +581,27 @@ class _Program:
                                      f"(shape {self.feature_shape[p]})")
             shape = (sum(self.feature_shape[p][0] for p in preds),)
             binary = all(self.binary[p] for p in preds)
-        elif isinstance(node, LIF):
-            _check_shape(in_shape, node.shape, f"input of LIF {name!r}")
-            self.ops[name] = LIFConstants.of(node)
-            shape, binary = tuple(node.shape), True
-        elif isinstance(node, LIReadout):
-            _check_shape(in_shape, (int(node.n_classes),), f"input of readout {name!r}")
-            self.ops[name] = ReadoutConstants.of(node)
-            shape, binary = (int(node.n_classes),), False
+        elif type(node) in NEURON_RULES:
+            rule = NEURON_RULES[type(node)]
+            try:
+                shape = tuple(node.output_shape(name, [in_shape]))
+            except ValueError as exc:
+                raise InputError(str(exc)) from None
+            self.ops[name] = rule.prepare(self, name, node)
+            binary = rule.binary_output
         else:
             raise InputError(f"node {name!r} has unsupported type {type(node).__name__}")
         self.feature_shape[name], self.binary[name] = shape, binary
         # A static bound on max|output| where the node type gives one (saves a pass per synapse).
         if isinstance(node, Input):
             self.input_max[name] = int(node.max_count)
-        elif isinstance(node, LIF):
-            self.input_max[name] = 1
+        elif type(node) in NEURON_RULES:
+            self.input_max[name] = NEURON_RULES[type(node)].output_bound
         elif isinstance(node, (Flatten, Concat)):
             bounds = [self.input_max[p] for p in preds]
             self.input_max[name] = None if None in bounds else max(bounds)
         else:
             self.input_max[name] = None
-        # A static bound on the synaptic input of a neuron: row_l1 · max|synapse input|.
-        if isinstance(node, LIF) and isinstance(self.ops.get(preds[0]), (_ConvOp, _DenseOp)):
-            op = self.ops[preds[0]]
-            x_max = self.input_max[self.preds[preds[0]][0]]
-            if isinstance(op, _DenseOp):
-                x_max = x_max if op.graded else 1  # binary Dense sees s != 0
-            if x_max is not None and (isinstance(op, _ConvOp) or op.exp == 0):
-                self.a_bound[name] = op.row_l1 * x_max
-                consts = self.ops[name]
-                if consts.keep_u == 0 and (self.a_bound[name] << ACT_SHIFT) < MAX_UV \
-                        and self.consumers[preds[0]] == 1:
-                    # the LIF always takes the float64 path: its synapse may hand over floats
-                    self.float_out.add(preds[0])
 
     def chunk_steps(self, batch: int, T: int) -> int:
         widest = max(int(np.prod(s)) for s in self.feature_shape.values())
@@ -639,7 +667,7 @@ def _run_batch(program: _Program, frames: torch.Tensor, record: bool, steps: int
     max_count = int(net.nodes[program.input].max_count)
     carry: dict[str, object] = {}
     pieces: dict[str, dict[str, list[torch.Tensor]]] = {}
-    readout_vars = TRACE_VARS[LIReadout]
+    readout_vars = trace_vars(LIReadout)
     readout_pieces: dict[str, list[torch.Tensor]] = {k: [] for k in readout_vars}
     synops = ({n: torch.zeros(B, dtype=torch.int64) for n in program.fanouts}
               if count_synops else None)
@@ -654,8 +682,8 @@ def _run_batch(program: _Program, frames: torch.Tensor, record: bool, steps: int
             out, recorded = _run_node(program, name, node, ins, frames[t0:t1], max_count,
                                       carry, synops, record)
             values[name] = out
-            if record and type(node) in TRACE_VARS:
-                slot = pieces.setdefault(name, {k: [] for k in TRACE_VARS[type(node)]})
+            if record and trace_vars(type(node)):
+                slot = pieces.setdefault(name, {k: [] for k in trace_vars(type(node))})
                 for k, v in recorded.items():
                     slot[k].append(v)
             if name == program.output:
@@ -712,30 +740,68 @@ def _run_node(program: _Program, name: str, node, ins: list[torch.Tensor],
     if isinstance(node, Concat):
         return torch.cat(ins, dim=2), {}
     (a,) = ins
-    n_steps, batch = a.shape[:2]
-    if isinstance(node, LIF):
-        consts = program.ops[name]
-        state = carry.get(name) or LIFState.zeros(batch, tuple(node.shape))
-        in_range = _chunk_provably_in_range(a, state, consts, program.a_bound.get(name))
-        if in_range and not record:
-            s, carry[name] = lif_chunk_in_range(a, state, consts)
-            return s, {"s": s}
-        s = torch.empty_like(a)
-        u, v = (torch.empty_like(a), torch.empty_like(a)) if record else (None, None)
-        for t in range(n_steps):
-            s[t], state = lif_step(a[t], state, node, consts, in_range=in_range)
-            if record:
-                u[t], v[t] = state.u, state.v
-        carry[name] = state
-        return s, ({"u": u, "v": v, "s": s} if record else {"s": s})
-    consts = program.ops[name]
-    state = carry.get(name) or ReadoutState.zeros(batch, int(node.n_classes))
-    v, S, early, mean = (torch.empty_like(a) for _ in range(4))
+    rule = NEURON_RULES[type(node)]
+    state = carry.get(name)
+    if state is None:
+        state = rule.zeros(node, a.shape[1])
+    recurrent = program.recurrent.get(name)
+    out, recorded, carry[name] = rule.run(program, name, node, a, state, program.ops[name],
+                                          record or name == program.output,
+                                          None if recurrent is None else program.ops[recurrent])
+    return out, recorded
+
+
+# --- the rules of the two neuron types Lava has models for ---------------------------------
+
+def _lif_prepare(program: "_Program", name: str, node: LIF) -> LIFConstants:
+    """LIF constants, and the static bound on its synaptic input (``row_l1 · max|x|``) that
+    lets a chunk skip the range pass; a PLIF whose bound is in range takes float64 input
+    from its synapse (``program.float_out``)."""
+    consts = LIFConstants.of(node)
+    pred = program.preds[name][0]
+    op = program.ops.get(pred)
+    if isinstance(op, (_ConvOp, _DenseOp)):
+        x_max = program.input_max[program.preds[pred][0]]
+        if isinstance(op, _DenseOp):
+            x_max = x_max if op.graded else 1  # binary Dense sees s != 0
+        if x_max is not None and (isinstance(op, _ConvOp) or op.exp == 0):
+            program.a_bound[name] = op.row_l1 * x_max
+            if consts.keep_u == 0 and (program.a_bound[name] << ACT_SHIFT) < MAX_UV \
+                    and program.consumers[pred] == 1:
+                # the LIF always takes the float64 path: its synapse may hand over floats
+                program.float_out.add(pred)
+    return consts
+
+
+def _lif_run(program, name, node, a, state, consts, record, recurrent):
+    in_range = _chunk_provably_in_range(a, state, consts, program.a_bound.get(name))
+    if in_range and not record:
+        s, state = lif_chunk_in_range(a, state, consts)
+        return s, {"s": s}, state
+    n_steps = a.shape[0]
+    s = torch.empty_like(a)
+    u, v = (torch.empty_like(a), torch.empty_like(a)) if record else (None, None)
     for t in range(n_steps):
+        s[t], state = lif_step(a[t], state, node, consts, in_range=in_range)
+        if record:
+            u[t], v[t] = state.u, state.v
+    return s, ({"u": u, "v": v, "s": s} if record else {"s": s}), state
+
+
+def _readout_run(program, name, node, a, state, consts, record, recurrent):
+    v, S, early, mean = (torch.empty_like(a) for _ in range(4))
+    for t in range(a.shape[0]):
         early[t], mean[t], state = li_readout_step(a[t], state, node, consts)
         v[t], S[t] = state.v, state.S
-    carry[name] = state
-    return v, {"v": v, "S": S, "early": early, "mean": mean}
+    return v, {"v": v, "S": S, "early": early, "mean": mean}, state
+
+
+register_rule(LIF, NeuronRule(prepare=_lif_prepare,
+                              zeros=lambda node, batch: LIFState.zeros(batch, tuple(node.shape)),
+                              run=_lif_run, output_bound=1, binary_output=True))
+register_rule(LIReadout, NeuronRule(prepare=lambda program, name, node: ReadoutConstants.of(node),
+                                    zeros=lambda node, batch: ReadoutState.zeros(batch, int(node.n_classes)),
+                                    run=_readout_run))
 
 
 def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants

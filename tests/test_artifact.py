@@ -61,7 +61,7 @@ def test_round_trip_is_exact_field_by_field(artifact, quantized):
 def test_file_layout_matches_the_format_document(artifact, quantized):
     net, _ = quantized
     with h5py.File(artifact, "r") as f:
-        assert f.attrs["format"] == "eevact-ir" and int(f.attrs["format_version"]) == 1
+        assert f.attrs["format"] == "eevact-ir" and int(f.attrs["format_version"]) == 2
         assert int(f.attrs["dt_us"]) == 2000 and f.attrs["source_sha256"] == "ab" * 32
         assert f.attrs["created_by"] == "test" and f.attrs["tool_version"] == "0.1.0"
         conv = f["nodes/common.conv"]
@@ -71,8 +71,30 @@ def test_file_layout_matches_the_format_document(artifact, quantized):
         assert int(f["nodes/common.lif"].attrs["du"]) == 4095
         edges = f["edges"].asstr()[()]
         assert edges.shape == (len(net.edges), 2) and tuple(edges[0]) == ("input", "common.conv")
+        assert f["recurrent_edges"].shape in ((0,), (0, 2))  # a feed-forward network has none
+        assert int(f["nodes/readout.li"].attrs["early_on"]) == 1  # an early threshold was given
         assert list(f["meta/class_names"].asstr()[()]) == CLASSES
         assert json.loads(f["meta/scales"].asstr()[()]) == net.scales
+
+
+def test_version_1_files_still_load_with_their_old_meaning(artifact, quantized):
+    """A version 1 file (before recurrent edges and the readout's trigger switches) reads as
+    a network without recurrent edges whose triggers are on, as version 1 defined them."""
+    net, _ = quantized
+    with h5py.File(artifact, "a") as f:
+        f.attrs["format_version"] = np.int64(1)
+        del f["recurrent_edges"]
+        for key in ("early_on", "mean_on"):
+            del f["nodes/readout.li"].attrs[key]
+    back = read_artifact(artifact)
+    assert back.recurrent_edges == [] and back.edges == net.edges
+    assert back.nodes["readout.li"].early_on == 1 and back.nodes["readout.li"].mean_on == 1
+    with h5py.File(artifact, "a") as f:  # a version 2 file must have them
+        f.attrs["format_version"] = np.int64(2)
+        for key in ("early_on", "mean_on"):
+            f["nodes/readout.li"].attrs[key] = np.int64(1)
+    with pytest.raises(InputError, match="recurrent_edges"):
+        read_artifact(artifact)
 
 
 def _mutate(path, fn):

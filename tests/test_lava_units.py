@@ -59,6 +59,27 @@ def test_dense_lif_by_hand():
     assert _values(run, "input", "s") == x.tolist()
 
 
+def test_graded_mixed_sign_dense_with_negative_exponent_on_lava_by_hand():
+    """Odd mixed-sign mantissas and weight_exp -1 travel to Lava as 2m with weight_exp -2
+    (8-bit weights): the sums must be Σ m·x floored by 2, not Σ m·x with odd weights lost."""
+    w = np.array([[3, -1, 127], [-5, -128, 1]])
+    nodes = {"input": Input((1, 1, 3), max_count=3), "flat": Flatten((1, 1, 3)),
+             "dense": Dense(w, weight_exp=-1, num_message_bits=2),
+             "lif": LIF((2,), du=4095, dv=0, vth=100000, bias_mant=np.array([0, 0])),
+             **_tail(2)}
+    x = np.array([[1, 0, 2], [0, 3, 1], [3, 3, 3]]).reshape(3, 1, 1, 3)
+    run = run_lava(_net(nodes), x)
+    # W@x0 = [3 + 254, -5 + 2] = [257, -3] >> 1 = [128, -2]   (floor: -1.5 -> -2)
+    # W@x1 = [-3 + 127, -384 + 1] = [124, -383] >> 1 = [62, -192]
+    assert _values(run, "dense", "a") == [[0, 0], [128, -2], [62, -192]]
+    assert graph_dense(nodes)["dense"][0].weights.get().tolist() == (2 * w).tolist()
+
+
+def graph_dense(nodes):
+    from eevact.deploy.graph import build_lava_graph
+    return build_lava_graph(_net(nodes), np.zeros((1, 1, 1, 3), dtype=np.int64)).processes
+
+
 def test_conv_lif_by_hand():
     # Input (C=2, H=3, W=4) -> Conv 2x(2, kh=2, kw=3), stride 2, padding 1 -> (2, 2, 2).
     # Output (oy, ox) reads input (y, x) = (2·oy + ky - 1, 2·ox + kx - 1).
@@ -143,9 +164,23 @@ def test_readout_step_saturates_and_rounds_toward_zero():
     early, mean, v1, S, M = li_readout_step(
         a=np.array([-(2 ** 20), 0, 0]), v=v, S=np.array([0, 0, 0]), M=np.array([0]),
         dv=np.array([2048, 2048, 2048]), bias=np.array([0, 0, 0]),
-        vth_early=np.array([0]), vth_mean=np.array([1]))
+        vth_early=np.array([0]), vth_mean=np.array([1]), early_on=np.array([1]),
+        mean_on=np.array([1]))
     # -(2²³-1)·2048 >> 12 toward zero = -4194303; -4194303 - 2²⁶ clips at -(2²³-1)
     # 3·2048 >> 12 = 1; -3 -> -1 (toward zero, not -2)
     assert v1.tolist() == [-(2 ** 23 - 1), 1, -1]
     assert S.tolist() == v1.tolist() and M.tolist() == [1]
     assert early.tolist() == [False, True, False] and mean.tolist() == [False, False, False]
+
+
+def test_readout_triggers_switched_off_never_fire_even_saturated():
+    """A saturated membrane (2²³ − 1) is above every 17-bit ``vth_early << 6``: only the
+    switch can turn the early trigger off; with both off no event is sent."""
+    full = 2 ** 23 - 1
+    args = dict(a=np.array([2 ** 20, 2 ** 20]), v=np.array([full, full]), S=np.array([0, 0]),
+                M=np.array([0]), dv=np.array([0, 0]), bias=np.array([0, 0]),
+                vth_early=np.array([2 ** 17 - 1]), vth_mean=np.array([0]))
+    early, mean, v1, *_ = li_readout_step(**args, early_on=np.array([1]), mean_on=np.array([1]))
+    assert v1.tolist() == [full, full] and early.all() and mean.all()  # on: the level is passed
+    early, mean, v1, *_ = li_readout_step(**args, early_on=np.array([0]), mean_on=np.array([0]))
+    assert v1.tolist() == [full, full] and not early.any() and not mean.any()

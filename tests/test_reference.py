@@ -273,19 +273,26 @@ def test_dense_graded_negative_exponent_floors():
     np.testing.assert_array_equal(a[:, 0].numpy(), [[0, 0], [-2, 3], [8, -19]])
 
 
-def test_lava_weight_processing_keeps_ir_weights_only_with_9_bits_for_mixed_sign():
-    """The fact the Dense rule relies on: Lava's clip/truncate leave [-128, 127] weights
-    alone for a mixed-sign matrix only with num_weight_bits = 9 (8 truncates odd ones)."""
+def test_lava_keeps_doubled_mixed_sign_mantissas_at_8_bits():
+    """The fact the Dense mapping relies on: with Loihi's 8-bit weights, Lava's clip/truncate
+    keep a mixed-sign matrix stored as 2m (even values in [-256, 254]) unchanged, while m
+    itself loses its lowest bit; single-sign matrices keep m as it is."""
     from lava.utils.weightutils import SignMode, clip_weights, determine_sign_mode, truncate_weights
+
+    from eevact.deploy.graph import lava_dense_weights
     w = np.array([[-128, 127, 3], [-1, 0, 64]])
     mode = determine_sign_mode(w)
     assert mode == SignMode.MIXED
-    clipped = clip_weights(w, mode, num_bits=8)
-    np.testing.assert_array_equal(truncate_weights(clipped, mode, 9), w)
-    np.testing.assert_array_equal(truncate_weights(clipped, mode, 8), [[-128, 126, 2], [-2, 0, 64]])
+    np.testing.assert_array_equal(truncate_weights(clip_weights(w, mode, 8), mode, 8),
+                                  [[-128, 126, 2], [-2, 0, 64]])  # m itself: odd ones lose a bit
+    stored, exp = lava_dense_weights(w, -2)
+    assert exp == -3
+    np.testing.assert_array_equal(truncate_weights(clip_weights(stored, mode, 8), mode, 8), 2 * w)
     for w1 in (np.array([[0, 127, 3]]), np.array([[-128, -3, 0]])):
         m1 = determine_sign_mode(w1)
-        np.testing.assert_array_equal(truncate_weights(clip_weights(w1, m1, 8), m1, 8), w1)
+        stored, exp = lava_dense_weights(w1, 0)
+        assert exp == 0
+        np.testing.assert_array_equal(truncate_weights(clip_weights(stored, m1, 8), m1, 8), w1)
 
 
 # --- exactness of the float path ---------------------------------------------------------------

@@ -10,8 +10,8 @@ equations (all integers, widths in :mod:`eevact.deploy.readout.process`)::
     v       = clip(decayed + (a << 6) + bias, ±(2²³−1))
     S       = S + v
     M       = M + vth_mean
-    early   = v > (vth_early << 6)
-    mean    = S > M
+    early   = early_on and v > (vth_early << 6)      (early_on, mean_on: 0 switches it off)
+    mean    = mean_on and S > M
 
 The decay is rounded toward zero exactly as Lava's ``PyLifModelBitAcc`` does (a plain
 ``>>`` of a negative product would round toward −∞ instead). Intermediate products are
@@ -37,12 +37,13 @@ V_MAX = (1 << (STATE_BITS - 1)) - 1     # 2²³−1: the membrane saturates at �
 
 def li_readout_step(a: np.ndarray, v: np.ndarray, S: np.ndarray, M: np.ndarray,
                     dv: np.ndarray, bias: np.ndarray, vth_early: np.ndarray,
-                    vth_mean: np.ndarray):
+                    vth_mean: np.ndarray, early_on: np.ndarray, mean_on: np.ndarray):
     """One readout step: ``(a, state=(v, S, M), params) -> (early, mean, v, S, M)``.
 
     ``a``: synaptic input (n,). ``v``: 24-bit membrane (n,); ``S``: 64-bit sum (n,);
     ``M``: 64-bit ``vth_mean·t`` (1,). ``dv`` (n,) 12-bit, ``bias`` (n,) 24-bit,
-    ``vth_early`` (1,) 17-bit, ``vth_mean`` (1,) 23-bit. Returns new arrays (int64 states,
+    ``vth_early`` (1,) 17-bit, ``vth_mean`` (1,) 23-bit, ``early_on``, ``mean_on`` (1,)
+    0 or 1. Returns new arrays (int64 states,
     bool triggers); the inputs are not modified.
     """
     a = np.asarray(a).astype(np.int64)
@@ -52,8 +53,8 @@ def li_readout_step(a: np.ndarray, v: np.ndarray, S: np.ndarray, M: np.ndarray,
     v = np.clip(decayed + np.left_shift(a, ACT_SHIFT) + bias, -V_MAX, V_MAX)
     S = S + v
     M = M + vth_mean
-    early = v > np.left_shift(vth_early, VTH_SHIFT)
-    mean = S > M
+    early = (v > np.left_shift(vth_early, VTH_SHIFT)) & (early_on != 0)
+    mean = (S > M) & (mean_on != 0)
     return early, mean, v, S, M
 
 
@@ -77,7 +78,7 @@ def check_readout_params(dv: np.ndarray, bias: np.ndarray, vth_early: np.ndarray
 
 @implements(proc=LIReadout, protocol=LoihiProtocol)
 @requires(CPU)
-@tag("fixed_pt", "bit_accurate_loihi")
+@tag("fixed_pt")
 class PyLIReadoutModelFixed(PyLoihiProcessModel):
     """Bit-accurate readout: sends this step's ``early`` and ``mean`` events each step."""
 
@@ -91,12 +92,15 @@ class PyLIReadoutModelFixed(PyLoihiProcessModel):
     bias: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
     vth_early: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=17)
     vth_mean: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
+    early_on: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=1)
+    mean_on: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=1)
 
     def run_spk(self) -> None:
         a = self.a_in.recv()
         check_readout_params(self.dv, self.bias, self.vth_early, self.vth_mean)
         early, mean, v, S, M = li_readout_step(a, self.v, self.S, self.M, self.dv,
-                                               self.bias, self.vth_early, self.vth_mean)
+                                               self.bias, self.vth_early, self.vth_mean,
+                                               self.early_on, self.mean_on)
         # In-place: the Var arrays are what Monitors and .get() read.
         self.v[:] = v
         self.S[:] = S

@@ -8,8 +8,8 @@ the IR node :class:`eevact.quantize.ir.LIReadout`. Per time step, for class ``c`
     v_c   = clip(sign(v_c)·((|v_c|·(4096 − dv_c)) >> 12) + (a_c << 6) + bias_c, ±(2²³−1))
     S_c   = S_c + v_c                    running sum of v (mean = S / t, never divided)
     M     = M + vth_mean                 = vth_mean · t, the mean threshold times steps so far
-    early_c = v_c > (vth_early << 6)     fast, approximate trigger
-    mean_c  = S_c > M                    slow, accurate trigger (running mean above vth_mean)
+    early_c = early_on and v_c > (vth_early << 6)   fast, approximate trigger
+    mean_c  = mean_on and S_c > M                   slow, accurate trigger (running mean above vth_mean)
 
 Ports and variables (all integers; widths as on Loihi 2 where the unit maps to hardware):
 
@@ -21,6 +21,8 @@ Ports and variables (all integers; widths as on Loihi 2 where the unit maps to h
   signed 24-bit, already in state units (no exponent).
 * ``vth_early``: ``(1,)`` unsigned 17-bit, compared as ``vth_early << 6``.
   ``vth_mean``: ``(1,)`` unsigned 23-bit, in state units.
+* ``early_on``, ``mean_on``: ``(1,)`` 0 or 1; 0 switches that trigger off (no level can:
+  a saturated membrane exceeds every 17-bit ``vth_early << 6``).
 """
 from __future__ import annotations
 
@@ -49,6 +51,8 @@ class LIReadout(AbstractProcess):
                  bias: ty.Union[int, np.ndarray],
                  vth_early: int,
                  vth_mean: int,
+                 early_on: int = 1,
+                 mean_on: int = 1,
                  v: ty.Union[int, np.ndarray] = 0,
                  name: ty.Optional[str] = None,
                  log_config: ty.Optional[LogConfig] = None) -> None:
@@ -68,3 +72,5 @@ class LIReadout(AbstractProcess):
         self.bias = Var(shape=shape, init=per_class["bias"])
         self.vth_early = Var(shape=(1,), init=np.array([int(vth_early)], dtype=np.int64))
         self.vth_mean = Var(shape=(1,), init=np.array([int(vth_mean)], dtype=np.int64))
+        self.early_on = Var(shape=(1,), init=np.array([int(early_on)], dtype=np.int64))
+        self.mean_on = Var(shape=(1,), init=np.array([int(mean_on)], dtype=np.int64))
