@@ -284,7 +284,155 @@ class LIReadout(NodeBase):
         return (self.n_classes,)
 
 
-Node = Union[Input, Conv, Dense, Flatten, Concat, LIF, LIReadout]
+#: adLIF's coupling coefficient ``ka`` is a signed 12-bit number in units of 2⁻¹⁵.
+KA_BITS = 12
+KA_SHIFT = 15
+#: A gate (σ of the EGU/EGRU) is an unsigned number in [0, 4096]: 4096 is 1.
+GATE_SHIFT = 12
+GATE_ONE = 1 << GATE_SHIFT
+
+
+@dataclass
+class ADLIF(NodeBase):
+    """Adaptive LIF layer (our own Process): two 24-bit states ``v`` (membrane), ``w``
+    (adaptation), per-channel parameters. With ``mulshift(x, k, n) = sign(x·k)·(|x·k| >> n)``
+    (rounds toward zero, as Lava's decays) and ``a`` the synaptic input::
+
+        v̂ = clip(mulshift(v, 4096 − dv, 12) − mulshift(w, dv, 12) + (a << 6) + bias, ±(2²³−1))
+        s  = v̂ > (vth << 6)
+        c  = v̂ if same_step else v                       (the coupling membrane)
+        w' = clip(mulshift(w, 4096 − dw, 12) + mulshift(c, ka, 15) + kb·s, ±(2²³−1))
+        v' = 0 where s, else v̂
+
+    the integer form of ``v̂ = α·v + (1−α)·(x − w)``, ``w' = β·w + (1−β)·(a·c + b·s)``
+    with ``v_int ≈ scale·v`` and ``w_int ≈ scale·w``: ``dv = rint((1−α)·4096)`` and
+    ``dw = rint((1−β)·4096)`` (12-bit, per channel), ``ka = rint((1−β)·a·2¹⁵)`` (signed
+    12-bit: |(1−β)·a| ≤ 0.033 in the float unit's clamped ranges, so 2¹⁵ keeps 10 bits of
+    it), ``kb = rint((1−β)·b·scale)`` (signed 24-bit, state units added on a spike),
+    ``bias`` signed 24-bit in state units, ``vth`` 17-bit (compared as ``vth << 6``, as
+    Lava's LIF). ``same_step``: 0 for the paper's order (``c = v[t−1]``), 1 for the adLIF
+    authors' (``c = v̂[t]``). Per-channel parameters are ``(C,)`` for a ``(C, H, W)`` layer
+    or one per neuron. Outputs binary spikes ``s``.
+    """
+    shape: tuple[int, ...]
+    dv: np.ndarray = param("decay", *unsigned(DECAY_BITS), per="channel")
+    dw: np.ndarray = param("decay", *unsigned(DECAY_BITS), per="channel")
+    ka: np.ndarray = param("decay", *signed(KA_BITS), per="channel")
+    kb: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="channel")
+    bias: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="channel")
+    vth: int = param("threshold", *unsigned(VTH_BITS))
+    same_step: int = param("config", 0, 1, default=0)
+    TRACE: ClassVar = ("v", "w", "s")
+    EVENTS: ClassVar = "s"
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], tuple(self.shape))
+        return tuple(self.shape)
+
+
+#: How EGU and EGRU compute their sigmoid and tanh (both interpreters, and docs/units-integer.md).
+PWL_RULE = """A piecewise-linear function ``f(x)`` of an integer ``x`` is given by ``lo`` (the
+    first knot), ``shift`` (knots every ``2^shift``) and ``table`` (``K + 1`` values at the
+    knots ``lo + k·2^shift``)::
+
+        r = x − lo;   k = r >> shift  (floor)
+        f = table[0]                                     where k < 0
+        f = table[K]                                     where k ≥ K
+        f = table[k] + ((table[k+1] − table[k])·(r − (k << shift))) >> shift   otherwise (floor)
+
+    the same integers as the branch-free ``table[0] + Σ_k ((Δ_k·clamp(r − k·2^shift, 0,
+    2^shift)) >> shift)``, which needs no table lookup on a neuron core."""
+
+
+@dataclass
+class EGU(NodeBase):
+    """Event-based gated unit layer (our own Process), ``n`` units, graded events.
+
+    Its one synapse sends ``a`` of ``2n`` values: ``a[:n]`` the update gate's pre-activation
+    (gate units), ``a[n:]`` the candidate (entering as ``<< 6``, as a LIF's input). With
+    ``σ`` the piecewise-linear sigmoid of ``gate_lo``, ``gate_shift``, ``gate_table``
+    (values in [0, 4096]; the rule is :data:`PWL_RULE`)::
+
+        g  = σ(a[:n] + bias_u)                                 ∈ [0, 4096]
+        z  = (a[n:] << 6) + bias_z
+        c' = clip(((g·c + (4096 − g)·z + 2048) >> 12) − e, ±(2²³−1))   (rounds half up)
+        e' = c' where c' ≥ vth, else 0                         (the event, state units)
+        s  = e' >> event_shift                                 (the payload sent)
+
+    the integer form of ``c = u·c + (1−u)·z − e[t−1]``, ``e = c·H(c − ϑ)``, with
+    ``c_int ≈ scale·c``. ``bias_u`` (gate units), ``bias_z`` (state units), ``vth``
+    (``rint(ϑ·scale)``, in [0, 2²³−1]): one per unit. ``event_shift`` narrows the payload
+    so that the next graded Dense cannot overflow Lava's int32 accumulator; the state keeps
+    full precision (the reset subtracts ``e``, not the payload).
+    """
+    n: int
+    gate_lo: int = param("table", -(1 << 31), (1 << 31) - 1)
+    gate_shift: int = param("exponent", 0, 23)
+    gate_table: np.ndarray = param("table", 0, GATE_ONE, per="table")
+    bias_u: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="unit")
+    bias_z: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="unit")
+    vth: np.ndarray = param("threshold", 0, STATE_MAX, per="unit")
+    event_shift: int = param("exponent", 0, 23, default=0)
+    TRACE: ClassVar = ("c", "e", "s")
+    EVENTS: ClassVar = "s"
+
+    def n_units(self):
+        return int(self.n)
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], (2 * self.n,))
+        return (self.n,)
+
+
+@dataclass
+class EGRU(NodeBase):
+    """Event-based GRU layer (our own Process), ``n`` units, graded events, recurrent.
+
+    Two synapses: the forward one sends ``a`` (``3n``: update, reset, candidate
+    pre-activations of the input), the recurrent one (on a recurrent edge, reading this
+    node's own payloads) sends ``h`` (``3n``, the same three parts from the unit's events of
+    the previous step). ``σ`` (gate_*: values in [0, 4096]) and ``tanh`` (tanh_*: values in
+    state units, ±scale) are piecewise-linear (:data:`PWL_RULE`)::
+
+        g_u = σ(a_u + h_u + bias_u),   g_r = σ(a_r + h_r + bias_r)          ∈ [0, 4096]
+        z   = tanh(a_z + bias_z + ((g_r·(h_z + bias_hz) + 2048) >> 12))
+        ĉ   = clip((g_u·c + (4096 − g_u)·z + 2048) >> 12, ±(2²³−1))
+        o   = ĉ ≥ vth;   e' = ĉ where o, else 0;   c' = ĉ − vth where o, else ĉ
+        s   = e' >> event_shift                                           (the payload)
+
+    the integer form of the EGRU with the EvNN reset (``c = ĉ − ϑ·o``). ``a_*``, ``h_*`` and
+    the biases are in their gate's pre-activation units; ``bias_hz`` is the recurrent
+    candidate bias, which the reset gate multiplies. ``vth = rint(ϑ·scale)``.
+    """
+    n: int
+    gate_lo: int = param("table", -(1 << 31), (1 << 31) - 1)
+    gate_shift: int = param("exponent", 0, 23)
+    gate_table: np.ndarray = param("table", 0, GATE_ONE, per="table")
+    tanh_lo: int = param("table", -(1 << 31), (1 << 31) - 1)
+    tanh_shift: int = param("exponent", 0, 23)
+    tanh_table: np.ndarray = param("table", -STATE_MAX, STATE_MAX, per="table")
+    bias_u: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="unit")
+    bias_r: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="unit")
+    bias_z: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="unit")
+    bias_hz: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="unit")
+    vth: np.ndarray = param("threshold", 0, STATE_MAX, per="unit")
+    event_shift: int = param("exponent", 0, 23, default=0)
+    TRACE: ClassVar = ("c", "e", "s")
+    EVENTS: ClassVar = "s"
+    RECURRENT_INPUT: ClassVar = True
+
+    def n_units(self):
+        return int(self.n)
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], (3 * self.n,))
+        return (self.n,)
+
+    def check_recurrent_shape(self, name, shape):
+        _expect(name, "recurrent input", shape, (3 * self.n,))
+
+
+Node = Union[Input, Conv, Dense, Flatten, Concat, LIF, LIReadout, ADLIF, EGU, EGRU]
 NODE_TYPES: dict[str, type] = {}
 SYNAPSES: tuple[type, ...] = ()
 
@@ -301,7 +449,7 @@ def register_node_type(cls: type) -> type:
     return cls
 
 
-for _cls in (Input, Conv, Dense, Flatten, Concat, LIF, LIReadout):
+for _cls in (Input, Conv, Dense, Flatten, Concat, LIF, LIReadout, ADLIF, EGU, EGRU):
     register_node_type(_cls)
 
 

@@ -10,7 +10,8 @@ import torch
 from eevact.deploy.artifact import read_artifact, read_report, write_artifact
 from eevact.errors import InputError
 from eevact.quantize.convert import quantize_model
-from eevact.quantize.ir import NODE_TYPES
+from eevact.quantize.ir import (ADLIF, EGRU, EGU, NODE_TYPES, Dense, Flatten, Input, IntNetwork,
+                                LIReadout)
 from eevact.train.network import PRESETS, TwoStreamNet
 
 ENCODING = {"sensor_size": [24, 16], "crop_size": [16, 16], "downsample": 2, "bin_us": 2000,
@@ -39,7 +40,76 @@ def test_round_trip_is_exact_field_by_field(artifact, quantized):
     net, report = quantized
     back = read_artifact(artifact)
     assert list(back.nodes) == list(net.nodes)
-    assert {type(n).__name__ for n in back.nodes.values()} == set(NODE_TYPES)  # every node type covered
+    assert {type(n).__name__ for n in back.nodes.values()} == set(NODE_TYPES) - GATED_TYPES
+    _assert_same_nodes(net, back)
+    assert back.dt_us == 2000 and back.class_names == CLASSES and back.encoding == {**ENCODING}
+    assert read_report(artifact) == report
+
+
+#: Node types the PLIF fixture lacks; ``gated_network`` covers them.
+GATED_TYPES = {"ADLIF", "EGU", "EGRU"}
+
+
+def gated_network() -> IntNetwork:
+    """A hand-made network with every node type the PLIF fixture lacks: adLIF, EGU and a
+    recurrent EGRU (its own payloads back through a Dense on a recurrent edge)."""
+    rng = np.random.default_rng(0)
+
+    def w(o, i):
+        return rng.integers(-128, 128, (o, i))
+
+    table = np.linspace(0, 4096, 9).astype(np.int64)
+    nodes = {
+        "input": Input((2, 2, 2), max_count=3), "flat": Flatten((2, 2, 2)),
+        "d1": Dense(w(4, 8), num_message_bits=2),
+        "adlif": ADLIF((4,), dv=np.array([100, 200, 300, 400]), dw=np.array(50), ka=np.array([-7, 0, 9, 1000]),
+                       kb=np.array([5, 6, 7, 8]), bias=np.array([0, -1, 2, 3]), vth=77, same_step=1),
+        "d2": Dense(w(6, 4)),
+        "egu": EGU(3, gate_lo=-512, gate_shift=7, gate_table=table, bias_u=np.array([1, 2, 3]),
+                   bias_z=np.array([-1, 0, 1]), vth=np.array([10, 20, 30]), event_shift=2),
+        "d3": Dense(w(6, 3), weight_exp=-3, num_message_bits=16),
+        "egru": EGRU(2, gate_lo=-512, gate_shift=7, gate_table=table, tanh_lo=-256, tanh_shift=6,
+                     tanh_table=np.linspace(-4096, 4096, 9).astype(np.int64), bias_u=np.array([1, 2]),
+                     bias_r=np.array([3, 4]), bias_z=np.array([5, 6]), bias_hz=np.array([7, 8]),
+                     vth=np.array([900, 1000]), event_shift=1),
+        "rec": Dense(w(6, 2), weight_exp=-4, num_message_bits=16),
+        "d4": Dense(w(2, 2), num_message_bits=16),
+        "readout": LIReadout(2, np.array([10, 20]), np.array([0, 0]), 5, 6, early_on=0, mean_on=1),
+    }
+    chain = ["input", "flat", "d1", "adlif", "d2", "egu", "d3", "egru", "d4", "readout"]
+    edges = list(zip(chain, chain[1:])) + [("egru", "rec")]
+    return IntNetwork(nodes=nodes, edges=edges, dt_us=1000, class_names=["a", "b"],
+                      recurrent_edges=[("rec", "egru")])
+
+
+def test_gated_node_types_and_a_recurrent_edge_round_trip(tmp_path):
+    net = gated_network()
+    net.validate()
+    back = read_artifact(write_artifact(tmp_path / "gated.h5", net, report=None))
+    assert {type(n).__name__ for n in back.nodes.values()} >= GATED_TYPES
+    assert back.edges == net.edges and back.recurrent_edges == [("rec", "egru")]
+    _assert_same_nodes(net, back)
+    assert net.latency()["egru"] == 3 and net.latency()["rec"] == 4
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda n: n.recurrent_edges.append(("d4", "readout")), "takes no recurrent input"),
+    (lambda n: n.recurrent_edges.__setitem__(0, ("adlif", "egru")), "must start at a synapse"),
+    (lambda n: n.recurrent_edges.__setitem__(0, ("d2", "egru")), "closes no cycle"),
+    (lambda n: n.edges.append(("rec", "egru")), "cycle in its forward edges"),
+    (lambda n: n.edges.append(("d2", "egru")), "has 2 inputs"),
+    (lambda n: setattr(n.nodes["egu"], "bias_u", np.array([1, 2])), "bias_u has shape"),
+    (lambda n: setattr(n.nodes["adlif"], "ka", np.array([2048, 0, 0, 0])), "ka outside"),
+    (lambda n: setattr(n.nodes["egru"], "gate_table", np.array([0, 4097])), "gate_table outside"),
+])
+def test_gated_network_validation_names_the_problem(change, message):
+    net = gated_network()
+    change(net)
+    with pytest.raises(ValueError, match=message):
+        net.validate()
+
+
+def _assert_same_nodes(net, back):
     for name, node in net.nodes.items():
         other = back.nodes[name]
         assert type(other) is type(node)
@@ -51,11 +121,10 @@ def test_round_trip_is_exact_field_by_field(artifact, quantized):
             else:
                 assert type(b) is type(a) and b == a, (name, f.name, a, b)
     assert back.edges == net.edges and all(isinstance(e, tuple) for e in back.edges)
-    assert back.dt_us == 2000 and back.class_names == CLASSES
-    assert back.encoding == net.encoding == {**ENCODING}
-    assert back.scales == net.scales
+    assert back.recurrent_edges == net.recurrent_edges
+    assert back.dt_us == net.dt_us and back.class_names == net.class_names
+    assert back.encoding == net.encoding and back.scales == net.scales
     assert back.metadata == net.metadata
-    assert read_report(artifact) == report
 
 
 def test_file_layout_matches_the_format_document(artifact, quantized):
