@@ -5,7 +5,6 @@ import argparse
 import json
 import shlex
 from datetime import datetime, timezone
-from pathlib import Path
 
 DESCRIPTION = ("Quantize a trained float model (model.pt) to Loihi 2 style integers and write "
                "the HDF5 export artifact that the Lava graph builder and the integer reference "
@@ -74,12 +73,12 @@ def export_lava(args: argparse.Namespace) -> int:
     from eevact import __version__
     from eevact.atomic import write_text
     from eevact.deploy.artifact import write_artifact
-    from eevact.errors import InputError
+    from eevact.paths import check_output_file
     from eevact.quantize.convert import quantize_checkpoint
 
     for flag, target in (("--out", args.out), ("--report-json", args.report_json)):
-        if target is not None and Path(target).is_dir():
-            raise InputError(f"{flag} {target} is a directory, expected a file path")
+        if target is not None:
+            check_output_file(target, flag)
     provenance = {"command": _command(args),
                   "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                   "created_by": f"eevact {__version__} export-lava"}

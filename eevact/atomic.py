@@ -13,9 +13,12 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
     """Yields a temporary path in the target's folder; on success renames it onto ``target``.
 
     On any exception the temporary file is removed and ``target`` is left as it was, so a
-    reader never sees a half-written file.
+    reader never sees a half-written file. A ``target`` that is a folder or lies below a
+    file is an :class:`~eevact.errors.InputError` (:func:`eevact.paths.check_output_file`).
     """
-    target = Path(target)
+    from eevact.paths import check_output_file
+
+    target = check_output_file(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     os.close(fd)

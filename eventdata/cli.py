@@ -13,6 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from eevact.errors import InputError
+from eevact.paths import check_output_dir, check_output_file
 
 #: How many problems ``inspect`` prints and writes; the rest are only counted.
 MAX_PROBLEMS = 20
@@ -71,6 +72,7 @@ def cmd_synth(args) -> int:
     # Not via dataset.read_index: that module imports torch, which would double the run time.
     from eevact.eventdata.synth import CLASS_NAMES, generate
 
+    check_output_dir(args.out, "--out")
     out = generate(args.out, seed=args.seed, sensor_size=tuple(args.sensor_size), n_subjects=args.subjects,
                    test_subjects=args.test_subjects, repeats=args.repeats, noise=not args.no_noise,
                    overwrite=args.force, progress=True)
@@ -256,6 +258,8 @@ def format_report(report: dict) -> str:
 def cmd_inspect(args) -> int:
     from eevact.atomic import write_text
 
+    if args.json is not None:
+        check_output_file(args.json, "--json")
     if not args.dir.is_dir():
         raise InputError(f"dataset folder {args.dir} does not exist")
     report = inspect_dataset(args.dir, args.format, limit=args.limit, workers=args.workers,
@@ -375,6 +379,7 @@ def convert_dataset(root, format: str, out, *, skip_bad: bool = False, force: bo
 
 
 def cmd_convert(args) -> int:
+    check_output_dir(args.out, "--out")
     result = convert_dataset(args.dir, args.format, args.out, skip_bad=args.skip_bad, force=args.force,
                              workers=args.workers, progress=not args.no_progress)
     print(f"converted {result['converted']} recordings ({result['kept']} already there) to "

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 
 from eevact.errors import InputError
+from eevact.paths import check_output_file
 from eevact.eventdata.cli import add_format_argument
 
 SPLITS = ("test", "train", "all")
@@ -103,6 +104,7 @@ def _verdict(report: dict) -> str:
 
 
 def _verify(args) -> int:
+    check_output_file(args.json, "--json")
     samples = _positive(args.samples, "--samples")
     steps = _positive(args.steps, "--steps")
     net = _load_network(args.file)
@@ -163,6 +165,7 @@ def summarize_readout(readout: dict, length: int, label: int, net) -> dict:
 
 
 def _simulate(args) -> int:
+    check_output_file(args.out, "--out")
     count = None if args.samples is None else _positive(args.samples, "--samples")
     steps = None if args.steps is None else _positive(args.steps, "--steps")
     net = _load_network(args.file)

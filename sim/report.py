@@ -37,6 +37,7 @@ from pathlib import Path
 
 from eevact.atomic import atomic_path, write_text
 from eevact.errors import InputError
+from eevact.paths import check_output_dir
 
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
@@ -155,11 +156,7 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
                          "float model.pt itself")
     if not model.is_file():
         raise InputError(f"model file not found: {model}")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"--out {out_dir} exists and is not a directory")
-    for name in OUTPUTS:
-        if (out_dir / name).is_dir():
-            raise InputError(f"{out_dir / name} is a directory, expected a file path")
+    check_output_dir(out_dir, "--out", files=OUTPUTS)
 
     # every grid point quantized first: an unquantizable model fails before any evaluation
     provenance = {"created_by": f"eevact {__version__} report"}

@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 
 from eevact.errors import InputError
+from eevact.paths import check_output_dir
 from eevact.sim.evaluate_cli import READOUT_CHOICES
 from eevact.eventdata.cli import FORMAT_CHOICES, FORMAT_HELP
 
@@ -99,6 +100,9 @@ def parse_percentiles(text: str) -> tuple[float, ...]:
 
 
 def report(args: argparse.Namespace) -> int:
+    from eevact.sim.report import OUTPUTS
+
+    check_output_dir(args.out, "--out", files=OUTPUTS)
     if args.format not in FORMAT_CHOICES:
         raise InputError(f"unknown dataset format {args.format!r} "
                          f"(choose from {', '.join(FORMAT_CHOICES)})")

@@ -1,0 +1,117 @@
+"""Output flags given a path that cannot be written: one ``eevact: error:`` line naming the
+flag and the path, exit code 2, nothing written (eevact/paths.py, every command)."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from eevact.atomic import write_text
+from eevact.cli import main
+from eevact.errors import InputError
+from eevact.paths import check_output_dir, check_output_file
+
+# (command line before the output flag, the flag, what it names: "dir" or "file"). The
+# inputs need not exist: every command checks its outputs before it reads anything.
+FLAGS = [
+    (["data", "synth"], "--out", "dir"),
+    (["data", "inspect", "{tmp}/dataset"], "--json", "file"),
+    (["data", "convert", "{tmp}/dataset"], "--out", "dir"),
+    (["train", "--data", "{tmp}/dataset"], "--out", "dir"),
+    (["study", "--config", "{tmp}/study.toml", "--data", "{tmp}/dataset"], "--out", "dir"),
+    (["study", "--config", "{tmp}/study.toml", "--dry-run"], "--json", "file"),
+    (["export-lava", "{tmp}/model.pt"], "--out", "file"),
+    (["export-lava", "{tmp}/model.pt", "--out", "{tmp}/net.h5"], "--report-json", "file"),
+    (["verify", "{tmp}/net.h5", "--data", "{tmp}/dataset", "--samples", "1", "--steps", "1"],
+     "--json", "file"),
+    (["simulate", "{tmp}/net.h5", "--data", "{tmp}/dataset", "--backend", "reference"],
+     "--out", "file"),
+    (["evaluate", "{tmp}/model.pt", "--data", "{tmp}/dataset"], "--out", "dir"),
+    (["report", "{tmp}/model.pt", "--data", "{tmp}/dataset"], "--out", "dir"),
+]
+IDS = [" ".join([a for a in head[:2] if not a.startswith(("-", "{"))] + [flag])
+       for head, flag, _ in FLAGS]
+
+
+def _tree(root: Path) -> dict:
+    """Every path under ``root`` with its bytes (None for a folder)."""
+    return {p.relative_to(root).as_posix(): (None if p.is_dir() else p.read_bytes())
+            for p in sorted(root.rglob("*"))}
+
+
+def _fails_naming(argv, tmp_path, capsys, *names) -> None:
+    before = _tree(tmp_path)
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    err = captured.err
+    assert err.startswith("eevact: error: ") and err.endswith("\n") and err.count("\n") == 1, err
+    for name in names:
+        assert str(name) in err, (name, err)
+    assert "Traceback" not in err and captured.out == ""
+    assert _tree(tmp_path) == before  # nothing written, nothing replaced
+
+
+@pytest.mark.parametrize("head, flag, kind", FLAGS, ids=IDS)
+def test_output_of_the_wrong_kind_is_refused(head, flag, kind, tmp_path, capsys):
+    # an output folder flag given an existing file, an output file flag an existing folder
+    target = tmp_path / "taken"
+    if kind == "dir":
+        target.write_text("a file the command must not replace\n")
+        expected = "exists and is not a directory"
+    else:
+        (target / "inside").mkdir(parents=True)
+        expected = "is a directory, expected a file path"
+    argv = [a.format(tmp=tmp_path) for a in head] + [flag, str(target)]
+    _fails_naming(argv, tmp_path, capsys, flag, target, expected)
+
+
+@pytest.mark.parametrize("head, flag, kind", FLAGS, ids=IDS)
+def test_output_below_a_file_is_refused(head, flag, kind, tmp_path, capsys):
+    blocker = tmp_path / "plain-file"
+    blocker.write_text("not a folder\n")
+    target = blocker / "sub" / ("out" if kind == "dir" else "out.json")
+    argv = [a.format(tmp=tmp_path) for a in head] + [flag, str(target)]
+    _fails_naming(argv, tmp_path, capsys, flag, target, f"{blocker} is not a directory")
+
+
+@pytest.mark.parametrize("argv, name", [
+    (["evaluate", "{tmp}/model.pt", "--data", "{tmp}/dataset", "--out", "{tmp}/out"], "eval.json"),
+    (["train", "--data", "{tmp}/dataset", "--out", "{tmp}/out"], "model.pt"),
+    (["report", "{tmp}/model.pt", "--data", "{tmp}/dataset", "--out", "{tmp}/out"], "report.md"),
+])
+def test_a_folder_in_place_of_a_file_the_command_writes_is_refused(argv, name, tmp_path, capsys):
+    (tmp_path / "out" / name).mkdir(parents=True)
+    _fails_naming([a.format(tmp=tmp_path) for a in argv], tmp_path, capsys,
+                  "--out", tmp_path / "out" / name, "is a directory, expected a file path")
+
+
+def test_evaluate_out_an_existing_file_exits_2_without_a_traceback(tmp_path):
+    # the issue's case, as a user runs it: the process's own stderr and exit code
+    out = tmp_path / "results.txt"
+    out.write_text("keep me\n")
+    proc = subprocess.run([sys.executable, "-m", "eevact", "evaluate", str(tmp_path / "model.pt"),
+                           "--data", str(tmp_path), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr == f"eevact: error: --out {out} exists and is not a directory\n"
+    assert out.read_text() == "keep me\n"
+
+
+def test_check_helpers_accept_what_can_be_written(tmp_path):
+    existing = tmp_path / "old.json"
+    existing.write_text("{}")
+    assert check_output_file(existing, "--json") == existing  # replaced later, atomically
+    assert check_output_file(tmp_path / "new" / "deeper" / "x.json") == tmp_path / "new/deeper/x.json"
+    assert check_output_dir(tmp_path, "--out") == tmp_path
+    assert check_output_dir(str(tmp_path / "a" / "b"), "--out") == tmp_path / "a" / "b"
+    assert _tree(tmp_path) == {"old.json": b"{}"}  # checking creates nothing
+
+
+def test_atomic_write_refuses_a_folder_or_a_path_below_a_file(tmp_path):
+    (tmp_path / "dir").mkdir()
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InputError, match="is a directory, expected a file path"):
+        write_text(tmp_path / "dir", "text")
+    with pytest.raises(InputError, match=f"{tmp_path / 'file'} is not a directory"):
+        write_text(tmp_path / "file" / "a" / "b.json", "text")
+    assert _tree(tmp_path) == {"dir": None, "file": b"x"}
