@@ -31,11 +31,25 @@ formatted traceback, the same text Lava logs): on a failure it raises
 :class:`LavaRunError` with the child tracebacks, terminates the remaining simulator
 processes and frees Lava's shared memory. A good run is stopped with ``runtime.stop()``;
 either way no simulator process outlives the call.
+
+Interruptions: a terminal's Ctrl-C sends SIGINT to the whole process group, so every
+simulator process would get it too and print its own KeyboardInterrupt traceback (dozens
+of them); SIGTERM sent to the group would kill Lava's shared-memory servers before they
+free their segments. Processes forked while :func:`run_graph` starts and runs a graph
+therefore ignore SIGINT and SIGTERM (:func:`_children_ignore_signals`, an
+``os.register_at_fork`` hook that only acts during a run): only this process reacts, and
+its shutdown path kills the simulator processes (SIGKILL, since they ignore SIGTERM) and
+stops the shared-memory servers. In this process the two signals are only recorded during
+a run and acted on at known points (:class:`_DeferredSignals`), so that an interruption is
+never lost and a second Ctrl-C cannot cut the shutdown short and leave processes behind.
 """
 from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -60,6 +74,82 @@ POLL_S = 0.005
 FAILURE_REPORT_S = 5.0
 #: Arrays an I/O channel holds before its sender waits for this process to drain it.
 CHANNEL_BUFFER = 32
+
+
+#: What the simulator's processes ignore and this process handles (KeyboardInterrupt).
+INTERRUPT_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+#: True while run_graph starts and runs a simulation (read in every forked child).
+_quiet_children = False
+
+
+def _after_fork_in_child() -> None:
+    if _quiet_children:
+        for signum in INTERRUPT_SIGNALS:
+            signal.signal(signum, signal.SIG_IGN)
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+@contextlib.contextmanager
+def _children_ignore_signals():
+    """Processes forked inside this block ignore SIGINT and SIGTERM."""
+    global _quiet_children
+    before, _quiet_children = _quiet_children, True
+    try:
+        yield
+    finally:
+        _quiet_children = before
+
+
+class _DeferredSignals:
+    """Inside the block SIGINT and SIGTERM are only recorded; :meth:`check` acts on one
+    recorded since the last look, as the handler in place before would have (Ctrl-C:
+    KeyboardInterrupt), and leaving the block acts on those still pending unless an
+    interruption is already under way.
+
+    Why not let the handlers run at once: Python runs a signal handler wherever the main
+    thread happens to be, and an exception it raises inside an ``os.register_at_fork``
+    hook (Lava forks dozens of processes, and ``logging`` has such hooks) is printed and
+    dropped, so the run would go on. Checked at known points, the interruption is never
+    lost, and the shutdown that follows runs to its end with the handlers still deferred.
+    Only in the main thread (where handlers can be set); elsewhere it does nothing.
+    """
+
+    def __init__(self):
+        self.pending: list[int] = []
+        self.previous: dict[int, object] = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self.previous = {signum: signal.signal(signum, self._record)
+                             for signum in INTERRUPT_SIGNALS}
+        return self
+
+    def _record(self, signum, frame) -> None:
+        self.pending.append(signum)
+
+    def _act(self, signum: int) -> None:
+        handler = self.previous[signum]
+        if callable(handler):
+            handler(signum, None)  # default_int_handler raises KeyboardInterrupt
+        elif handler == signal.SIG_DFL:
+            signal.signal(signum, signal.SIG_DFL)
+            signal.raise_signal(signum)  # as if never deferred: the process ends
+
+    def check(self) -> None:
+        while self.pending:
+            self._act(self.pending.pop(0))
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        for signum, handler in self.previous.items():
+            signal.signal(signum, handler)
+        pending, self.pending = self.pending, []
+        if exc_type is not None and issubclass(exc_type, KeyboardInterrupt):
+            return  # already interrupted: a second Ctrl-C adds nothing
+        for signum in dict.fromkeys(pending):
+            self._act(signum)
 
 
 class LavaRunError(RuntimeError):
@@ -125,26 +215,30 @@ def run_graph(graph: LavaGraph, *, record: bool = True) -> LavaRun:
                        exception_proc_model_map={Extractor: PyLoihiExtractorModel})
     probes: dict[tuple[str, str], list[_Probe]] = {}
     clean = False
-    try:
-        _attach_probes(graph, record, probes)  # fills `probes` as it goes: all get closed
-        proc.create_runtime(run_cfg=cfg)
-        t_run = time.perf_counter()
-        proc.run(condition=RunSteps(num_steps=graph.steps, blocking=False))
-        _wait(proc.runtime, [p for ps in probes.values() for p in ps])
-        run_s = time.perf_counter() - t_run
-        clean = True
-    except LavaRunError:
-        raise
-    except Exception as exc:
-        failures = _failures(proc.runtime)
-        if failures:
-            raise LavaRunError(_message(failures)) from exc
-        raise
-    finally:
-        _shutdown(proc.runtime, clean)
-        for ps in probes.values():
-            for p in ps:
-                p.close()
+    with _DeferredSignals() as signals:
+        try:
+            with _children_ignore_signals():
+                _attach_probes(graph, record, probes)  # fills `probes` as it goes: all get closed
+                signals.check()
+                proc.create_runtime(run_cfg=cfg)
+                signals.check()
+                t_run = time.perf_counter()
+                proc.run(condition=RunSteps(num_steps=graph.steps, blocking=False))
+                _wait(proc.runtime, [p for ps in probes.values() for p in ps], signals.check)
+                run_s = time.perf_counter() - t_run
+                clean = True
+        except LavaRunError:
+            raise
+        except Exception as exc:
+            failures = _failures(proc.runtime)
+            if failures:
+                raise LavaRunError(_message(failures)) from exc
+            raise
+        finally:
+            _shutdown(proc.runtime, clean)
+            for ps in probes.values():
+                for p in ps:
+                    p.close()
 
     trace = _to_trace(graph, probes)
     readout_name = graph.net.output_name
@@ -262,11 +356,13 @@ def _message(failures: list[str]) -> str:
     return (f"{len(failures)} Lava process(es) failed:\n" + "\n".join(failures)).rstrip()
 
 
-def _wait(runtime, probes: list[_Probe]) -> None:
+def _wait(runtime, probes: list[_Probe], check_signals=lambda: None) -> None:
     """Waits for the non-blocking run to finish, draining the probes as it goes (their
-    senders block on a full channel), or raises LavaRunError on a failure."""
+    senders block on a full channel), or raises LavaRunError on a failure;
+    ``check_signals()`` is called at every look (it raises on an interruption)."""
     ports = runtime.service_to_runtime
     while not all(port.probe() for port in ports):
+        check_signals()
         for p in probes:
             p.drain()
         failures = _failures(runtime)
@@ -304,7 +400,7 @@ def _shutdown(runtime, clean: bool) -> None:
     actors = _actors(runtime)
     for actor in actors:
         if not actor._is_done and actor.is_alive():
-            actor.terminate()
+            actor.kill()  # SIGKILL: the simulator's processes ignore SIGTERM (see above)
     infra = getattr(runtime, "_messaging_infrastructure", None)
     if infra is not None:
         for actor in actors:

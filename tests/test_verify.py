@@ -1,8 +1,14 @@
 """The comparator, Lava failures surfacing with the child traceback, and the sim CLI."""
+import contextlib
 import csv
 import json
 import multiprocessing
 import os
+import re
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -243,3 +249,75 @@ def test_bad_input_exits_2_with_a_one_line_reason(workspace, capsys, argv, messa
     err = capsys.readouterr().err.strip()
     assert err.startswith("eevact: error: ") and message in err and "\n" not in err
     assert not (root / "o.json").exists()
+
+
+# --- interrupting a Lava run ---------------------------------------------------------------
+
+#: One state of verify's progress bar (tqdm, on stderr whether or not the run is interrupted).
+_PROGRESS = re.compile(r"lava: +\d+%\|[^|]*\| \d+/\d+ \[[^\]]*\]")
+
+
+def _group(pgid: int) -> set[int]:
+    """Live processes of process group ``pgid`` (zombies left out: they have ended, and
+    this machine's init does not reap orphans promptly)."""
+    out = set()
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                out.add(int(pid))
+    return out
+
+
+def _wait_until_lava_runs(pgid: int, timeout: float = 60.0) -> int:
+    """Waits until the group holds Lava's simulator processes (at least 10) and has held
+    the same number for half a second (all started, the run under way); returns it."""
+    deadline, count, since = time.monotonic() + timeout, 0, time.monotonic()
+    while time.monotonic() < deadline:
+        now = len(_group(pgid))
+        if now != count:
+            count, since = now, time.monotonic()
+        elif count >= 10 and time.monotonic() - since >= 0.5:
+            return count
+        time.sleep(0.05)
+    raise AssertionError(f"Lava's processes did not start (group holds {count} processes)")
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)],
+                         ids=["SIGINT", "SIGTERM"])
+def test_interrupted_verify_prints_one_line_and_leaves_nothing(workspace, tmp_path, signum, code):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) or SIGTERM to the
+    group during a Lava run: exit 130 / 143, the one line ``eevact: interrupted`` and no
+    child's traceback on stderr, no process of the group left, no report file."""
+    root, artifact, data = workspace
+    out = tmp_path / "report.json"
+    with open(tmp_path / "stderr", "wb") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "eevact", "verify", str(artifact), "--data", str(data),
+             "--samples", "3", "--steps", "5000", "--json", str(out)],
+            stdout=subprocess.DEVNULL, stderr=err, start_new_session=True,
+            # a shell's background job inherits SIGINT ignored; a terminal's has it default
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        assert _wait_until_lava_runs(proc.pid) >= 10
+        os.killpg(proc.pid, signum)
+        returncode = proc.wait(timeout=60)
+        deadline = time.monotonic() + 10
+        while _group(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)  # the resource tracker ends once its pipe closes
+        left = _group(proc.pid)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    stderr = (tmp_path / "stderr").read_text()
+    assert returncode == code, stderr
+    assert left == set()
+    assert stderr.endswith("eevact: interrupted\n"), stderr
+    lines = [part for part in re.split(r"[\r\n]", stderr) if part and not _PROGRESS.fullmatch(part)]
+    assert lines == ["eevact: interrupted"], stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["stderr"]  # no report, no temporary
