@@ -112,8 +112,16 @@ def test_attribute_contract():
 
 
 def test_output_is_causal_in_time():
-    # a low threshold lets an untrained net's activity reach its deep layers within 3 steps
-    model = TwoStreamNet(PRESETS["tiny"].replace(theta=0.1)).eval()
+    # Two inputs that differ from step 3 on: every layer must see the same input, and the
+    # readout give the same membrane, at steps 0-2, and see the change later. The weights
+    # are seeded: with a low threshold this untrained net's activity reaches every layer,
+    # the readout included, within 3 steps, so no equality below is one of all-zero
+    # tensors. (Unseeded, about 3 inits in 100 left the 4th conv layers silent for both
+    # inputs, and the check that the change reaches them failed; equality at steps 0-2 held
+    # exactly for all 100.)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        model = TwoStreamNet(PRESETS["tiny"].replace(theta=0.1)).eval()
     g = torch.Generator().manual_seed(2)
     x = torch.randint(0, 3, (6, 2, 2, 32, 32), generator=g).float()   # dense enough to reach layer 4
     y = x.clone()
@@ -121,11 +129,12 @@ def test_output_is_causal_in_time():
     with torch.no_grad():
         (vx, ix), (vy, iy) = model(x, record=True), model(y, record=True)
     assert torch.equal(vx[:3], vy[:3])
+    assert not torch.equal(vx[3:], vy[3:])
+    assert "ventral.3.conv" in ix and "dorsal.3.conv" in ix and "readout.linear" in ix
     for name in ix:
+        assert ix[name][:3].any(), f"{name} receives nothing at steps 0-2: the check is empty"
         assert torch.equal(ix[name][:3], iy[name][:3]), name
-    # the change does reach the deepest conv layers later on
-    assert not torch.equal(ix["ventral.3.conv"][3:], iy["ventral.3.conv"][3:])
-    assert not torch.equal(ix["dorsal.3.conv"][3:], iy["dorsal.3.conv"][3:])
+        assert not torch.equal(ix[name][3:], iy[name][3:]), f"the change does not reach {name}"
 
 
 def test_dropout_mask_shared_over_time_and_off_in_eval():
