@@ -17,7 +17,7 @@ Conventions (the reference's; ``deploy/`` translates them to Lava's):
   ``PyConvModelFixed`` / ``PyDenseModelBitAcc`` do; :meth:`IntNetwork.latency` gives each
   node's delay from the input, and the inputs of a :class:`Concat` must have equal
   latency.
-* Neuron arithmetic is that of Lava's ``PyLifModelBitAcc`` (``docs/fixed-point.md``):
+* Neuron arithmetic is that of Lava's ``PyLifModelBitAcc`` (``docs/artifact-format.md``, LIF):
   24-bit states, 12-bit decays applied as ``sign(x)·((|x|·(4096 − d)) >> 12)``, synaptic
   input added as ``a_in << 6``, threshold compared as ``v > vth << 6``.
 """
