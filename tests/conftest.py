@@ -1,4 +1,6 @@
 """Fixtures shared by the test files."""
+import json
+
 import pytest
 import torch
 
@@ -25,16 +27,62 @@ def single_threaded():
     numba.set_num_threads(numba_threads)
 
 
+def _activate(model, frames) -> None:
+    """Makes an untrained tiny PLIF model fire in every layer and predict input-dependent
+    classes (in place, deterministic): every conv layer's BN gain ×3 with BN bias 0.85·θ (a
+    membrane resting just below threshold, so that the sparse spikes from the layer before
+    push it over), fusion weights ×10 with bias 0.8·θ, and a readout without bias whose
+    weights have the mean fusion spike-count vector over ``frames`` projected out, so that
+    the class scores follow how each recording's fusion activity differs from the mean
+    rather than a pattern common to all recordings."""
+    with torch.no_grad():
+        for layer in [model.common, *model.ventral, *model.dorsal]:
+            layer.bn.weight.mul_(3.0)
+            layer.bn.bias.fill_(0.85 * float(layer.neuron.theta))
+        model.fusion.linear.weight.mul_(10.0)
+        model.fusion.linear.bias.fill_(0.8 * float(model.fusion.threshold))
+        counts = []
+        hook = model.fusion.register_forward_hook(lambda m, i, o: counts.append(o.sum(0)))
+        model(frames.float())
+        hook.remove()
+        mean = counts[0].mean(0)
+        assert float(mean.sum()) > 0, "fusion layer silent"
+        w = model.readout.linear.weight
+        w.sub_(torch.outer(w @ mean, mean) / (mean @ mean))
+        model.readout.linear.bias.zero_()
+
+
+def _float_activity(model, frames, lengths):
+    """Spikes per PLIF layer and each recording's mean-membrane argmax at its last step
+    (float model)."""
+    spikes = {}
+    hooks = [m.register_forward_hook(lambda m, i, o, name=name: spikes.__setitem__(name, int((o != 0).sum())))
+             for name, m in model.named_modules() if name.endswith(".plif")]
+    with torch.no_grad():
+        v = model(frames.float())
+    for h in hooks:
+        h.remove()
+    total = v.cumsum(0)
+    return spikes, [int(total[int(n) - 1, b].argmax()) for b, n in enumerate(lengths)]
+
+
 @pytest.fixture(scope="module")
 def active_tiny_model(tmp_path_factory, single_threaded):
-    """A small synthetic dataset under ``root/data`` and an untrained tiny model for it, its
-    fusion weights scaled ×20 so that the fusion layer and the readout are active, saved as
-    ``root/run/model.pt``; one per test module, which runs single-threaded.
-    ``(root, data, model_path, model, encoding)``."""
-    from eevact.eventdata.dataset import read_meta
+    """A small synthetic dataset under ``root/data`` and an untrained tiny model for it made
+    active by :func:`_activate`, saved as ``root/run/model.pt``; one per test module, which
+    runs single-threaded. ``(root, data, model_path, model, encoding)``; what was measured
+    is in ``root/activity.json``.
+
+    Checked here, on the whole test split: every PLIF layer of the float model and every LIF
+    node of its integer network (8 bits, percentile 100, run on the integer reference) emits
+    spikes, and the final predictions differ between recordings in both."""
+    from eevact.eventdata.dataset import EventDataset, collate_padded, read_meta
     from eevact.eventdata.events import Encoding
-    from eevact.train.network import TwoStreamNet, preset_config, save_checkpoint
     from eevact.eventdata.synth import generate
+    from eevact.quantize.convert import quantize_checkpoint
+    from eevact.quantize.ir import LIF
+    from eevact.sim.reference import run_reference
+    from eevact.train.network import TwoStreamNet, preset_config, save_checkpoint
 
     root = tmp_path_factory.mktemp("tiny-model")
     data = generate(root / "data", seed=3, n_subjects=2, test_subjects=1, repeats=1,
@@ -45,8 +93,23 @@ def active_tiny_model(tmp_path_factory, single_threaded):
     config = preset_config("tiny").replace(n_classes=len(meta["class_names"]),
                                            input_size=encoding.frame_shape[1:])
     model = TwoStreamNet(config).eval()
-    with torch.no_grad():
-        model.fusion.linear.weight.mul_(20.0)
+    frames, _, lengths = collate_padded(list(EventDataset(data, "test", encoding)))
+    _activate(model, frames)
     model_path = save_checkpoint(root / "run" / "model.pt", model, config, meta["class_names"],
                                  encoding.to_dict(), {"seed": 0})
+
+    float_spikes, float_predicted = _float_activity(model, frames, lengths)
+    assert len(float_spikes) == 10 and all(float_spikes.values()), float_spikes
+    assert len(set(float_predicted)) > 1, float_predicted
+    net, _ = quantize_checkpoint(model_path)
+    result = run_reference(net, frames, record=True)
+    lifs = [n for n, node in net.nodes.items() if isinstance(node, LIF)]
+    spikes = {n: int((result.trace[n]["s"] != 0).sum()) for n in lifs}
+    assert len(spikes) == 10 and all(spikes.values()), spikes
+    S = result.readout["S"]
+    predicted = [int(S[int(n) - 1, b].argmax()) for b, n in enumerate(lengths)]
+    assert len(set(predicted)) > 1, predicted
+    (root / "activity.json").write_text(json.dumps(
+        {"float_spikes": float_spikes, "float_predicted": float_predicted,
+         "spikes": spikes, "predicted": predicted}, indent=1))
     return root, data, model_path, model, encoding
