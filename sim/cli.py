@@ -74,14 +74,22 @@ def _register_verify(subparsers) -> None:
                        "every value",
         description="Runs the exported network on Lava's CPU simulator (fixed_pt) and on the "
                     "batched integer reference, on the first N recordings of a split, and "
-                    "compares every state of every node at every step. Exit code 0 when "
-                    "bit-exact, 1 on any mismatch, 2 on bad input.")
+                    "compares every state of every node at every step, and reports what every "
+                    "node emitted. Exit code 0 when bit-exact and every spiking node fired, 1 "
+                    "on any mismatch or a silent spiking node (see --allow-silent), 2 on bad "
+                    "input.")
     _add_input_arguments(p)
     p.add_argument("--samples", required=True, type=int, metavar="N",
                    help="number of recordings to run (the first N of the split)")
     p.add_argument("--steps", required=True, type=int, metavar="T",
                    help="time steps per recording (truncated or zero-padded)")
     p.add_argument("--json", required=True, metavar="OUT", help="where to write the report")
+    p.add_argument("--allow-silent", action="store_true",
+                   help="do not fail when a spiking node (one with spikes s or events e) never "
+                        "fires in the compared run (it is still listed in silent_nodes)")
+    p.add_argument("--fast", action="store_true",
+                   help="also run the reference without recording (the path evaluate and "
+                        "report use) and compare its readout (v, S, early, mean) with Lava's")
     p.set_defaults(func=_verify)
 
 
@@ -89,8 +97,37 @@ def _verdict(report: dict) -> str:
     where = f"{report['samples']} recording(s) × {report['steps']} steps"
     speed = (f"Lava {report['lava_steps_per_s']:.1f} steps/s, "
              f"reference {report['reference_steps_per_s']:.0f} steps/s")
+    lines = []
     if report["bit_exact"]:
-        return f"bit-exact: {report['values_compared']} values equal over {where} ({speed})"
+        lines.append(f"bit-exact: {report['values_compared']} values equal over {where} ({speed})")
+    else:
+        lines.append(_mismatch_line(report, where))
+    fast = report.get("fast")
+    if fast is not None:
+        if fast["bit_exact"]:
+            lines.append(f"fast path: {fast['values_compared']} readout values equal")
+        else:
+            d = fast["first_divergence"] or {}
+            lines.append(f"fast path MISMATCH: {fast['mismatches']} of {fast['values_compared']} "
+                         f"readout values differ; first at sample {d.get('sample')}, var "
+                         f"{d.get('var')!r} step {d.get('step')}")
+    activity = report.get("activity") or {}
+    spiking = [n for n, a in activity.items() if a["spiking"]]
+    if activity:
+        triggers = {k: sum(a.get("triggers", {}).get(k, 0) for a in activity.values())
+                    for k in ("early", "mean")}
+        lines.append(f"activity: {len(spiking) - len(report.get('silent_nodes') or [])} of "
+                     f"{len(spiking)} spiking node(s) fired; readout triggers: early "
+                     f"{triggers['early']}, mean {triggers['mean']}")
+    silent = report.get("silent_nodes")
+    if silent:
+        verdict = "allowed (--allow-silent)" if not report.get("silent_failed") else "FAILED"
+        lines.append(f"SILENT: {len(silent)} spiking node(s) never fired: "
+                     f"{', '.join(silent)} -> {verdict}")
+    return "\n".join(lines)
+
+
+def _mismatch_line(report: dict, where: str) -> str:
     d = report["first_divergence"]
     first = f"first at sample {d['sample']}, node {d['node']!r} var {d['var']!r}"
     if d.get("reason"):
@@ -109,12 +146,13 @@ def _verify(args) -> int:
     dataset = _load_dataset(net, args.data, args.split, args.format)
     from eevact.sim.verify import verify_artifact
 
-    report = verify_artifact(net, dataset, samples, steps, progress=True)
+    report = verify_artifact(net, dataset, samples, steps, progress=True, fast=args.fast,
+                             allow_silent=args.allow_silent)
     report = {"artifact": str(args.file), "data": str(args.data), "format": args.format,
               "split": args.split, **report}
     _write_json(args.json, report)
     print(_verdict(report))
-    return 0 if report["bit_exact"] else 1
+    return 0 if report["passed"] else 1
 
 
 # --- simulate --------------------------------------------------------------------------------

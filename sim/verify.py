@@ -90,6 +90,61 @@ def compare_traces(reference_trace: dict, lava_trace: dict,
             "per_node": per_node}
 
 
+#: A node's output var, first present wins: spikes (``s``, also Input's counts), graded
+#: events (``e``), synaptic output (``a``). A node other than the network's input whose
+#: trace has ``s`` or ``e`` is a spiking node: never firing over a verified run makes the
+#: run fail (unless allowed).
+OUTPUT_VARS = ("s", "e", "a")
+SPIKING_VARS = ("s", "e")
+#: The readout's trigger outputs: its events are theirs.
+TRIGGER_VARS = ("early", "mean")
+
+
+def trace_activity(trace: dict, order: list[str] | None = None, inputs=()) -> dict:
+    """What each node of a trace ``{node: {var: (T, B, *shape)}}`` emitted::
+
+        {node: {"output_vars": [var, ...], "events": int, "active_steps": int,
+                "steps": int, "active_step_fraction": float, "spiking": bool,
+                ["triggers": {"early": int, "mean": int}]}}
+
+    ``events``: non-zero values of the node's output var (:data:`OUTPUT_VARS`, the first it
+    has), or for a node without one, the sum over its trigger vars (:data:`TRIGGER_VARS`,
+    each counted in ``triggers``). ``active_steps``: (step, recording) pairs where any of
+    those values is non-zero, of ``steps`` = T·B. ``spiking``: the node has ``s`` or ``e``
+    and is not one of ``inputs`` (the network's input node names). Nodes with no output or
+    trigger var are left out.
+    """
+    names = list(order) if order is not None else []
+    names += [n for n in trace if n not in names]
+    out = {}
+    for node in names:
+        variables = trace.get(node)
+        if not variables:
+            continue
+        output = next((v for v in OUTPUT_VARS if v in variables), None)
+        chosen = [output] if output else [v for v in TRIGGER_VARS if v in variables]
+        if not chosen:
+            continue
+        arrays = [_as_int64(variables[v]) != 0 for v in chosen]
+        T, B = arrays[0].shape[:2]
+        active = np.zeros((T, B), dtype=bool)
+        for a in arrays:
+            active |= a.reshape(T, B, -1).any(axis=2)
+        entry = {"output_vars": chosen, "events": int(sum(int(a.sum()) for a in arrays)),
+                 "active_steps": int(active.sum()), "steps": int(T * B),
+                 "active_step_fraction": float(active.sum()) / max(T * B, 1),
+                 "spiking": node not in inputs and any(v in variables for v in SPIKING_VARS)}
+        if output is None:
+            entry["triggers"] = {v: int(a.sum()) for v, a in zip(chosen, arrays)}
+        out[node] = entry
+    return out
+
+
+def silent_nodes(activity: dict) -> list[str]:
+    """The spiking nodes of a :func:`trace_activity` result that emitted nothing."""
+    return [n for n, a in activity.items() if a["spiking"] and a["events"] == 0]
+
+
 def _merge_per_node(total: dict, part: dict) -> None:
     for node, entry in part.items():
         into = total.setdefault(node, {"values_compared": 0, "mismatches": 0, "by_var": {}})
@@ -99,7 +154,8 @@ def _merge_per_node(total: dict, part: dict) -> None:
             into["by_var"][var] = into["by_var"].get(var, 0) + bad
 
 
-def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = True) -> dict:
+def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = True, *,
+                    fast: bool = False, allow_silent: bool = False) -> dict:
     """Runs the reference and Lava on the first ``samples`` recordings of ``dataset``
     (an ``EventDataset``, items ``(frames (T, C, H, W), label)``), each truncated or
     zero-padded to ``steps`` steps, and compares every recorded value.
@@ -111,6 +167,18 @@ def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = Tru
     ``reference_steps_per_s`` (all recordings in one batch: recording-steps per second),
     ``lava_steps_per_s`` (stepping only, mean over recordings) and ``lava_wall_s``
     (total, including building, compiling and starting Lava's processes).
+
+    Activity (of the reference trace over the compared recordings and steps, which equals
+    Lava's where bit-exact): ``activity`` (:func:`trace_activity`), ``silent_nodes``
+    (spiking nodes that never fired), ``allow_silent``, ``silent_failed`` (silent nodes
+    and not ``allow_silent``).
+
+    ``fast``: also runs the reference without recording (``record=False``, the path
+    ``evaluate`` and ``report`` use) and compares its readout (``v``, ``S``, ``early``,
+    ``mean``) with Lava's, as ``fast`` = ``{"bit_exact", "values_compared", "mismatches",
+    "first_divergence", "by_var"}`` (None without ``fast``).
+
+    ``passed``: bit-exact, the fast readout bit-exact where run, and not ``silent_failed``.
     """
     import torch
     from tqdm import tqdm
@@ -133,6 +201,12 @@ def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = Tru
     t0 = time.perf_counter()
     ref = run_reference(net, torch.from_numpy(frames), record=True, progress=False)
     ref_s = time.perf_counter() - t0
+    readout_name = net.output_name
+    fast_readout = None
+    if fast:
+        fast_readout = run_reference(net, torch.from_numpy(frames), record=False,
+                                     progress=False).readout
+    fast_total = {"values_compared": 0, "mismatches": 0, "first_divergence": None, "by_var": {}}
 
     total = {"values_compared": 0, "mismatches": 0, "first_divergence": None}
     per_node: dict[str, dict] = {}
@@ -152,8 +226,27 @@ def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = Tru
         per_sample.append({"index": i, "label": int(items[i][1]),
                            "values_compared": result["values_compared"],
                            "mismatches": result["mismatches"]})
+        if fast_readout is not None:
+            mine = {readout_name: {k: v[:, i:i + 1] for k, v in fast_readout.items()}}
+            part = compare_traces(mine, {readout_name: run.readout}, [readout_name])
+            fast_total["values_compared"] += part["values_compared"]
+            fast_total["mismatches"] += part["mismatches"]
+            for var, bad in part["per_node"].get(readout_name, {"by_var": {}})["by_var"].items():
+                fast_total["by_var"][var] = fast_total["by_var"].get(var, 0) + bad
+            if fast_total["first_divergence"] is None and part["first_divergence"] is not None:
+                fast_total["first_divergence"] = {"sample": i, **part["first_divergence"]}
+    activity = trace_activity(ref.trace, order, inputs=[net.input_name])
+    silent = silent_nodes(activity)
+    bit_exact = total["mismatches"] == 0 and total["values_compared"] > 0
+    fast_report = None
+    if fast_readout is not None:
+        fast_report = {"bit_exact": fast_total["mismatches"] == 0
+                       and fast_total["values_compared"] > 0, **fast_total}
+    silent_failed = bool(silent) and not allow_silent
     return {
-        "bit_exact": total["mismatches"] == 0 and total["values_compared"] > 0,
+        "passed": bit_exact and (fast_report is None or fast_report["bit_exact"])
+                  and not silent_failed,
+        "bit_exact": bit_exact,
         **total,
         "per_node": per_node,
         "samples": samples,
@@ -163,4 +256,9 @@ def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = Tru
         "reference_steps_per_s": samples * steps / max(ref_s, 1e-9),
         "lava_steps_per_s": samples * steps / max(lava_run_s, 1e-9),
         "lava_wall_s": lava_wall_s,
+        "activity": activity,
+        "silent_nodes": silent,
+        "allow_silent": bool(allow_silent),
+        "silent_failed": silent_failed,
+        "fast": fast_report,
     }

@@ -15,7 +15,10 @@ from eevact.quantize.ir import Conv, Dense, Flatten, Input, IntNetwork, LIF, LIR
 from eevact.sim.cli import _verdict, trigger_events
 from eevact.sim.lava_runner import LavaRunError, run_graph
 from eevact.sim.reference import run_reference
-from eevact.sim.verify import compare_traces
+from eevact.sim.verify import compare_traces, silent_nodes, trace_activity
+from eevact.sim.lava_runner import fit_steps
+from eevact.eventdata.dataset import EventDataset
+from eevact.eventdata.events import Encoding
 from eevact.eventdata.events import make_events
 
 ENCODING = {"sensor_size": [8, 8], "crop_size": [8, 8], "downsample": 2, "bin_us": 1000,
@@ -119,6 +122,37 @@ def test_missing_or_reshaped_variables_count_as_mismatches(reference_trace):
         f"trace")
 
 
+# --- activity -------------------------------------------------------------------------
+
+def test_trace_activity_counts_events_active_steps_and_triggers_by_hand():
+    T, B = 3, 2
+    z = lambda *shape: np.zeros((T, B) + shape, dtype=np.int64)  # noqa: E731
+    inp, a, s, e, early, mean = z(2), z(4), z(2, 2), z(3), z(2), z(2)
+    inp[0, 0, 1] = 2; inp[2, 1, 0] = 1; inp[2, 1, 1] = 3   # 3 events; (t, b) = (0,0), (2,1)
+    a[1, 0] = [5, -1, 0, 0]                                 # 2 events in 1 step
+    s[1, 1, 0, 1] = s[2, 1, 1, 1] = s[2, 0, 0, 0] = 1       # 3 spikes over 3 (t, b) pairs
+    e[0, 1, 2] = -7                                         # a graded event counts too
+    early[2, 0] = [1, 1]; mean[1, 0, 0] = mean[2, 1, 1] = 1 # 2 early + 2 mean events
+    trace = {"input": {"s": inp}, "conv": {"a": a}, "lif": {"u": z(2, 2) + 9, "v": z(2, 2) + 9, "s": s},
+             "quiet": {"u": z(2) + 5, "s": z(2)}, "egru": {"c": z(3) + 1, "e": e},
+             "readout": {"v": z(2) + 3, "S": z(2) + 3, "early": early, "mean": mean}}
+    act = trace_activity(trace, inputs=["input"])
+    assert list(act) == list(trace)
+    expect = {"input": (["s"], 3, 2, False), "conv": (["a"], 2, 1, False),
+              "lif": (["s"], 3, 3, True), "quiet": (["s"], 0, 0, True),
+              "egru": (["e"], 1, 1, True), "readout": (["early", "mean"], 4, 3, False)}
+    for node, (vars_, events, active, spiking) in expect.items():
+        assert act[node]["output_vars"] == vars_ and act[node]["events"] == events, node
+        assert act[node]["active_steps"] == active and act[node]["steps"] == T * B, node
+        assert act[node]["active_step_fraction"] == pytest.approx(active / 6), node
+        assert act[node]["spiking"] is spiking, node
+    assert act["readout"]["triggers"] == {"early": 2, "mean": 2}
+    assert "triggers" not in act["lif"]
+    assert silent_nodes(act) == ["quiet"]
+    # the same input counted as a neuron when it is not named as the input: still not silent
+    assert trace_activity(trace)["input"]["spiking"] is True
+
+
 # --- Lava failures ---------------------------------------------------------------------
 
 def _bad_readout_decay(graph):
@@ -205,7 +239,85 @@ def test_verify_cli_is_bit_exact_and_writes_the_report(workspace, capsys):
     assert report["samples"] == 2 and report["steps"] == 8
     assert report["nodes"] == ["input", "conv", "lif", "dense", "readout"]
     assert report["lava_steps_per_s"] > 0 and report["reference_steps_per_s"] > 0
-    assert capsys.readouterr().out.startswith("bit-exact: ")
+    out_text = capsys.readouterr().out
+    assert out_text.startswith("bit-exact: ")
+    # activity, counted here from the reference run on the same 2 recordings × 8 steps
+    frames = _workspace_frames(data, samples=2, steps=8)
+    ref = run_reference(small_net(), torch.from_numpy(frames), record=True)
+    for node, var in (("input", "s"), ("conv", "a"), ("lif", "s"), ("dense", "a")):
+        x = ref.trace[node][var].numpy()
+        assert report["activity"][node]["events"] == int(np.count_nonzero(x)) > 0, node
+        active = x.reshape(8, 2, -1).any(axis=2)
+        assert report["activity"][node]["active_step_fraction"] == pytest.approx(active.mean())
+    triggers = {k: int(np.count_nonzero(ref.readout[k].numpy())) for k in ("early", "mean")}
+    assert report["activity"]["readout"]["triggers"] == triggers
+    assert triggers["early"] > 0 and triggers["mean"] > 0
+    assert [n for n, a in report["activity"].items() if a["spiking"]] == ["lif"]
+    assert report["silent_nodes"] == [] and not report["silent_failed"] and report["passed"]
+    assert report["fast"] is None and "activity: 1 of 1 spiking node(s) fired" in out_text
+
+
+def _workspace_frames(data, samples: int, steps: int) -> np.ndarray:
+    """The first ``samples`` recordings of the workspace's test split, fitted to ``steps``,
+    stacked ``(steps, samples, 2, 4, 4)`` (what verify runs)."""
+    dataset = EventDataset(data, "test", Encoding.from_dict(ENCODING))
+    return np.stack([fit_steps(np.asarray(dataset[i][0]), steps) for i in range(samples)], axis=1)
+
+
+def test_a_silent_lif_fails_verify_unless_allowed(workspace, capsys):
+    root, _, data = workspace
+    net = small_net()
+    net.nodes["conv"].weight[...] = 0       # the LIF's bias alone keeps v below vth: silent
+    artifact = write_artifact(root / "silent.h5", net, report=None)
+    out = root / "silent.json"
+    argv = ["verify", str(artifact), "--data", str(data), "--samples", "1", "--steps", "6",
+            "--json", str(out)]
+    assert main(argv) == 1
+    report = json.loads(out.read_text())
+    assert report["bit_exact"] and report["mismatches"] == 0 and report["values_compared"] > 0
+    assert report["silent_nodes"] == ["lif"] and report["silent_failed"] and not report["passed"]
+    assert report["activity"]["lif"]["events"] == 0 and report["activity"]["input"]["events"] > 0
+    printed = capsys.readouterr().out
+    assert "SILENT: 1 spiking node(s) never fired: lif -> FAILED" in printed
+    assert main(argv + ["--allow-silent"]) == 0
+    report = json.loads(out.read_text())
+    assert report["silent_nodes"] == ["lif"] and report["allow_silent"]
+    assert not report["silent_failed"] and report["passed"]
+    assert "lif -> allowed (--allow-silent)" in capsys.readouterr().out
+
+
+def test_verify_fast_compares_the_unrecorded_reference_readout(workspace, monkeypatch, capsys):
+    root, artifact, data = workspace
+    out = root / "fast.json"
+    argv = ["verify", str(artifact), "--data", str(data), "--samples", "2", "--steps", "8",
+            "--fast", "--json", str(out)]
+    assert main(argv) == 0
+    report = json.loads(out.read_text())
+    # 2 recordings × 8 steps × 4 readout vars × 3 classes
+    assert report["fast"] == {"bit_exact": True, "values_compared": 2 * 8 * 4 * 3,
+                              "mismatches": 0, "first_divergence": None,
+                              "by_var": {"v": 0, "S": 0, "early": 0, "mean": 0}}
+    assert "fast path: 192 readout values equal" in capsys.readouterr().out
+    # the fast path is really what is compared: one wrong S there (and only there) fails
+    import eevact.sim.reference as reference
+    real = reference.run_reference
+
+    def broken(net, frames, *, record=False, **kw):
+        result = real(net, frames, record=record, **kw)
+        if not record:
+            result.readout["S"] = result.readout["S"].clone()
+            result.readout["S"][3, 1, 2] += 1
+        return result
+
+    monkeypatch.setattr(reference, "run_reference", broken)
+    assert main(argv) == 1
+    report = json.loads(out.read_text())
+    assert report["bit_exact"] and report["mismatches"] == 0 and not report["passed"]
+    assert report["fast"]["mismatches"] == 1 and report["fast"]["by_var"]["S"] == 1
+    d = report["fast"]["first_divergence"]
+    assert (d["sample"], d["var"], d["step"], d["index"]) == (1, "S", 3, [0, 2])
+    assert d["lava"] == d["reference"] - 1
+    assert "fast path MISMATCH: 1 of 192" in capsys.readouterr().out
 
 
 def test_simulate_gives_the_same_predictions_on_both_backends(workspace):
