@@ -31,6 +31,12 @@ def test_float_evaluation_matches_the_model_run_directly(setup):
     top1 = float((mean.argmax(dim=1) == labels).double().mean())
     assert report["table"]["0.3"]["1"] == pytest.approx(top1)
     assert report["topk"]["1"][step] == pytest.approx(top1)
+    # not a comparison of two zeros: the predictions differ between recordings, some are right
+    assert len(set(mean.argmax(dim=1).tolist())) > 1 and 0 < top1 < 1
+    # Top-5: fewer than 5 other classes score ≥ the label's (ties count against it)
+    rivals = (mean >= mean.gather(1, labels.view(-1, 1))).sum(dim=1) - 1
+    top5 = float((rivals < 5).double().mean())
+    assert report["table"]["0.3"]["5"] == pytest.approx(top5) and 0 < top5 < 1
     assert len(report["observation_times_s"]) == len(report["topk"]["5"]) == int(lengths.max())
     assert report["params"] == sum(p.numel() for p in model.parameters())
     assert report["synops"]["acs"] > 0 and report["synops"]["macs"] > 0
@@ -44,6 +50,10 @@ def test_fixed_evaluation_is_the_same_from_model_and_from_artifact(setup):
     a = json.loads((root / "fixed-pt" / "eval.json").read_text())
     b = json.loads((root / "fixed-h5" / "eval.json").read_text())
     assert a["backend"] == "fixed" and a["topk"] == b["topk"] and a["synops"] == b["synops"]
+    # what is compared is not constant: Top-1 changes over time and is above 0 somewhere
+    for k in ("1", "5"):
+        assert len(set(a["topk"][k])) > 1 and max(a["topk"][k]) > 0, k
+    assert a["synops"]["acs"] > 0
     assert a["info"]["pipeline_latency_steps"] == 7  # 1 common + 4 stream + fusion + readout synapses
 
 
@@ -78,6 +88,10 @@ def test_last_membrane_readout_on_both_backends(setup):
         v = model(frames.float())
     top1 = float((v[step].argmax(dim=1) == labels).double().mean())   # v[t] itself, not its mean
     assert report["readout"] == "last" and report["table"]["0.3"]["1"] == pytest.approx(top1)
+    assert len(set(v[step].argmax(dim=1).tolist())) > 1          # not one class for all
+    rivals = (v[step] >= v[step].gather(1, labels.view(-1, 1))).sum(dim=1) - 1
+    top5 = float((rivals < 5).double().mean())
+    assert report["table"]["0.3"]["5"] == pytest.approx(top5) and 0 < top5 < 1
     assert main(["evaluate", str(root / "net.h5"), "--data", str(data), "--out", str(root / "fixed-last"),
                  "--backend", "fixed", "--readout", "last"]) == 0
     fixed = json.loads((root / "fixed-last" / "eval.json").read_text())
@@ -87,3 +101,39 @@ def test_last_membrane_readout_on_both_backends(setup):
     own = membrane[step].gather(1, labels.view(-1, 1))
     wins = ((membrane[step] >= own).sum(dim=1) == 1).double().mean()
     assert fixed["readout"] == "last" and fixed["table"]["0.3"]["1"] == pytest.approx(float(wins))
+    assert len(set(membrane[step].argmax(dim=1).tolist())) > 1
+    top5 = float(((membrane[step] >= own).sum(dim=1) - 1 < 5).double().mean())
+    assert fixed["table"]["0.3"]["5"] == pytest.approx(top5) and 0 < top5 < 1
+
+
+def test_simulate_predictions_are_the_argmax_of_the_readout_sums(setup):
+    """`eevact simulate --backend reference` against an argmax worked out here with numpy from
+    the integer reference's readout: each recording run alone over its own length, the class
+    with the largest running sum S (= mean membrane × t) at every step, the first (lowest
+    index) on ties."""
+    import numpy as np
+    from eevact.deploy.artifact import read_artifact
+    from eevact.sim.reference import run_reference
+    root, data, _, encoding = setup
+    out = root / "simulate.json"
+    assert main(["simulate", str(root / "net.h5"), "--data", str(data), "--backend", "reference",
+                 "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    net = read_artifact(root / "net.h5")
+    dataset = EventDataset(data, "test", encoding)
+    assert len(report["recordings"]) == len(dataset) == 12
+    finals, correct = [], []
+    for rec, (frames, label) in zip(report["recordings"], dataset):
+        S = run_reference(net, torch.as_tensor(np.asarray(frames))[:, None]).readout["S"][:, 0].numpy()
+        best = S.max(axis=1, keepdims=True)
+        predicted = [int(np.flatnonzero(row == top)[0]) for row, top in zip(S, best[:, 0])]
+        assert rec["label"] == int(label) and rec["steps"] == len(frames) == len(S)
+        assert rec["predicted"] == predicted
+        assert rec["final"] == predicted[-1] and rec["correct"] == (predicted[-1] == int(label))
+        finals.append(predicted[-1])
+        correct.append(predicted[-1] == int(label))
+    assert report["final_accuracy"] == pytest.approx(sum(correct) / len(correct))
+    # something to check: the recordings are told apart, and a tie at the start is broken
+    # toward class 0 (S = 0 for every class before the readout receives anything)
+    assert len(set(finals)) > 1 and 0 < report["final_accuracy"] < 1
+    assert all(r["predicted"][0] == 0 for r in report["recordings"])

@@ -15,7 +15,7 @@ from eevact.errors import InputError
 from eevact.quantize.convert import (WEIGHT_BITS_MIN, check_weight_bits, quantize_checkpoint,
                                      quantize_plif_layer, quantize_readout, quantize_weights,
                                      weight_range, weight_scale)
-from eevact.quantize.ir import SYNAPSES, WEIGHT_BITS
+from eevact.quantize.ir import LIF, SYNAPSES, WEIGHT_BITS
 from eevact.sim.report import OUTPUTS
 from eevact.eventdata.dataset import read_meta
 from eevact.eventdata.events import Encoding
@@ -124,6 +124,11 @@ def test_rows_equal_what_evaluate_reports(setup):
         assert row["final"] == evaluation["final"] and row["topk"] == evaluation["topk"]
         assert row["synops"] == {k: evaluation["synops"][k] for k in ("macs", "acs")}
         assert row["params"] == evaluation["params"]
+        # compared values that could not all be zero or constant: the model tells recordings
+        # apart, so Top-1/Top-5 change over time and are above 0 somewhere
+        for k in ("1", "5"):
+            assert len(set(evaluation["topk"][k])) > 1 and max(evaluation["topk"][k]) > 0, k
+        assert evaluation["synops"]["acs"] > 0
     assert report["observation_times_s"] == float_eval["observation_times_s"]
     assert report["n_samples"] == fixed_eval["n_samples"] == 12
 
@@ -166,16 +171,29 @@ def test_mantissas_lie_in_range_and_reach_the_top(setup):
 def test_4_bit_export_is_bit_exact_on_lava(setup):
     root, data, model_path, _ = setup
     out = root / "net4.h5"
-    assert export_lava_main([str(model_path), "--out", str(out), "--weight-bits", "4"]) == 0
+    # trigger levels low enough to fire within the verified steps: the readout shows activity too
+    assert export_lava_main([str(model_path), "--out", str(out), "--weight-bits", "4",
+                             "--early-threshold", "0.02", "--mean-threshold", "0"]) == 0
     net = read_artifact(out)
     assert net.metadata["quantization"]["weight_bits"] == 4
     assert "--weight-bits 4" in net.metadata["command"] and read_report(out)["weight_bits"] == 4
     assert max(int(np.abs(n.weight).max()) for n in net.nodes.values() if isinstance(n, SYNAPSES)) == 7
     verdict = root / "verify4.json"
-    assert main(["verify", str(out), "--data", str(data), "--samples", "2", "--steps", "8",
-                 "--json", str(verdict)]) == 0
+    # 30 steps: the deepest layer (ventral.3) first fires at step 11 (7 synapse delays)
+    assert main(["verify", str(out), "--data", str(data), "--samples", "2", "--steps", "30",
+                 "--fast", "--json", str(verdict)]) == 0
     result = json.loads(verdict.read_text())
     assert result["bit_exact"] and result["mismatches"] == 0 and result["values_compared"] > 0
+    assert result["passed"] and result["fast"]["bit_exact"] and result["fast"]["values_compared"] == 2 * 30 * 4 * 12
+    # every layer was active in the compared run: each LIF spiked, each synapse sent, the
+    # readout triggered both outputs
+    lifs = [n for n, node in net.nodes.items() if isinstance(node, LIF)]
+    assert len(lifs) == 10 and result["silent_nodes"] == []
+    assert sorted(n for n, a in result["activity"].items() if a["spiking"]) == sorted(lifs)
+    for name, node in net.nodes.items():
+        if isinstance(node, (LIF, *SYNAPSES)):
+            assert result["activity"][name]["events"] > 0, name
+    assert min(result["activity"][net.output_name]["triggers"].values()) > 0
 
 
 def test_bad_inputs_exit_2_without_output(setup, tmp_path, capsys):
