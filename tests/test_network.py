@@ -63,8 +63,11 @@ def test_paper_preset_shape_and_parameter_count():
 
 
 def test_fusion_input_is_ventral_then_dorsal_flattened_chw():
-    model = TwoStreamNet(PRESETS["tiny"]).eval()
-    x = counts(3, 2, 32, 32, seed=1)
+    # a low threshold and 10 steps: both streams' last layers spike (at θ = 1 and 3 steps the
+    # untrained net is silent past its first layer, and the equalities below held on zeros)
+    torch.manual_seed(0)
+    model = TwoStreamNet(PRESETS["tiny"].replace(theta=0.05)).eval()
+    x = counts(10, 2, 32, 32, seed=1)
     _, inputs = model(x, record=True)
     with torch.no_grad():
         s = model.common(x)
@@ -73,11 +76,13 @@ def test_fusion_input_is_ventral_then_dorsal_flattened_chw():
             ven = layer(ven)
         for layer in model.dorsal:
             dor = layer(dor)
-    manual = torch.cat([ven.reshape(3, 2, -1), dor.reshape(3, 2, -1)], dim=2)
+    manual = torch.cat([ven.reshape(10, 2, -1), dor.reshape(10, 2, -1)], dim=2)
     assert torch.equal(inputs["fusion.linear"], manual)
+    assert ven.sum() > 0 and dor.sum() > 0 and not torch.equal(ven[:, 0], ven[:, 1])
     # element (c, y, x) of the (8, 4, 4) dorsal output sits after the 48 ventral values
     # at c·H·W + y·W + x
     assert torch.equal(inputs["fusion.linear"][:, :, 48 + 1 * 16 + 2 * 4 + 3], dor[:, :, 1, 2, 3])
+    assert dor[:, :, 1, 2, 3].sum() > 0
 
 
 def test_single_stream_variant():
@@ -113,6 +118,8 @@ def test_attribute_contract():
 
 def test_output_is_causal_in_time():
     # a low threshold lets an untrained net's activity reach its deep layers within 3 steps
+    # (seeded: the init must not depend on what the tests before this one drew)
+    torch.manual_seed(0)
     model = TwoStreamNet(PRESETS["tiny"].replace(theta=0.1)).eval()
     g = torch.Generator().manual_seed(2)
     x = torch.randint(0, 3, (6, 2, 2, 32, 32), generator=g).float()   # dense enough to reach layer 4
@@ -161,16 +168,18 @@ def test_config_round_trip_and_validation():
 
 def test_checkpoint_round_trip_identical_outputs(tmp_path):
     torch.manual_seed(0)
-    config = PRESETS["tiny"].replace(n_classes=4)
+    config = PRESETS["tiny"].replace(n_classes=4, theta=0.05)  # active up to the readout
     model = TwoStreamNet(config)
     with torch.no_grad():  # non-default BN statistics and decays must survive too
         model.common.bn.running_mean.uniform_(-0.5, 0.5)
         model.common.bn.running_var.uniform_(0.5, 2.0)
         model.fusion.plif.raw_alpha.fill_(0.3)
     model.eval()
-    x = counts(5, 2, 32, 32, seed=4)
+    x = counts(6, 2, 32, 32, seed=4)
     with torch.no_grad():
-        expected = model(x)
+        expected, inputs = model(x, record=True)
+    # outputs driven by spikes, not by the readout's bias alone: they differ between recordings
+    assert inputs["readout.linear"].sum() > 0 and not torch.equal(expected[:, 0], expected[:, 1])
     path = save_checkpoint(tmp_path / "run" / "model.pt", model, config, ["a", "b", "c", "d"],
                            ENCODING, {"seed": 0, "note": "test"})
     raw = torch.load(path, weights_only=True)
@@ -365,7 +374,7 @@ def test_legacy_two_stream_field():
 
 
 def test_old_checkpoint_without_variant_fields_loads_as_plif_dense(tmp_path):
-    config = PRESETS["tiny"].replace(n_classes=3)
+    config = PRESETS["tiny"].replace(n_classes=3, theta=0.05)   # spikes reach the readout
     model = TwoStreamNet(config).eval()
     path = save_checkpoint(tmp_path / "new.pt", model, config, ["a", "b", "c"], ENCODING, {})
     ckpt = torch.load(path, weights_only=True)
@@ -375,9 +384,11 @@ def test_old_checkpoint_without_variant_fields_loads_as_plif_dense(tmp_path):
     torch.save(ckpt, tmp_path / "old.pt")
     loaded, _ = load_checkpoint(tmp_path / "old.pt")
     assert loaded.config == config and isinstance(loaded.fusion.plif, PLIF)
-    x = counts(4, 2, 32, 32, seed=6)
+    x = counts(6, 2, 32, 32, seed=6)
     with torch.no_grad():
-        assert torch.equal(loaded(x), model(x))
+        expected, inputs = model(x, record=True)
+        assert torch.equal(loaded(x), expected)
+    assert inputs["readout.linear"].sum() > 0 and not torch.equal(expected[:, 0], expected[:, 1])
 
 
 def test_egru_adlif_checkpoint_round_trip(tmp_path):
@@ -397,6 +408,7 @@ def test_egru_adlif_checkpoint_round_trip(tmp_path):
     with torch.no_grad():
         expected, inputs = model(x, record=True)
     assert inputs["readout.linear"].abs().sum() > 0              # the EGRU emitted events
+    assert not torch.equal(expected[:, 0], expected[:, 1])      # outputs differ between recordings
     path = save_checkpoint(tmp_path / "m.pt", model, config, ["a", "b", "c", "d"], ENCODING, {})
     raw = torch.load(path, weights_only=True)
     assert raw["config"]["fusion_unit"] == "egru" and raw["config"]["neuron"] == "adlif"
