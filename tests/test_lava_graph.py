@@ -18,7 +18,7 @@ from eevact.errors import InputError
 from eevact.quantize.ir import Concat, Conv, Dense, Flatten, Input, IntNetwork, LIF, LIReadout
 from eevact.sim.lava_runner import run_lava
 from eevact.sim.reference import run_reference
-from eevact.sim.verify import compare_traces
+from eevact.sim.verify import compare_traces, silent_nodes, trace_activity
 
 STEPS = 24
 
@@ -96,6 +96,15 @@ def test_network_is_active(runs):
         assert 0 < int(fired.sum()) < fired.numel()
     # the input counts above max_count were clipped (3), as the reference does
     assert int(lava.trace["input"]["s"].max()) == 3
+    # the activity report (what verify writes) sees the same: no silent layer, every synapse sends
+    activity = trace_activity(lava.trace, net.topological_order(), inputs=[net.input_name])
+    assert silent_nodes(activity) == []
+    assert sorted(n for n, a in activity.items() if a["spiking"]) == sorted(
+        n for n, node in net.nodes.items() if isinstance(node, LIF))
+    for name, node in net.nodes.items():
+        if isinstance(node, (LIF, Conv, Dense)):
+            assert activity[name]["events"] > 0 and activity[name]["active_step_fraction"] > 0, name
+    assert min(activity["readout"]["triggers"].values()) > 0
 
 
 def test_the_concat_dense_is_split_per_stream_and_layouts_round_trip():
