@@ -483,7 +483,7 @@ def _plain(value):
 
 #: The network variants the integer pipeline maps: PLIF neurons, a dense PLIF fusion layer,
 #: both streams or the ventral one (Lava's LIF has no adaptation state and no gated units).
-QUANTIZABLE_STREAMS = (("ventral", "dorsal"), ("ventral",))
+QUANTIZABLE_STREAMS = (("ventral", "dorsal"), ("ventral",), ("dorsal",))
 
 
 def _check_variant(config) -> None:
@@ -542,8 +542,7 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     src = b.add("input", Input(shape=in_shape, max_count=enc.max_count), None)
     common, shape = b.conv_layer(model.common, "common", src, in_shape, enc.max_count)
 
-    streams = [("ventral", model.ventral), ("dorsal", model.dorsal)]
-    streams = [(n, s) for n, s in streams if n == "ventral" or len(s)]
+    streams = [(n, s) for n, s in (("ventral", model.ventral), ("dorsal", model.dorsal)) if len(s)]
     for stream_name, layers in streams:
         for i, block in enumerate(layers):
             if not isinstance(block, ConvPLIF):

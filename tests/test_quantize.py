@@ -18,11 +18,12 @@ ENCODING_16 = {"sensor_size": [16, 16], "crop_size": [16, 16], "downsample": 1, 
 CLASSES = [f"c{i}" for i in range(10)]
 
 
-def tiny_model(seed=0, two_stream=True, size=16):
+def tiny_model(seed=0, two_stream=True, size=16, streams=None):
     """The tiny preset on small frames, with non-trivial BN statistics and decays."""
     torch.manual_seed(seed)
     # common_stride=1: the shapes the structure tests below spell out
-    model = TwoStreamNet(PRESETS["tiny"].replace(input_size=[size, size], two_stream=two_stream,
+    streams = streams or (["ventral", "dorsal"] if two_stream else ["ventral"])
+    model = TwoStreamNet(PRESETS["tiny"].replace(input_size=[size, size], streams=streams,
                                                  common_stride=1))
     g = torch.Generator().manual_seed(seed + 1)
     for m in model.modules():
@@ -228,6 +229,34 @@ def test_single_stream_has_no_dorsal_and_no_concat():
     assert not any(isinstance(n, Concat) for n in net.nodes.values())
     assert net.successors("ventral.flatten") == ["fusion.dense"]
     assert isinstance(net.nodes["fusion.dense"], Dense) and net.nodes["fusion.dense"].weight.shape == (64, 48)
+
+
+def test_single_dorsal_stream_exports_and_runs_bit_exact_on_lava():
+    """The dorsal-only baseline: no ventral nodes, the dorsal flatten feeds the fusion, and
+    Lava computes what the reference computes (with spikes in every layer)."""
+    from eevact.sim.lava_runner import run_lava
+    from eevact.sim.reference import run_reference
+    from eevact.sim.verify import compare_traces
+
+    model = tiny_model(streams=["dorsal"], size=8)
+    with torch.no_grad():  # low thresholds so this untrained net fires in every layer
+        for m in model.modules():
+            if hasattr(m, "theta") and m.theta.dim() == 0:
+                m.theta.fill_(0.05)
+    net, _ = quantize(model)
+    assert not any(n.startswith("ventral") for n in net.nodes)
+    assert not any(isinstance(n, Concat) for n in net.nodes.values())
+    assert net.successors("dorsal.flatten") == ["fusion.dense"]
+    assert net.nodes["fusion.dense"].weight.shape[1] == math.prod(
+        model.config.stream_output_shape(model.config.dorsal, model.config.dorsal_strides))
+    frames = np.random.default_rng(0).integers(0, 3, (20, 2, 8, 8))
+    ref = run_reference(net, torch.from_numpy(frames)[:, None], record=True)
+    lava = run_lava(net, frames)
+    result = compare_traces(ref.trace, lava.trace, order=net.topological_order())
+    assert result["bit_exact"] and result["values_compared"] > 0
+    for name, node in net.nodes.items():
+        if isinstance(node, LIF):
+            assert ref.trace[name]["s"].sum() > 0, f"{name} never fired"
 
 
 def test_quantization_is_deterministic():
