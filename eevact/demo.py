@@ -40,8 +40,11 @@ def summarize(out: Path) -> str:
         lines.append(f"| {t} | {row['1']:.3f} | {fixed_row.get('1', float('nan')):.3f} "
                      f"| {row['5']:.3f} | {fixed_row.get('5', float('nan')):.3f} |")
     verdict = "bit-exact" if verify["bit_exact"] else f"NOT bit-exact ({verify['mismatches']} mismatches)"
+    silent = verify.get("silent_nodes", [])
+    activity = (f"silent nodes (never fired): {', '.join(silent)}" if silent
+                else "every spiking node fired")
     lines += ["",
-              f"Lava vs reference: {verdict} over {verify['values_compared']:,} values "
+              f"Lava vs reference: {verdict}, {activity}, over {verify['values_compared']:,} values "
               f"({verify['samples']} recordings x {verify['steps']} steps); "
               f"Lava {verify['lava_steps_per_s']:.1f} steps/s, "
               f"reference {verify['reference_steps_per_s']:.1f} steps/s.",
@@ -75,11 +78,11 @@ def main(argv: list[str] | None = None) -> int:
                                                 "--out", str(out / "eval-fixed"), "--backend", "fixed"])
     _step("verify on Lava", eevact_main, ["verify", str(out / "net.h5"), "--data", str(data), "--samples", "2",
                                           "--steps", str(args.verify_steps), "--json", str(out / "verify.json")],
-          ok_codes=(0, 1))  # 1 = mismatch found: still summarised, and reported
+          ok_codes=(0, 1))  # 1 = mismatch or silent node: still summarised, and reported
     summary = summarize(out)
     write_text(out / "summary.md", summary)
     print("\n" + summary + f"(demo took {time.perf_counter() - start:.0f} s; summary in {out / 'summary.md'})")
-    return 0 if json.loads((out / "verify.json").read_text())["bit_exact"] else 1
+    return 0 if json.loads((out / "verify.json").read_text())["passed"] else 1
 
 
 if __name__ == "__main__":
