@@ -292,3 +292,39 @@ def write_report(report: dict, out_dir: str | Path) -> tuple[Path, Path]:
     json_path = out_dir / EVAL_JSON
     write_text(json_path, json.dumps(report, indent=2) + "\n")
     return json_path, plot_accuracy_over_time(report, out_dir / EVAL_PNG)
+
+
+def predicted_classes(scores: torch.Tensor) -> torch.Tensor:
+    """``argmax`` over classes of ``scores (T, B, n)`` → ``(T, B)`` int64; a tie goes to the
+    lowest class index (``torch.argmax`` returns the first maximum), as in the integer
+    readout's documented rule."""
+    return torch.as_tensor(scores).argmax(dim=-1)
+
+
+def prediction_agreement(float_scores: torch.Tensor, fixed_scores: torch.Tensor,
+                         lengths: torch.Tensor, latency: int) -> dict:
+    """How often the integer network predicts what the float one predicts.
+
+    The integer network lags by its pipeline ``latency`` (one step per synapse layer): its
+    output at step ``τ + latency`` has seen the input frames the float output at ``τ`` saw.
+    Over every recording ``b`` and every ``τ`` in ``[0, length_b − latency)``, the pair
+    agrees when both predicted classes (:func:`predicted_classes`) are equal. Returns
+    ``{"agreement": fraction, "pairs": count, "latency_steps": latency}``; Top-1 on a
+    72-recording split moves in steps of 1.4 points, this in steps of 1/pairs.
+    """
+    latency = int(latency)
+    if latency < 0:
+        raise InputError(f"latency must be ≥ 0, got {latency}")
+    pred_f, pred_q = predicted_classes(float_scores), predicted_classes(fixed_scores)
+    lengths = torch.as_tensor(lengths)
+    if pred_f.shape[1] != pred_q.shape[1] or pred_f.shape[1] != lengths.numel():
+        raise InputError(f"agreement needs the same recordings: float {tuple(pred_f.shape)}, "
+                         f"fixed {tuple(pred_q.shape)}, {lengths.numel()} lengths")
+    agree = pairs = 0
+    for b, n in enumerate(lengths.tolist()):
+        m = max(0, int(n) - latency)
+        if m:
+            agree += int((pred_f[:m, b] == pred_q[latency:latency + m, b]).sum())
+            pairs += m
+    return {"agreement": agree / pairs if pairs else None, "pairs": pairs, "latency_steps": latency}
+

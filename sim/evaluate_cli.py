@@ -42,6 +42,9 @@ def register(subparsers) -> None:
     p.add_argument("--backend", choices=("float", "fixed"), default="float",
                    help="float: the PyTorch model; fixed: the bit-exact integer reference")
     p.add_argument("--batch-size", type=int, default=8, help="recordings evaluated together (default 8)")
+    p.add_argument("--float-model", type=Path, metavar="MODEL_PT",
+                   help="--backend fixed with an .h5: the float model.pt it came from, to report "
+                        "the agreement of their predictions (with a model.pt it is that model)")
     p.add_argument("--readout", choices=READOUT_CHOICES, default="mean",
                    help="mean: the running mean of the readout membrane (the paper's Avg. Mem., "
                         "default); last: its value at each step (Last Mem.)")
@@ -65,12 +68,18 @@ def evaluate(args: argparse.Namespace) -> int:
         report = run_float_evaluation(args.model, args.data, args.out, args.batch_size,
                                       readout=args.readout, data_format=args.format)
     else:
+        if args.float_model is not None and not args.float_model.is_file():
+            raise InputError(f"--float-model {args.float_model} does not exist")
         report = run_fixed_evaluation(args.model, args.data, args.out, args.batch_size,
-                                      data_format=args.format, readout=args.readout)
+                                      data_format=args.format, readout=args.readout,
+                                      float_model=args.float_model)
     row = report["table"]
     table = ", ".join(f"{t}s {v['1']:.3f}" for t, v in row.items())
+    agreement = report.get("agreement")
+    agree = ("" if not agreement else
+             f"; agreement with float {agreement['agreement']:.4f} over {agreement['pairs']} steps")
     print(f"{args.backend}: Top-1 {table}; final {report['final']['1']:.3f} "
-          f"over {report['n_samples']} recordings -> {args.out / 'eval.json'}")
+          f"over {report['n_samples']} recordings{agree} -> {args.out / 'eval.json'}")
     return 0
 
 
@@ -112,7 +121,7 @@ def open_test_split(net, data_dir: Path, data_format: str = "folder", source: st
 
 
 def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", progress: bool = True,
-                  info: dict | None = None) -> dict:
+                  info: dict | None = None, float_scores=None) -> dict:
     """Early-recognition report of an :class:`~eevact.quantize.ir.IntNetwork` on ``dataset``.
 
     Runs the batched integer reference (:func:`eevact.sim.reference.run_reference`) over
@@ -122,7 +131,10 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
     ``t``, same argmax), ``"last"`` its membrane ``v`` (state units, ``v_int ≈ s·v_float``).
     ``params``: the network's integer parameters (:func:`network_parameters`); ``synops``:
     per-sample mean MACs and ACs counted by the reference over each batch's padded length.
-    ``info`` is added to the report's provenance. Writes nothing; the one scoring loop of
+    ``info`` is added to the report's provenance. ``float_scores``: the float model's
+    scores ``(T, N, n)`` on the same recordings (same readout); with them the report gets
+    ``agreement`` (:func:`eevact.early.evaluate.prediction_agreement`, aligned by the
+    pipeline latency), else ``agreement`` is None. Writes nothing; the one scoring loop of
     ``eevact evaluate --backend fixed`` and ``eevact report``.
     """
     import torch
@@ -131,7 +143,7 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
 
     from eevact.sim.reference import run_reference, scores_mean
     from eevact.eventdata.dataset import collate_padded
-    from eevact.early.evaluate import early_recognition_report
+    from eevact.early.evaluate import early_recognition_report, prediction_agreement
 
     if readout not in READOUT_CHOICES:
         raise InputError(f"unknown readout {readout!r} (choose from {', '.join(READOUT_CHOICES)})")
@@ -149,28 +161,47 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
     t_max = max(c.shape[0] for c in chunks)
     scores = torch.cat([torch.nn.functional.pad(c, (0, 0, 0, 0, 0, t_max - c.shape[0])) for c in chunks], 1)
     n_samples = scores.shape[1]
-    return early_recognition_report(
+    latency = net.latency()[net.output_name]
+    report = early_recognition_report(
         scores, torch.cat(labels), torch.cat(lengths), dt_s=net.dt_us * 1e-6,
         params=network_parameters(net), synops={"macs": macs / n_samples, "acs": acs / n_samples},
         backend="fixed", readout=readout, class_names=net.class_names,
-        info={**(info or {}), "pipeline_latency_steps": net.latency()[net.output_name],
+        info={**(info or {}), "pipeline_latency_steps": latency,
               "synops_note": "counted by the integer reference over each batch's padded length"})
+    report["agreement"] = (None if float_scores is None else
+                           prediction_agreement(float_scores, scores, torch.cat(lengths), latency))
+    return report
 
 
 def run_fixed_evaluation(model: Path, data_dir: Path, out_dir: Path, batch_size: int = 8,
-                         progress: bool = True, data_format: str = "folder", readout: str = "mean") -> dict:
+                         progress: bool = True, data_format: str = "folder", readout: str = "mean",
+                         float_model: Path | None = None) -> dict:
     """The whole fixed evaluation: ``model.pt`` (quantized in memory at 8 bits, percentile 100,
     as ``export-lava`` does) or an exported ``.h5`` + dataset → ``eval.json`` + PNG in
     ``out_dir``: :func:`load_network`, :func:`open_test_split`, :func:`score_network`,
-    :func:`eevact.early.evaluate.write_report`."""
+    :func:`eevact.early.evaluate.write_report`. The float model (``model.pt`` itself, or
+    ``float_model`` for an ``.h5``) also runs, for the report's ``agreement``."""
     from eevact.early.evaluate import write_report
 
     if readout not in READOUT_CHOICES:
         raise InputError(f"unknown readout {readout!r} (choose from {', '.join(READOUT_CHOICES)})")
     net = load_network(model)
     dataset = open_test_split(net, data_dir, data_format, source=model)
+    float_model = model if model.suffix not in ARTIFACT_SUFFIXES else float_model
+    reference = None
+    if float_model is not None:
+        from eevact.train.float_eval import float_scores as run_float
+        from eevact.train.network import load_checkpoint
+
+        float_net, checkpoint = load_checkpoint(float_model)
+        if list(checkpoint["class_names"]) != list(net.class_names):
+            raise InputError(f"float model {float_model} has classes {checkpoint['class_names']}, "
+                             f"the integer network {net.class_names}")
+        reference = run_float(float_net, dataset, batch_size, readout=readout, progress=progress)[0]
     report = score_network(net, dataset, batch_size, readout=readout, progress=progress,
                            info={"model": str(model), "data": str(data_dir), "format": data_format,
-                                 "split": "test"})
+                                 "split": "test",
+                                 "float_model": None if float_model is None else str(float_model)},
+                           float_scores=reference)
     write_report(report, out_dir)
     return report

@@ -98,6 +98,7 @@ def make_row(evaluation: dict, *, weight_bits: int | None = None, percentile: fl
         "params": evaluation["params"],
         "synops": {k: float(evaluation["synops"][k]) for k in ("macs", "acs")},
         "pipeline_latency_steps": evaluation["info"].get("pipeline_latency_steps", 0),
+        "agreement": (evaluation.get("agreement") or {}).get("agreement"),
         "topk": evaluation["topk"],
     }
     empty = {"weights_clipped": None, "weights_total": None, "biases_saturated": None,
@@ -168,8 +169,10 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     bar = tqdm(total=1 + len(grid), desc="report", unit="model", disable=not progress)
     try:
         bar.set_postfix_str("float")
+        float_scores: dict = {}
         float_eval = evaluate_checkpoint(model, data_dir, readouts=(readout,), batch_size=batch_size,
-                                         progress=False, data_format=data_format)[readout]
+                                         progress=False, data_format=data_format,
+                                         scores_out=float_scores)[readout]
         bar.update()
         evaluations = {"float": float_eval}
         rows = [make_row(float_eval)]
@@ -177,7 +180,8 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
             label = grid_label(b, p)
             bar.set_postfix_str(label)
             evaluation = score_network(net, dataset, batch_size, readout=readout, progress=False,
-                                       info={**info, "weight_bits": b, "weight_percentile": p})
+                                       info={**info, "weight_bits": b, "weight_percentile": p},
+                                       float_scores=float_scores[readout])
             evaluations[label] = evaluation
             rows.append(make_row(evaluation, weight_bits=b, percentile=p,
                                  quantization=quantization_summary(qreport)))
@@ -282,12 +286,15 @@ def render_markdown(result: dict) -> str:
         "Accuracy cells are Top-1 / Top-3 / Top-5 in %. `bits`: signed weight mantissa width of "
         "every synapse layer (readout included); `P`: the |weight| percentile mapped to the "
         "largest mantissa 2^(bits−1)−1. Weight error: |dequantized − float| over the layer's "
-        "largest |weight|, the largest over layers and the mean of the layers' means. SynOps: "
+        "largest |weight|, the largest over layers and the mean of the layers' means. Agreement: "
+        "the fraction of (recording, step) pairs where the integer network predicts the float "
+        "model's class, aligned by its pipeline latency. SynOps: "
         "per-sample MACs and ACs (millions).",
         "",
     ]
     head = (["model", "bits", "P"] + [f"{t} s" for t in times]
-            + ["final", "clipped", "err. max", "err. mean", "MACs (M)", "ACs (M)", "warnings"])
+            + ["final", "agreement", "clipped", "err. max", "err. mean", "MACs (M)", "ACs (M)",
+               "warnings"])
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
     for r in result["rows"]:
@@ -295,6 +302,7 @@ def render_markdown(result: dict) -> str:
                  _num(r["weight_bits"], "d"), _num(r["percentile"], "g")]
         cells += [_pct(r["table"].get(t)) for t in times]
         cells.append(_pct(r["final"]))
+        cells.append("–" if r.get("agreement") is None else f"{100 * r['agreement']:.2f} %")
         clipped = (None if r["weights_clipped"] is None
                    else f"{r['weights_clipped']} / {r['weights_total']}")
         cells += [clipped or "–", _num(r["weight_rel_error_max"], ".4f"),

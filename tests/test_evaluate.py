@@ -370,3 +370,28 @@ def test_resolve_device():
     if not torch.cuda.is_available():
         with pytest.raises(InputError, match="CUDA is not available"):
             resolve_device("cuda")
+
+
+def test_prediction_agreement_aligns_by_latency_by_hand():
+    """Float predictions [0, 1, 1, 2] and integer ones delayed by 2 steps: the pairs are
+    (float τ, integer τ + 2) for τ < length − 2; ties go to the lowest class."""
+    from eevact.early.evaluate import predicted_classes, prediction_agreement
+
+    def one_hot(classes, n=3):
+        out = torch.zeros(len(classes), 1, n)
+        for t, c in enumerate(classes):
+            if c is not None:
+                out[t, 0, c] = 1.0
+        return out
+
+    float_scores = torch.cat([one_hot([0, 1, 1, 2]), one_hot([2, 2, 0, 0])], dim=1)
+    # recording 0: integer steps 2, 3 predict 0, 1 -> pairs (0, 0) and (1, 1) agree
+    # recording 1: integer steps 2, 3 predict 0 (a tie of all zeros -> class 0), 2 -> (2 vs 0) no, (2 vs 2) yes
+    fixed_scores = torch.cat([one_hot([None, None, 0, 1]), one_hot([0, 0, None, 2])], dim=1)
+    assert predicted_classes(fixed_scores)[2].tolist() == [0, 0]
+    result = prediction_agreement(float_scores, fixed_scores, torch.tensor([4, 4]), latency=2)
+    assert result == {"agreement": 3 / 4, "pairs": 4, "latency_steps": 2}
+    # a recording no longer than the latency contributes no pair
+    short = prediction_agreement(float_scores, fixed_scores, torch.tensor([2, 4]), latency=2)
+    assert short["pairs"] == 2 and short["agreement"] == 1 / 2
+    assert prediction_agreement(float_scores, float_scores, torch.tensor([4, 4]), 0)["agreement"] == 1.0

@@ -57,6 +57,40 @@ def test_fixed_evaluation_is_the_same_from_model_and_from_artifact(setup):
     assert a["info"]["pipeline_latency_steps"] == 7  # 1 common + 4 stream + fusion + readout synapses
 
 
+def test_fixed_evaluation_reports_agreement_with_the_float_model(setup):
+    """Agreement = the fraction of (recording, step) pairs where the integer readout's argmax
+    at step τ + 7 (its latency) equals the float model's at τ; recomputed here from the two
+    networks run directly. From an .h5 it needs --float-model."""
+    from eevact.deploy.artifact import read_artifact
+    from eevact.sim.reference import run_reference
+
+    root, data, model, encoding = setup
+    assert main(["evaluate", str(root / "run" / "model.pt"), "--data", str(data),
+                 "--out", str(root / "agree-pt"), "--backend", "fixed"]) == 0
+    assert main(["evaluate", str(root / "net.h5"), "--data", str(data), "--out", str(root / "agree-h5"),
+                 "--backend", "fixed", "--float-model", str(root / "run" / "model.pt")]) == 0
+    assert main(["evaluate", str(root / "net.h5"), "--data", str(data), "--out", str(root / "no-float"),
+                 "--backend", "fixed"]) == 0
+    a = json.loads((root / "agree-pt" / "eval.json").read_text())["agreement"]
+    b = json.loads((root / "agree-h5" / "eval.json").read_text())["agreement"]
+    assert json.loads((root / "no-float" / "eval.json").read_text())["agreement"] is None
+    assert a == b
+    items = list(EventDataset(data, "test", encoding))
+    agree = pairs = 0
+    net = read_artifact(root / "net.h5")
+    for frames, _ in items:
+        with torch.no_grad():
+            v = model(frames[:, None].float())[:, 0]
+        pred_float = (v.cumsum(dim=0)).argmax(dim=1)               # running mean: same argmax as sum
+        pred_int = run_reference(net, frames[:, None]).readout["S"][:, 0].argmax(dim=1)
+        n = frames.shape[0] - 7
+        agree += int((pred_float[:n] == pred_int[7:7 + n]).sum())
+        pairs += n
+    assert a["pairs"] == pairs and a["latency_steps"] == 7
+    assert a["agreement"] == pytest.approx(agree / pairs)
+    assert 0 < a["agreement"] < 1  # neither never nor trivially always (an untrained, near-tied net)
+
+
 def test_bad_inputs_exit_2_without_output(setup, capsys):
     root, data, _, _ = setup
     cases = [

@@ -104,7 +104,8 @@ def resolve_device(name: str) -> torch.device:
 
 def evaluate_checkpoint(model_path: str | Path, data_dir: str | Path, *, readouts=("mean",),
                         batch_size: int = 8, progress: bool = True, data_format: str = "folder",
-                        ks=DEFAULT_KS, device: str = "cpu") -> dict[str, dict]:
+                        ks=DEFAULT_KS, device: str = "cpu", scores_out: dict | None = None
+                        ) -> dict[str, dict]:
     """Float evaluation of ``model.pt`` on a dataset's test split, one report per readout.
 
     Loads the checkpoint, opens the dataset in ``data_format``
@@ -112,7 +113,8 @@ def evaluate_checkpoint(model_path: str | Path, data_dir: str | Path, *, readout
     checkpoint's encoding (whole recordings, no augmentation), runs the network once and
     returns ``{readout: report}`` (:func:`early_recognition_report`); writes nothing.
     ``device``: where the network runs (:func:`resolve_device`); the metrics do not depend on it
-    beyond float rounding.
+    beyond float rounding. ``scores_out``: a dict that receives each readout's scores
+    ``(T, N, n)`` (for comparing predictions with an integer network).
     """
     from eevact.eventdata.dataset import EventDataset
     from eevact.eventdata.events import Encoding
@@ -130,6 +132,8 @@ def evaluate_checkpoint(model_path: str | Path, data_dir: str | Path, *, readout
     dataset = EventDataset(source, "test", encoding)
     scores, labels, lengths, synops, over_time = float_outputs(model.to(dev), dataset, batch_size,
                                                                readouts=readouts, progress=progress)
+    if scores_out is not None:
+        scores_out.update(scores)
     params = count_parameters(model)
     info = {"model": str(model_path), "data": str(data_dir), "format": data_format, "split": "test"}
     return {readout: early_recognition_report(
