@@ -4,7 +4,7 @@ VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.stack-installed
 OUT     ?= out
 
-.PHONY: venv test demo bench bench-lava bench-train clean
+.PHONY: venv test demo bench bench-lava bench-variants bench-train clean
 
 venv: $(STAMP)
 
@@ -22,11 +22,15 @@ test: venv
 demo: venv
 	$(VPY) -m eevact.demo --out $(OUT)/demo
 
-bench: bench-lava bench-train
+bench: bench-lava bench-variants bench-train
 
 # reference vs Lava throughput and memory (about 10 minutes)
 bench-lava: venv
 	$(VPY) benchmarks/bench.py --out benchmarks/results
+
+# reference vs Lava and verify wall time for every variant of the model family (tiny)
+bench-variants: venv
+	$(VPY) benchmarks/bench.py --variants --out benchmarks/results
 
 # training throughput and per-variant cost of the float model family (a few minutes)
 bench-train: venv

@@ -12,6 +12,13 @@ stack, batched torch about 1,000 steps/s for one recording; at batch 32 the refe
 then be far above the 1,000x target for ``reference_vs_lava``.
 
 Throughput is ``sample·steps / s``. Writes ``<out>/<name>.json``.
+
+``--variants`` measures every variant of the model family at ``tiny`` size instead
+(:data:`VARIANTS`: PLIF/adLIF × dense/EGU/EGRU fusion, and the single-stream networks):
+reference at batch 32 and Lava at batch 1 in sample·steps/s, and the wall time of one
+``eevact verify``-style check (Lava and the recording reference on one recording of
+:data:`VERIFY_STEPS` steps, every value compared). Writes ``<out>/variants.json``; the
+target is the reference at ≥ 1000× Lava for every variant.
 """
 from __future__ import annotations
 
@@ -29,9 +36,22 @@ from pathlib import Path
 #: depend on T, so fewer Lava steps measure the same rate.
 GRAPHS = {"tiny": (32, 500, 200), "paper": (100, 40, 10)}
 SEED = 0
+#: name -> NetworkConfig overrides: every variant the integer pipeline maps.
+VARIANTS = {
+    "plif": {},
+    "plif+egu": {"fusion_unit": "egu"},
+    "plif+egru": {"fusion_unit": "egru"},
+    "adlif": {"neuron": "adlif"},
+    "adlif+egu": {"neuron": "adlif", "fusion_unit": "egu"},
+    "adlif+egru": {"neuron": "adlif", "fusion_unit": "egru"},
+    "plif, ventral only": {"streams": ["ventral"]},
+    "plif, dorsal only": {"streams": ["dorsal"]},
+}
+#: steps of the verify-style check in ``--variants``
+VERIFY_STEPS = 60
 
 
-def _setup(tmp: Path, preset: str):
+def _setup(tmp: Path, preset: str, variant: str | None = None):
     import torch
 
     import eevact
@@ -48,7 +68,8 @@ def _setup(tmp: Path, preset: str):
     encoding = Encoding.from_dict(meta["encoding"])
     torch.manual_seed(SEED)
     config = preset_config(preset).replace(n_classes=len(meta["class_names"]),
-                                           input_size=(frame_size, frame_size))
+                                           input_size=(frame_size, frame_size),
+                                           **VARIANTS.get(variant or "plif", {}))
     model = TwoStreamNet(config).eval()
     net, _ = quantize_model(model, class_names=meta["class_names"], encoding=encoding.to_dict(),
                             dt_us=encoding.bin_us, provenance={"tool_version": eevact.__version__})
@@ -56,14 +77,28 @@ def _setup(tmp: Path, preset: str):
     return model, net, frames
 
 
-def _phase(preset: str, name: str, batch: int) -> dict:
+def _phase(preset: str, name: str, batch: int, variant: str | None = None) -> dict:
     """One measurement; runs inside its own process."""
     import torch
     torch.set_num_threads(2)
     with tempfile.TemporaryDirectory() as tmp:
-        model, net, frames = _setup(Path(tmp), preset)
+        model, net, frames = _setup(Path(tmp), preset, variant)
     _, steps, lava_steps = GRAPHS[preset]
-    if name == "lava":
+    if name == "verify":
+        import eevact.deploy  # noqa: F401  (Python 3.11 shim before lava)
+        from eevact.sim.lava_runner import run_lava
+        from eevact.sim.reference import run_reference
+        from eevact.sim.verify import compare_traces
+        t0 = time.perf_counter()
+        x = frames[:VERIFY_STEPS]
+        run = run_lava(net, x.numpy(), record=True)
+        ref = run_reference(net, x.unsqueeze(1), record=True)
+        report = compare_traces(ref.trace, run.trace, order=net.topological_order())
+        wall = time.perf_counter() - t0
+        result = {"steps": VERIFY_STEPS, "batch": 1, "seconds": wall, "wall_s": wall,
+                  "sample_steps_per_s": VERIFY_STEPS / wall, "bit_exact": report["bit_exact"],
+                  "values_compared": report["values_compared"]}
+    elif name == "lava":
         import eevact.deploy  # noqa: F401  (Python 3.11 shim before lava)
         from eevact.sim.lava_runner import run_lava
         run = run_lava(net, frames.numpy()[:lava_steps], record=False)
@@ -94,8 +129,10 @@ def _phase(preset: str, name: str, batch: int) -> dict:
     return result
 
 
-def _run_phase(preset: str, name: str, batch: int) -> dict:
+def _run_phase(preset: str, name: str, batch: int, variant: str | None = None) -> dict:
     cmd = [sys.executable, __file__, "--graph", preset, "--phase", name, "--batch", str(batch)]
+    if variant is not None:
+        cmd += ["--variant", variant]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
     if done.returncode != 0:
         raise SystemExit(f"bench phase {preset}/{name} (batch {batch}) failed:\n{done.stderr[-4000:]}")
@@ -110,12 +147,15 @@ def main(argv=None) -> int:
     parser.add_argument("--graph", help=argparse.SUPPRESS)
     parser.add_argument("--phase", help=argparse.SUPPRESS)
     parser.add_argument("--batch", type=int, default=1, help=argparse.SUPPRESS)
+    parser.add_argument("--variant", help=argparse.SUPPRESS)
+    parser.add_argument("--variants", action="store_true",
+                        help="every variant of the model family at tiny size (variants.json)")
     args = parser.parse_args(argv)
     if args.phase:
-        print(json.dumps(_phase(args.graph, args.phase, args.batch)))
+        print(json.dumps(_phase(args.graph, args.phase, args.batch, args.variant)))
         return 0
-
-    import torch
+    if args.variants:
+        return _bench_variants(args.out)
 
     from eevact.atomic import write_text
     graphs = {}
@@ -147,8 +187,7 @@ def main(argv=None) -> int:
         "reference_vs_float_b1": first["reference_vs_float_b1"],
         "reference_vs_float_b32": first["reference_vs_float_b32"],
         "target_reference_vs_lava": 1000,
-        "machine": {"python": platform.python_version(), "torch": torch.__version__,
-                    "cpu_count": __import__("os").cpu_count(), "platform": platform.platform()},
+        "machine": _machine(),
         "command": "make bench",
     }
     path = args.out / f"{args.name}.json"
@@ -157,6 +196,42 @@ def main(argv=None) -> int:
         print(f"bench: {preset}: reference_vs_lava = {g['reference_vs_lava']:,.0f}x (target >= 1000)")
     print(f"bench: results -> {path}")
     return 0
+
+
+def _machine() -> dict:
+    import torch
+    return {"python": platform.python_version(), "torch": torch.__version__,
+            "cpu_count": __import__("os").cpu_count(), "platform": platform.platform()}
+
+
+def _bench_variants(out: Path) -> int:
+    from eevact.atomic import write_text
+    variants = {}
+    for variant in VARIANTS:
+        runs = {}
+        for name, batch in (("lava", 1), ("reference", 32), ("verify", 1)):
+            key = f"{name}_b{batch}"
+            print(f"bench: {variant} {key} ...", flush=True)
+            runs[key] = _run_phase("tiny", name, batch, variant)
+        ratio = runs["reference_b32"]["sample_steps_per_s"] / runs["lava_b1"]["sample_steps_per_s"]
+        variants[variant] = {"config": VARIANTS[variant], "runs": runs, "reference_vs_lava": ratio,
+                             "verify_wall_s": runs["verify_b1"]["wall_s"],
+                             "verify_bit_exact": runs["verify_b1"]["bit_exact"]}
+        print(f"bench: {variant}: reference {runs['reference_b32']['sample_steps_per_s']:,.0f}, "
+              f"Lava {runs['lava_b1']['sample_steps_per_s']:.1f} sample·steps/s -> {ratio:,.0f}x; "
+              f"verify {VERIFY_STEPS} steps {runs['verify_b1']['wall_s']:.1f} s "
+              f"({'bit-exact' if runs['verify_b1']['bit_exact'] else 'MISMATCH'})", flush=True)
+    result = {"name": "variants", "network": "tiny preset per variant, seed 0, 32x32 frames, "
+                                             "quantized like export-lava (untrained)",
+              "input": "synthetic benchmark recording (seed 0), 2 ms bins",
+              "verify_steps": VERIFY_STEPS, "variants": variants,
+              "min_reference_vs_lava": min(v["reference_vs_lava"] for v in variants.values()),
+              "target_reference_vs_lava": 1000, "machine": _machine(),
+              "command": "make bench-variants"}
+    path = out / "variants.json"
+    write_text(path, json.dumps(result, indent=2) + "\n")
+    print(f"bench: results -> {path}")
+    return 0 if all(v["verify_bit_exact"] for v in variants.values()) else 1
 
 
 if __name__ == "__main__":
