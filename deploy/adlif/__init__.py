@@ -1,0 +1,1 @@
+"""Adaptive LIF (adLIF) layer: Lava Process and fixed-point ProcessModel."""

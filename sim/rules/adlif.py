@@ -1,0 +1,118 @@
+"""The reference rule of the IR's :class:`~eevact.quantize.ir.ADLIF` (adaptive LIF), in torch.
+
+The integer rule is the node type's docstring, repeated here as the code runs it, with
+``mulshift(x, k, n) = sign(x·k)·(|x·k| >> n)`` (sign-magnitude: rounds toward zero, as
+Lava's decays) and ``a`` the synaptic input of this step::
+
+    v̂  = clip(mulshift(v, 4096 − dv, 12) − mulshift(w, dv, 12) + (a << 6) + bias, ±(2²³−1))
+    s  = v̂ > (vth << 6)
+    c  = v̂ if same_step else v
+    w' = clip(mulshift(w, 4096 − dw, 12) + mulshift(c, ka, 15) + kb·s, ±(2²³−1))
+    v' = 0 where s, else v̂
+
+Widths: ``v``, ``w`` signed 24-bit; ``dv``, ``dw`` unsigned 12-bit; ``ka`` signed 12-bit
+(units of 2⁻¹⁵); ``kb``, ``bias`` signed 24-bit; ``vth`` unsigned 17-bit. Every product
+fits int64 (``|v|·4096 < 2³⁶``, ``|c·ka| < 2³⁴``) and every sum before its clip stays
+below 2²⁶ in magnitude, so int64 arithmetic is exact; ``a`` is an int32 port value, so
+``a << 6`` (< 2³⁸) is exact in int64 too. The twin of this module is the numpy
+``adlif_step`` of ``eevact.deploy.adlif.models``: same names, same order of operations.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from eevact.quantize.ir import ACT_SHIFT, ADLIF, DECAY_SHIFT, KA_SHIFT, STATE_BITS, VTH_SHIFT
+from eevact.sim.reference import NeuronRule, _as_long, _per_neuron, register_rule
+
+#: ±(2²³ − 1): both states saturate there.
+STATE_LIMIT = (1 << (STATE_BITS - 1)) - 1
+#: 4096: a 12-bit decay of ``d`` keeps ``4096 − d`` parts in 4096 of a state.
+DECAY_UNITY = 1 << DECAY_SHIFT
+
+
+def mulshift(x: torch.Tensor, k, n: int) -> torch.Tensor:
+    """``sign(x·k)·(|x·k| >> n)``: the product rounded toward zero (int64 in and out;
+    ``k`` an int or an int64 tensor broadcasting against ``x``, of either sign)."""
+    p = x * k
+    return p.sign() * (p.abs() >> n)
+
+
+@dataclass
+class ADLIFState:
+    """``v`` (membrane, after its reset) and ``w`` (adaptation), int64 ``(B, *shape)``,
+    each a signed 24-bit value."""
+    v: torch.Tensor
+    w: torch.Tensor
+
+    @classmethod
+    def zeros(cls, batch: int, shape: tuple[int, ...]) -> "ADLIFState":
+        z = torch.zeros((batch, *shape), dtype=torch.int64)
+        return cls(z, z.clone())
+
+
+@dataclass(frozen=True)
+class ADLIFConstants:
+    """An ADLIF node's parameters as the step uses them: int64 tensors broadcasting over
+    ``(B, *shape)`` (scalar, per channel ``(C, 1, 1)`` or per neuron): ``keep_v = 4096 − dv``,
+    ``dv``, ``keep_w = 4096 − dw``, ``ka``, ``kb``, ``bias``; ``vth`` = ``vth << 6``;
+    ``same_step`` (the coupling membrane is ``v̂`` when true, the last step's ``v`` else)."""
+    keep_v: torch.Tensor
+    dv: torch.Tensor
+    keep_w: torch.Tensor
+    ka: torch.Tensor
+    kb: torch.Tensor
+    bias: torch.Tensor
+    vth: int
+    same_step: bool
+
+    @classmethod
+    def of(cls, p: ADLIF) -> "ADLIFConstants":
+        shape = tuple(int(d) for d in p.shape)
+
+        def per(value, what):
+            return _per_neuron(_as_long(value), shape, f"ADLIF {what}")
+
+        dv, dw = per(p.dv, "dv"), per(p.dw, "dw")
+        return cls(keep_v=DECAY_UNITY - dv, dv=dv, keep_w=DECAY_UNITY - dw, ka=per(p.ka, "ka"),
+                   kb=per(p.kb, "kb"), bias=per(p.bias, "bias"),
+                   vth=int(p.vth) << VTH_SHIFT, same_step=bool(int(p.same_step)))
+
+
+def adlif_step(a: torch.Tensor, state: ADLIFState, consts: ADLIFConstants
+               ) -> tuple[torch.Tensor, ADLIFState]:
+    """One step of the ADLIF rule (module docstring): ``(a, (v, w)) → (s, (v', w'))``.
+
+    ``a``: int64 ``(B, *shape)``, the synaptic input as received on the int32 port.
+    Returns ``s`` (int64 0/1) and the new state. Pure: the inputs are not modified.
+    """
+    c = consts
+    v, w = state.v, state.w
+    v_hat = (mulshift(v, c.keep_v, DECAY_SHIFT) - mulshift(w, c.dv, DECAY_SHIFT)
+             + (a << ACT_SHIFT) + c.bias).clamp_(-STATE_LIMIT, STATE_LIMIT)
+    s = v_hat > c.vth
+    coupling = v_hat if c.same_step else v
+    w_new = (mulshift(w, c.keep_w, DECAY_SHIFT) + mulshift(coupling, c.ka, KA_SHIFT)
+             + c.kb * s).clamp_(-STATE_LIMIT, STATE_LIMIT)
+    v_new = v_hat.masked_fill(s, 0)
+    return s.to(torch.int64), ADLIFState(v_new, w_new)
+
+
+def _run(program, name, node, a, state, consts, record, recurrent):
+    """:func:`adlif_step` over a chunk ``a (n, B, *shape)``; records ``v``, ``w``, ``s``."""
+    if a.is_floating_point():  # integer values; no synapse hands floats to this rule today
+        a = a.to(torch.int64)
+    s = torch.empty_like(a)
+    v, w = (torch.empty_like(a), torch.empty_like(a)) if record else (None, None)
+    for t in range(a.shape[0]):
+        s[t], state = adlif_step(a[t], state, consts)
+        if record:
+            v[t], w[t] = state.v, state.w
+    return s, ({"v": v, "w": w, "s": s} if record else {"s": s}), state
+
+
+register_rule(ADLIF, NeuronRule(
+    prepare=lambda program, name, node: ADLIFConstants.of(node),
+    zeros=lambda node, batch: ADLIFState.zeros(batch, tuple(int(d) for d in node.shape)),
+    run=_run, output_bound=1, binary_output=True))
