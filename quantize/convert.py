@@ -67,12 +67,13 @@ from torch import nn
 
 from eevact import __version__
 from eevact.errors import InputError
-from eevact.quantize.ir import (ACT_SHIFT, BIAS_EXP_BITS, BIAS_MANT_BITS, DECAY_BITS, STATE_BITS,
-                                VTH_BITS, VTH_SHIFT, WEIGHT_BITS, Concat, Conv, Dense, Flatten,
-                                Input, IntNetwork, LIF, LIReadout)
+from eevact.quantize.ir import (ACT_SHIFT, ADLIF as ADLIFNode, BIAS_EXP_BITS, BIAS_MANT_BITS,
+                                DECAY_BITS, KA_BITS, KA_SHIFT, STATE_BITS, VTH_BITS, VTH_SHIFT,
+                                WEIGHT_BITS, Concat, Conv, Dense, Flatten, Input, IntNetwork, LIF,
+                                LIReadout)
 from eevact.eventdata.events import Encoding
 from eevact.train.network import ConvPLIF, DensePLIF, Readout, SequenceDropout, load_checkpoint
-from eevact.train.neurons import LI, PLIF
+from eevact.train.neurons import ADLIF, LI, PLIF
 
 W_MAX = 2 ** (WEIGHT_BITS - 1) - 1                  # 127: the largest mantissa at 8 bits
 W_MIN = -(2 ** (WEIGHT_BITS - 1))                   # -128
@@ -85,6 +86,8 @@ STATE_MAX = 2 ** (STATE_BITS - 1) - 1               # 8388607
 BIAS_MANT_MIN = -(2 ** (BIAS_MANT_BITS - 1))        # -4096
 BIAS_MANT_MAX = 2 ** (BIAS_MANT_BITS - 1) - 1       # 4095
 BIAS_EXP_MAX = 2 ** BIAS_EXP_BITS - 1               # 7
+KA_MIN = -(2 ** (KA_BITS - 1))                      # -2048: adLIF coupling, units of 2**-15
+KA_MAX = 2 ** (KA_BITS - 1) - 1                     # 2047
 #: ``du = 4095`` makes Lava's current decay total: ``u`` is exactly this step's ``a << 6``.
 DU_FULL = DECAY_ONE - 1
 #: The largest |a| whose ``a << 6`` cannot wrap Lava's 24-bit current ``u``.
@@ -116,6 +119,8 @@ class LayerReport:
     largest ``|bias_int/s − (1−α)·b|``; ``alpha_max_error``: largest ``|(1 − dv/4096) − α|``.
     ``input_bound``: worst-case ``|a|`` per step (all inputs at their maximum with the
     weights' signs); above ``A_SAFE_MAX`` Lava's 24-bit ``u = a << 6`` could wrap.
+    ``adlif``: an adLIF layer's own statistics (None for PLIF layers; see
+    :func:`quantize_adlif_layer`).
     """
     synapse: str
     neuron: str
@@ -136,6 +141,7 @@ class LayerReport:
     input_bound: int
     u_overflow_possible: bool
     scale_capped_by_threshold: bool = False
+    adlif: dict | None = None
 
 
 @dataclass
@@ -264,7 +270,7 @@ def _layer_report(synapse: str, neuron: str, scale: float, w_int: np.ndarray,
 @dataclass
 class _Quantized:
     weight: np.ndarray
-    lif: LIF
+    lif: LIF | ADLIFNode      # the layer's neuron node (an ADLIF node for adLIF layers)
     report: LayerReport
 
 
@@ -298,6 +304,91 @@ def quantize_plif_layer(weight: np.ndarray, bias: np.ndarray, alpha: float, thet
         scale_capped_by_threshold=capped)
     lif = LIF(shape=tuple(shape), du=DU_FULL, dv=dv, vth=vth, bias_mant=bias_mant, bias_exp=bias_exp)
     return _Quantized(w_int, lif, report)
+
+
+def quantize_adlif_layer(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray, beta: np.ndarray,
+                         a: np.ndarray, b: np.ndarray, theta: float, order: str, *, synapse: str,
+                         neuron: str, shape: tuple[int, ...], max_input: int,
+                         weight_percentile: float = 100.0,
+                         weight_bits: int = WEIGHT_BITS) -> _Quantized:
+    """One synapse + adLIF layer (IR :class:`~eevact.quantize.ir.ADLIF`) from folded float
+    ``weight (out, ...)``, ``bias (out,)`` and the clamped per-channel ``α, β, a, b`` (out,).
+
+    The float unit ``v̂ = α·v + (1−α)·(x − w)``, ``w' = β·w + (1−β)·(a·c + b·s)`` maps with
+    one state scale ``s`` for the layer (``v_int ≈ s·v``, ``w_int ≈ s·w``)::
+
+        W_int = rint(W·(1 − α_o)·s / 64)          (1 − α) folded into each output channel
+        s     = 64·W_hi / P(|W·(1 − α)|)          as weight_scale, capped so vth fits 17 bits
+        vth   = rint(s·θ / 64)                    17-bit
+        dv    = rint((1 − α)·4096), dw = rint((1 − β)·4096)      12-bit, clipped to 4095
+        ka    = rint((1 − β)·a·2¹⁵)               signed 12-bit, clipped (counted)
+        kb    = rint((1 − β)·b·s)                 24-bit, saturated (counted)
+        bias  = rint((1 − α)·b_bn·s)              24-bit, saturated (counted)
+        same_step = 1 for order "sparch", 0 for "paper"
+
+    One scale per layer (not per channel): the threshold is one scalar, and the adaptation
+    ``w`` shares the membrane's units (``v̂`` subtracts ``(1−α)·w``). The report's ``adlif``
+    holds ``dw``, ``ka``, ``kb``, their counts of clipped values and their largest errors in
+    float units (``beta_max_error``: ``|(1 − dw/4096) − β|``; ``ka_max_error``:
+    ``|ka/2¹⁵ − (1−β)·a|``; ``kb_max_error``: ``|kb/s − (1−β)·b|``), and
+    ``input_wrap_possible``: the worst-case input reaches 2²³, where a Conv's 24-bit output
+    would wrap (the adLIF's own ``a << 6`` is exact int64 arithmetic, no 24-bit current).
+    """
+    if not math.isfinite(theta) or theta < 0:
+        raise InputError(f"layer {neuron}: threshold θ={theta} is not representable "
+                         f"(the adLIF vth is an unsigned integer)")
+    alpha, beta, a, b = (np.asarray(p, dtype=np.float64).reshape(-1) for p in (alpha, beta, a, b))
+    n_out = weight.shape[0]
+    for what, p in (("α", alpha), ("β", beta), ("a", a), ("b", b)):
+        if p.size != n_out:
+            raise InputError(f"layer {neuron}: {p.size} values of {what} for {n_out} channels")
+        if not np.all(np.isfinite(p)):
+            raise InputError(f"layer {neuron}: {what} is not finite")
+    if np.any(alpha <= 0) or np.any(alpha >= 1) or np.any(beta <= 0) or np.any(beta >= 1):
+        raise InputError(f"layer {neuron}: decays α, β outside (0, 1)")
+    if order not in ("paper", "sparch"):
+        raise InputError(f"layer {neuron}: adLIF order {order!r} has no integer mapping")
+    w_eff = weight * (1.0 - alpha).reshape((n_out,) + (1,) * (weight.ndim - 1))
+    b_eff = bias * (1.0 - alpha)
+    scale = weight_scale(w_eff, weight_percentile, weight_bits)
+    scale_cap = (1 << VTH_SHIFT) * VTH_MAX / theta if theta > 0 else math.inf
+    capped = scale > scale_cap
+    scale = min(scale, scale_cap)
+    if math.isinf(scale):  # all-zero weights and θ = 0: nothing to resolve, unit step
+        scale = float(1 << ACT_SHIFT)
+    w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale, weight_bits)
+    raw_bias = np.rint(b_eff * scale)
+    saturated = int(np.count_nonzero(np.abs(raw_bias) > STATE_MAX))
+    bias_int = np.clip(raw_bias, -STATE_MAX, STATE_MAX).astype(np.int64)
+    vth = int(np.clip(np.rint(scale * theta / (1 << VTH_SHIFT)), 0, VTH_MAX))
+    dv, dw = decay_of(alpha), decay_of(beta)
+    ka_float = (1.0 - beta) * a
+    raw_ka = np.rint(ka_float * (1 << KA_SHIFT))
+    ka_clipped = int(np.count_nonzero((raw_ka < KA_MIN) | (raw_ka > KA_MAX)))
+    ka = np.clip(raw_ka, KA_MIN, KA_MAX).astype(np.int64)
+    kb_float = (1.0 - beta) * b
+    raw_kb = np.rint(kb_float * scale)
+    kb_saturated = int(np.count_nonzero(np.abs(raw_kb) > STATE_MAX))
+    kb = np.clip(raw_kb, -STATE_MAX, STATE_MAX).astype(np.int64)
+    report = _layer_report(
+        synapse, neuron, scale, w_int, (clipped, err_max, err_mean), max_input, bias_int, b_eff,
+        saturated, dv, alpha, bias_exp=None, thresholds={"vth": vth},
+        threshold_rel_error=(abs(vth * (1 << VTH_SHIFT) / scale - theta) / theta) if theta > 0 else None,
+        scale_capped_by_threshold=capped)
+    report.u_overflow_possible = False  # no 24-bit current u: a << 6 enters v̂ in int64
+    report.adlif = {
+        "order": order, "same_step": int(order == "sparch"),
+        "dw": [int(d) for d in dw],
+        "beta_max_error": float(np.abs((1.0 - dw / DECAY_ONE) - beta).max()),
+        "ka": [int(k) for k in ka], "ka_clipped": ka_clipped,
+        "ka_max_error": float(np.abs(ka / (1 << KA_SHIFT) - ka_float).max()),
+        "kb": [int(k) for k in kb], "kb_saturated": kb_saturated,
+        "kb_max_error": float(np.abs(kb / scale - kb_float).max()),
+        "input_wrap_possible": report.input_bound > STATE_MAX,
+    }
+    node = ADLIFNode(shape=tuple(int(d) for d in shape), dv=dv, dw=dw, ka=ka, kb=kb,
+                     bias=bias_int, vth=vth, same_step=int(order == "sparch"))
+    return _Quantized(w_int, node, report)
 
 
 def _trigger_level(value: float | None, scale: float, shift: int, hi: int, what: str) -> int:
@@ -361,6 +452,18 @@ def _check_children(module: nn.Module, name: str, allowed: dict[str, type]) -> N
             raise InputError(f"layer {name} lacks its {child_name} ({expected.__name__})")
 
 
+#: The neuron modules a ConvSpiking / DenseSpiking may hold, under their child names.
+NEURON_MODULES = {"plif": PLIF, "adlif": ADLIF}
+
+
+def _neuron_child(block: nn.Module) -> str:
+    """The child name of a spiking layer's neuron (``"plif"`` or ``"adlif"``): its
+    ``neuron_name`` where it names a known unit, else ``"plif"`` (so a missing or foreign
+    neuron is reported under ``.plif``, as before adLIF layers mapped)."""
+    name = getattr(block, "neuron_name", "plif")
+    return name if name in NEURON_MODULES else "plif"
+
+
 def _plif_params(plif: PLIF, name: str) -> tuple[float, float]:
     alpha, theta = plif.alpha.detach().double(), plif.theta.detach().double()
     if alpha.numel() != 1 or theta.numel() != 1:
@@ -413,26 +516,27 @@ class _Builder:
         return name
 
     def conv_layer(self, block: nn.Module, name: str, source: str, in_shape, max_input: int):
-        _check_children(block, name, {"conv": nn.Conv2d, "bn": nn.BatchNorm2d, "plif": PLIF,
+        neuron_child = _neuron_child(block)
+        _check_children(block, name, {"conv": nn.Conv2d, "bn": nn.BatchNorm2d,
+                                      neuron_child: NEURON_MODULES[neuron_child],
                                       "dropout": SequenceDropout})
         stride, padding, out_shape = _conv_geometry(block.conv, f"{name}.conv", in_shape)
         try:
             weight, bias = fold_batchnorm(block.conv, block.bn)
         except InputError as exc:
             raise InputError(f"layer {name}.bn: {exc}") from exc
-        alpha, theta = _plif_params(block.plif, f"{name}.plif")
-        q = quantize_plif_layer(weight, bias, alpha, theta, synapse=f"{name}.conv", neuron=f"{name}.lif",
-                                shape=out_shape, max_input=max_input,
-                                weight_percentile=self.weight_percentile,
-                                weight_bits=self.weight_bits)
+        q, node_name = self._neuron(block, neuron_child, name, weight, bias, f"{name}.conv",
+                                    out_shape, max_input)
         conv = Conv(weight=q.weight, stride=stride, padding=padding, in_shape=tuple(in_shape),
                     out_shape=out_shape)
         self.add(f"{name}.conv", conv, source)
         self._record(name, q.report)
-        return self.add(f"{name}.lif", q.lif, f"{name}.conv"), out_shape
+        return self.add(node_name, q.lif, f"{name}.conv"), out_shape
 
     def dense_layer(self, block: nn.Module, name: str, source: str, in_features: int):
-        _check_children(block, name, {"linear": nn.Linear, "plif": PLIF, "dropout": SequenceDropout})
+        neuron_child = _neuron_child(block)
+        _check_children(block, name, {"linear": nn.Linear, neuron_child: NEURON_MODULES[neuron_child],
+                                      "dropout": SequenceDropout})
         linear = block.linear
         if linear.in_features != in_features:
             raise InputError(f"layer {name}.linear expects {linear.in_features} inputs, "
@@ -440,14 +544,31 @@ class _Builder:
         weight = linear.weight.detach().double().numpy()
         bias = (linear.bias.detach().double().numpy() if linear.bias is not None
                 else np.zeros(linear.out_features))
-        alpha, theta = _plif_params(block.plif, f"{name}.plif")
-        q = quantize_plif_layer(weight, bias, alpha, theta, synapse=f"{name}.dense", neuron=f"{name}.lif",
-                                shape=(linear.out_features,), max_input=1,
-                                weight_percentile=self.weight_percentile,
-                                weight_bits=self.weight_bits)
+        q, node_name = self._neuron(block, neuron_child, name, weight, bias, f"{name}.dense",
+                                    (linear.out_features,), 1)
         self.add(f"{name}.dense", Dense(weight=q.weight, weight_exp=0, num_message_bits=0), source)
         self._record(name, q.report)
-        return self.add(f"{name}.lif", q.lif, f"{name}.dense"), linear.out_features
+        return self.add(node_name, q.lif, f"{name}.dense"), linear.out_features
+
+    def _neuron(self, block, neuron_child: str, name: str, weight, bias, synapse: str,
+                shape, max_input: int) -> tuple[_Quantized, str]:
+        """The layer's synapse weights and neuron node: a stock LIF (``<name>.lif``) for a
+        PLIF, an ADLIF node (``<name>.adlif``) for an adLIF."""
+        common = dict(synapse=synapse, shape=tuple(shape), max_input=max_input,
+                      weight_percentile=self.weight_percentile, weight_bits=self.weight_bits)
+        if neuron_child == "adlif":
+            unit = block.adlif
+            alpha, beta, a, b = (p.detach().double().numpy().reshape(-1) for p in unit.clamped(3))
+            theta = unit.theta.detach().double()
+            if theta.numel() != 1:
+                raise InputError(f"layer {name}.adlif: per-neuron threshold has no integer "
+                                 f"mapping (the adLIF vth is one scalar per layer)")
+            q = quantize_adlif_layer(weight, bias, alpha, beta, a, b, float(theta), unit.order,
+                                     neuron=f"{name}.adlif", **common)
+            return q, f"{name}.adlif"
+        alpha, theta = _plif_params(block.plif, f"{name}.plif")
+        return quantize_plif_layer(weight, bias, alpha, theta, neuron=f"{name}.lif", **common), \
+            f"{name}.lif"
 
     def _record(self, layer: str, report: LayerReport) -> None:
         self.report.layers[layer] = report
@@ -461,6 +582,14 @@ class _Builder:
         if report.u_overflow_possible:
             self.report.warnings.append(f"{layer}: worst-case input {report.input_bound} exceeds "
                                         f"{A_SAFE_MAX}; Lava's 24-bit current could wrap")
+        for what, key, total in (("adLIF couplings ka", "ka_clipped", "ka"),
+                                 ("adLIF spike adaptations kb", "kb_saturated", "kb")):
+            if report.adlif and report.adlif[key]:
+                self.report.warnings.append(f"{layer}: {report.adlif[key]} of "
+                                            f"{len(report.adlif[total])} {what} saturated")
+        if report.adlif and report.adlif["input_wrap_possible"]:
+            self.report.warnings.append(f"{layer}: worst-case input {report.input_bound} reaches "
+                                        f"2**23; a conv's 24-bit output could wrap")
         if report.scale_capped_by_threshold:
             self.report.warnings.append(f"{layer}: scale capped so the threshold fits 17 bits "
                                         f"(largest weight mantissa {report.weight_mantissa_max})")
@@ -481,18 +610,22 @@ def _plain(value):
     return value
 
 
-#: The network variants the integer pipeline maps: PLIF neurons, a dense PLIF fusion layer,
-#: both streams or the ventral one (Lava's LIF has no adaptation state and no gated units).
-QUANTIZABLE_STREAMS = (("ventral", "dorsal"), ("ventral",))
+#: The network variants the integer pipeline maps: PLIF (stock LIF) or adLIF (our ADLIF
+#: Process) neurons, a dense spiking fusion layer, both streams or either one alone (the
+#: gated fusion units EGU/EGRU have no mapping yet).
+QUANTIZABLE_NEURONS = ("plif", "adlif")
+QUANTIZABLE_STREAMS = (("ventral", "dorsal"), ("ventral",), ("dorsal",))
 
 
 def _check_variant(config) -> None:
     """InputError naming the variant unless it is one :func:`quantize_model` covers."""
     neuron, fusion_unit, streams = config.neuron, config.fusion_unit, tuple(config.streams)
-    if neuron != "plif" or fusion_unit != "dense" or streams not in QUANTIZABLE_STREAMS:
+    if neuron not in QUANTIZABLE_NEURONS or fusion_unit != "dense" \
+            or streams not in QUANTIZABLE_STREAMS:
         raise InputError(f"network variant neuron={neuron}, fusion_unit={fusion_unit}, "
                          f"streams={'+'.join(streams)} has no integer mapping (quantize covers "
-                         f"neuron=plif, fusion_unit=dense, streams ventral+dorsal or ventral)")
+                         f"neuron=plif or adlif, fusion_unit=dense, streams ventral+dorsal, "
+                         f"ventral or dorsal)")
 
 
 def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, dt_us: int,
@@ -543,7 +676,7 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     common, shape = b.conv_layer(model.common, "common", src, in_shape, enc.max_count)
 
     streams = [("ventral", model.ventral), ("dorsal", model.dorsal)]
-    streams = [(n, s) for n, s in streams if n == "ventral" or len(s)]
+    streams = [(n, s) for n, s in streams if n in tuple(model.config.streams)]
     for stream_name, layers in streams:
         for i, block in enumerate(layers):
             if not isinstance(block, ConvPLIF):
