@@ -184,3 +184,192 @@ def test_conv_adlif_per_channel_on_lava_matches_the_reference(same_step):
     frames = rng.integers(0, 4, size=(30, 2, 4, 5))
     s, v, w = _check_lava_against_reference(_net(nodes), frames, "adlif")
     assert all(int(s[:, c].sum()) > 0 for c in range(C))   # every channel fires
+
+
+# --- the quantizer ---------------------------------------------------------------------------
+
+def _tiny_adlif_model(order: str, streams=("ventral", "dorsal")):
+    from eevact.train.network import TwoStreamNet, preset_config
+    torch.manual_seed(4)
+    model = TwoStreamNet(preset_config("tiny").replace(neuron="adlif", adlif_order=order,
+                                                       input_size=[16, 16], common_stride=1,
+                                                       streams=list(streams))).eval()
+    with torch.no_grad():
+        fusion = model.fusion.adlif
+        fusion.alpha[0] = 0.5      # below its range: the quantizer must use the clamped 0.819
+        fusion.beta[1] = 0.9999    # above its range: clamped to e^(−1/120)
+        fusion.a[2] = -3.0         # clamped to −1
+        fusion.b[3] = 2.5          # clamped to 2
+    return model
+
+
+def _quantize(model):
+    from eevact.quantize.convert import quantize_model
+    h, w = model.config.input_size
+    encoding = {"sensor_size": [w, h], "crop_size": [w, h], "downsample": 1, "bin_us": 2000,
+                "max_count": 3}
+    return quantize_model(model, class_names=[f"c{i}" for i in range(10)], encoding=encoding,
+                          dt_us=2000, provenance={"source": "test"})
+
+
+@pytest.mark.parametrize("order", ["paper", "sparch"])
+def test_quantizer_maps_a_tiny_adlif_model(order):
+    from eevact.train.neurons import (ADLIF_A_RANGE, ADLIF_ALPHA_RANGE, ADLIF_B_RANGE,
+                                      ADLIF_BETA_RANGE)
+    model = _tiny_adlif_model(order)
+    net, report = _quantize(model)
+    net.validate()
+    neurons = {n: node for n, node in net.nodes.items()
+               if type(node).__name__ in ("LIF", "ADLIF")}
+    assert neurons and all(isinstance(node, ADLIF) for node in neurons.values())
+    assert set(neurons) == {"common.adlif", "fusion.adlif"} | \
+        {f"{s}.{i}.adlif" for s in ("ventral", "dorsal") for i in range(4)}
+    assert all(node.same_step == int(order == "sparch") for node in neurons.values())
+    assert all(np.shape(node.dv) == (node.shape[0],) for node in neurons.values())  # per channel
+
+    # fusion (Dense + adLIF), worked out here independently of the quantizer
+    unit, linear = model.fusion.adlif, model.fusion.linear
+    # clamped in float32, as the float unit's forward pass does
+    clamp = lambda p, r: p.detach().clamp(*r).double().numpy()  # noqa: E731
+    alpha, beta = clamp(unit.alpha, ADLIF_ALPHA_RANGE), clamp(unit.beta, ADLIF_BETA_RANGE)
+    a, b = clamp(unit.a, ADLIF_A_RANGE), clamp(unit.b, ADLIF_B_RANGE)
+    assert alpha[0] == pytest.approx(math.exp(-1 / 5)) and beta[1] == pytest.approx(math.exp(-1 / 120))
+    assert (a[2], b[3]) == (-1.0, 2.0)
+    w_eff = linear.weight.detach().double().numpy() * (1 - alpha)[:, None]
+    s = 64 * 127 / np.abs(w_eff).max()
+    assert s * 1.0 / 64 <= 2 ** 17 - 1        # the 17-bit threshold cap does not bind here
+    assert net.scales["fusion.adlif"] == pytest.approx(s, rel=1e-12)
+    node = net.nodes["fusion.adlif"]
+    np.testing.assert_array_equal(net.nodes["fusion.dense"].weight, np.rint(w_eff * s / 64))
+    np.testing.assert_array_equal(node.dv, np.rint((1 - alpha) * 4096))
+    np.testing.assert_array_equal(node.dw, np.rint((1 - beta) * 4096))
+    np.testing.assert_array_equal(node.ka, np.rint((1 - beta) * a * 2 ** 15))
+    np.testing.assert_array_equal(node.kb, np.rint((1 - beta) * b * s))
+    np.testing.assert_array_equal(node.bias, np.rint((1 - alpha) * linear.bias.detach().double().numpy() * s))
+    assert node.vth == round(s / 64)
+    r = report.layers["fusion"]
+    assert r.neuron == "fusion.adlif" and r.adlif["ka"] == node.ka.tolist()
+    assert r.adlif["ka_clipped"] == r.adlif["kb_saturated"] == r.biases_saturated == 0
+    assert r.adlif["beta_max_error"] <= 2 ** -13 and r.alpha_max_error <= 2 ** -13
+
+    # the common layer folds BN: weights still carry (1 − α_c) per output channel
+    conv, common = net.nodes["common.conv"], model.common
+    k = (common.bn.weight / torch.sqrt(common.bn.running_var + common.bn.eps)).detach().double().numpy()
+    c_alpha = clamp(common.adlif.alpha, ADLIF_ALPHA_RANGE)
+    w_c = common.conv.weight.detach().double().numpy() * (k * (1 - c_alpha))[:, None, None, None]
+    s_c = 64 * 127 / np.abs(w_c).max()
+    np.testing.assert_array_equal(conv.weight, np.rint(w_c * s_c / 64))
+
+    # a valid IR runs in the reference
+    frames = torch.randint(0, 4, (6, 2, 2, 16, 16))
+    ref = run_reference(net, frames, record=True)
+    assert ref.trace["fusion.adlif"]["w"].shape == (6, 2, 64)
+
+
+@pytest.mark.parametrize("streams", [("ventral",), ("dorsal",)])
+def test_quantizer_maps_single_stream_adlif_models(streams):
+    net, _ = _quantize(_tiny_adlif_model("paper", streams))
+    other = ({"ventral", "dorsal"} - set(streams)).pop()
+    assert f"{streams[0]}.3.adlif" in net.nodes and not any(n.startswith(other) for n in net.nodes)
+    assert net.predecessors("fusion.dense") == [f"{streams[0]}.flatten"]
+
+
+def test_quantizer_still_refuses_gated_fusion_with_adlif():
+    from eevact.errors import InputError
+    from eevact.train.network import TwoStreamNet, preset_config
+    model = TwoStreamNet(preset_config("tiny").replace(neuron="adlif", fusion_unit="egu",
+                                                       input_size=[16, 16])).eval()
+    with pytest.raises(InputError, match="no integer mapping"):
+        _quantize(model)
+
+
+# --- float against integer, the unit alone ------------------------------------------------------
+
+def _float_vs_int(order: str, seed: int, n: int = 64, n_in: int = 32, T: int = 200):
+    """One dense adLIF layer (θ = 1, α, β, a, b drawn in their ranges by the float module)
+    and its quantized twin, driven by the same random input spikes (rate 0.3): the float
+    layer gets exactly the integer's current (the dequantized weights ``W_int·64/s``), so
+    what differs is only the unit's arithmetic (12-bit decays, Q15 ``ka``, rounded ``kb``,
+    bias, ``vth``, truncating multiplies). Returns the membrane error ``|v_int/s − v|`` (float
+    units) over the steps of each neuron before its first spike disagreement (after one,
+    the two trajectories reset at different steps and are no longer comparable), the
+    fraction of (step, neuron) spike values that agree, and both spike counts."""
+    from eevact.quantize.convert import quantize_adlif_layer
+    from eevact.train.neurons import ADLIF as FloatADLIF, adlif_step as float_step
+    torch.manual_seed(seed)
+    unit = FloatADLIF(n, theta=1.0, order=order)
+    alpha, beta, a, b = (p.detach().double().reshape(-1) for p in unit.clamped(3))
+    g = torch.Generator().manual_seed(seed + 1)
+    weight = torch.randn(n, n_in, generator=g, dtype=torch.float64) * 0.6
+    bias = torch.randn(n, generator=g, dtype=torch.float64) * 0.1
+    spikes = (torch.rand(T, n_in, generator=g) < 0.3).to(torch.int64)
+    q = quantize_adlif_layer(weight.numpy(), bias.numpy(), alpha.numpy(), beta.numpy(),
+                             a.numpy(), b.numpy(), 1.0, order, synapse="dense", neuron="adlif",
+                             shape=(n,), max_input=1)
+    s = q.report.scale
+    a_int = spikes @ torch.as_tensor(q.weight).T                      # (T, n), no delay here
+    x = (a_int.double() * 64 / s) / (1 - alpha) + bias                # the same current, float
+    consts, state = ADLIFConstants.of(q.lif), ADLIFState.zeros(1, (n,))
+    v, w = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
+    v_int, v_float, s_int, s_float = [], [], [], []
+    for t in range(T):
+        s_f, (v, w) = float_step(x[t], (v, w), alpha, beta, a, b, 1.0, order)
+        s_i, state = adlif_step(a_int[t][None], state, consts)
+        v_int.append(state.v[0].double() / s)
+        v_float.append(v.clone())
+        s_int.append(s_i[0])
+        s_float.append(s_f.to(torch.int64))
+    v_int, v_float, s_int, s_float = map(torch.stack, (v_int, v_float, s_int, s_float))
+    differ = s_int != s_float
+    first = torch.where(differ.any(0), differ.to(torch.int64).argmax(0), torch.full((n,), T))
+    before = torch.arange(T)[:, None] < first[None]
+    err = (v_int - v_float).abs()[before]
+    return float(err.max()), float(err.mean()), float((~differ).double().mean()), \
+        int(s_float.sum()), int(s_int.sum())
+
+
+@pytest.mark.parametrize("order", ["paper", "sparch"])
+def test_float_and_integer_adlif_agree(order):
+    # Measured (seeds 0-2, both orders, docs/units.md "adLIF in integers"): membrane error
+    # at most 0.0167 θ (mean 0.0013 θ) before the first spike disagreement, spike agreement
+    # ≥ 99.8 %, spike counts within 3 of ~250-370. The error is mostly the 12-bit decays:
+    # dw = rint((1 − β)·4096) is only 33…135, so w's input rate (1 − β) is off by up to
+    # 0.5/33 = 1.5 %; with the float unit given the integer's own rounded parameters the
+    # error drops to ≤ 0.005 θ (the truncating multiplies, 1/s ≈ 4·10⁻⁵ θ per step,
+    # accumulated over w's 30-120-step time constant). Bounds: about twice the measurement.
+    for seed in range(3):
+        err_max, err_mean, agree, n_float, n_int = _float_vs_int(order, seed)
+        assert err_max < 0.03 and err_mean < 0.003
+        assert agree > 0.995
+        assert n_float > 200 and abs(n_float - n_int) <= 0.02 * n_float
+
+
+def test_quantized_adlif_network_on_lava_matches_the_reference():
+    """End to end: a small two-stream adLIF model (sparch order), quantized, then run on Lava
+    and in the reference for 20 steps: every trace bit-exact, and the common layer fires."""
+    from eevact.train.network import NetworkConfig, TwoStreamNet
+    torch.manual_seed(7)
+    config = NetworkConfig(n_classes=3, input_size=(6, 6), common=2, ventral=(2,), dorsal=(2,),
+                           kernel=3, fusion=4, neuron="adlif", adlif_order="sparch")
+    model = TwoStreamNet(config).eval()
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.weight.fill_(3.0)          # strong enough input that the layers fire
+                m.bias.fill_(0.2)
+    net, _ = _quantize_small(model)
+    frames = np.random.default_rng(3).integers(0, 4, size=(20, 2, 6, 6))
+    lava = run_lava(net, frames)
+    ref = run_reference(net, torch.as_tensor(frames)[:, None], record=True)
+    result = compare_traces(ref.trace, lava.trace, order=net.topological_order())
+    assert result["bit_exact"], result["first_divergence"]
+    assert int(ref.trace["common.adlif"]["s"].sum()) > 0
+
+
+def _quantize_small(model):
+    from eevact.quantize.convert import quantize_model
+    h, w = model.config.input_size
+    encoding = {"sensor_size": [w, h], "crop_size": [w, h], "downsample": 1, "bin_us": 2000,
+                "max_count": 3}
+    return quantize_model(model, class_names=["a", "b", "c"], encoding=encoding, dt_us=2000,
+                          provenance={})
