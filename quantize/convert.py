@@ -51,6 +51,12 @@ precision, so a positive exponent would only coarsen the mantissa, and a negativ
 the weighted sum (an extra rounding per step) while the scale can carry the same factor
 exactly. Conv layers have no exponent at all (Lava's Conv ignores ``weight_exp``).
 
+adLIF layers (``neuron = "adlif"``) map onto the same Conv/Dense and an IR ``ADLIF`` node
+(our own Lava Process) by :func:`quantize_adlif_layer`: BN folded as above, ``(1 − α_c)``
+folded into each output channel's weights (α, β, a, b per channel, clamped to their ranges
+as the float unit's forward pass clamps them), one state scale per layer chosen as above for
+both states ``v`` and ``w``; ``docs/units.md``, "adLIF in integers", has the widths.
+
 Rounding is numpy's ``rint`` (half to even) everywhere. ``>`` (Lava) versus ``≥`` (float) at
 the threshold is a quantization decision; both integer interpreters agree on ``>``.
 """

@@ -184,11 +184,11 @@ def test_bad_inputs_exit_2_without_output(setup, tmp_path, capsys):
     text.write_text("not a checkpoint")
     artifact = tmp_path / "net.h5"
     artifact.write_bytes(b"an exported network is not a float model")
-    # a variant the integer pipeline does not map (adLIF neurons)
+    # a variant the integer pipeline does not map (an EGU fusion layer)
     meta = read_meta(data)
     encoding = Encoding.from_dict(meta["encoding"])
     config = preset_config("tiny").replace(n_classes=len(meta["class_names"]), neuron="adlif",
-                                           input_size=encoding.frame_shape[1:])
+                                           fusion_unit="egu", input_size=encoding.frame_shape[1:])
     adlif = save_checkpoint(tmp_path / "adlif.pt", TwoStreamNet(config), config, meta["class_names"],
                             encoding.to_dict(), {})
     model, out = str(model_path), str(tmp_path / "out")
@@ -196,7 +196,7 @@ def test_bad_inputs_exit_2_without_output(setup, tmp_path, capsys):
         ([str(tmp_path / "missing.pt")], "missing.pt"),
         ([str(text)], "notes.pt"),
         ([str(artifact)], "net.h5"),
-        ([str(adlif)], "neuron=adlif"),
+        ([str(adlif)], "fusion_unit=egu"),
         ([model, "--format", "csv"], "format"),
         ([model, "--weight-bits", "8,9"], "--weight-bits"),
         ([model, "--weight-bits", "1"], "--weight-bits"),
