@@ -72,7 +72,9 @@ from eevact.quantize.ir import (ACT_SHIFT, BIAS_EXP_BITS, BIAS_MANT_BITS, DECAY_
                                 Input, IntNetwork, LIF, LIReadout)
 from eevact.eventdata.events import Encoding
 from eevact.train.network import ConvPLIF, DensePLIF, Readout, SequenceDropout, load_checkpoint
+from eevact.train.gated import EGRU as GatedEGRU, EGU as GatedEGU
 from eevact.train.neurons import LI, PLIF
+from eevact.quantize import gated
 
 W_MAX = 2 ** (WEIGHT_BITS - 1) - 1                  # 127: the largest mantissa at 8 bits
 W_MIN = -(2 ** (WEIGHT_BITS - 1))                   # -128
@@ -136,6 +138,9 @@ class LayerReport:
     input_bound: int
     u_overflow_possible: bool
     scale_capped_by_threshold: bool = False
+    #: Gated fusion layers and the graded readout after them: scales, event_shift, the
+    #: proven int32 bound of each graded Dense (``eevact.quantize.gated``); None elsewhere.
+    details: dict | None = None
 
 
 @dataclass
@@ -405,6 +410,7 @@ class _Builder:
         self.report = QuantReport(weight_bits=weight_bits, weight_percentile=weight_percentile)
         self.weight_percentile = weight_percentile
         self.weight_bits = weight_bits
+        self.recurrent_edges: list[tuple[str, str]] = []
 
     def add(self, name: str, node, source: str | None) -> str:
         self.nodes[name] = node
@@ -449,6 +455,75 @@ class _Builder:
         self._record(name, q.report)
         return self.add(f"{name}.lif", q.lif, f"{name}.dense"), linear.out_features
 
+    def gated_layer(self, module: nn.Module, unit: str, source: str, in_features: int):
+        """The EGU / EGRU fusion layer (:mod:`eevact.quantize.gated`): ``fusion.dense`` and the
+        unit node now; its event_shift (and the EGRU's ``fusion.recurrent``) once the readout's
+        weights are known (:meth:`graded_readout`). Returns ``(fusion, unit node name, H)``."""
+        children = {"linear": nn.Linear, "dropout": SequenceDropout}
+        if unit == "egru":
+            children["recurrent"] = nn.Linear
+        _check_children(module, "fusion", children)
+        if module.linear.in_features != in_features:
+            raise InputError(f"layer fusion.linear expects {module.linear.in_features} inputs, "
+                             f"the streams give {in_features}")
+        w_lo, w_hi = weight_range(self.weight_bits)
+        quantize = gated.quantize_egu if unit == "egu" else gated.quantize_egru
+        fusion = quantize(module, self.weight_percentile, w_lo, w_hi)
+        self.add("fusion.dense", fusion.dense, source)
+        name = self.add(f"fusion.{unit}", fusion.unit, "fusion.dense")
+        self.scales[name] = fusion.event_scale
+        return fusion, name, int(module.hidden)
+
+    def graded_readout(self, fusion, weight, bias, alpha, early_threshold, mean_threshold):
+        """The readout after graded events; fixes the unit's event_shift first."""
+        if np.any(alpha <= 0) or np.any(alpha >= 1):
+            raise InputError("layer readout.li: decays α outside (0, 1)")
+        w_lo, w_hi = weight_range(self.weight_bits)
+        w_int, clipped, ref = gated.readout_mantissas(weight, alpha, self.weight_percentile, w_lo, w_hi)
+        es, recurrent = gated.finish(fusion, w_int)
+        unit_name = f"fusion.{type(fusion.unit).__name__.lower()}"
+        bounds = {"readout.dense": gated.int32_margin(w_int, fusion.event_max, es)}
+        if recurrent is not None:
+            self.add("fusion.recurrent", recurrent, unit_name)
+            self.recurrent_edges.append(("fusion.recurrent", unit_name))
+            bounds["fusion.recurrent"] = gated.int32_margin(recurrent.weight, fusion.event_max, es)
+        s_ro, k = gated.graded_readout_scale(fusion.event_scale, es, ref, w_hi)
+        dv = decay_of(alpha)
+        li_node, bias_int, saturated = gated.readout_node(w_int, bias, alpha, s_ro, dv, early_threshold,
+                                                          mean_threshold, _trigger_level)
+        bits = gated.payload_bits(fusion.event_max, es)
+        w_eff = weight * (1.0 - alpha)[:, None]
+        err = np.abs(w_int * ref / w_hi - w_eff) / max(float(np.abs(w_eff).max(initial=0.0)), 1e-300)
+        details = {"event_shift": es, "payload_bits": bits, "event_max": int(fusion.event_max),
+                   "weight_exp": -k, "int32_bound": bounds, **fusion.details}
+        self._record_gated(fusion, unit_name, details)
+        report = LayerReport(
+            synapse="readout.dense", neuron="readout.li", scale=s_ro,
+            weight_mantissa_max=int(np.abs(w_int).max(initial=0)), weights_total=int(w_int.size),
+            weights_clipped=clipped, weight_rel_error_max=float(err.max(initial=0.0)),
+            weight_rel_error_mean=float(err.mean()) if err.size else 0.0,
+            biases_total=int(bias_int.size), biases_saturated=saturated, bias_exp=None,
+            bias_max_error=float(np.abs(bias_int / s_ro - bias * (1.0 - alpha)).max(initial=0.0)),
+            thresholds={"vth_early": int(li_node.vth_early), "vth_mean": int(li_node.vth_mean)},
+            threshold_rel_error=None, dv=[int(d) for d in dv],
+            alpha_max_error=float(np.abs((1.0 - dv / DECAY_ONE) - alpha).max()),
+            input_bound=bounds["readout.dense"] >> max(k, 0), u_overflow_possible=False,
+            details={"payload_bits": bits, "weight_exp": -k, "int32_bound": bounds["readout.dense"]})
+        return Dense(weight=w_int, weight_exp=-k, num_message_bits=bits), li_node, report
+
+    def _record_gated(self, fusion, unit_name: str, details: dict) -> None:
+        unit = fusion.unit
+        w = np.asarray(fusion.dense.weight)
+        self._record("fusion", LayerReport(
+            synapse="fusion.dense", neuron=unit_name, scale=fusion.event_scale,
+            weight_mantissa_max=int(np.abs(w).max(initial=0)), weights_total=fusion.weights_total,
+            weights_clipped=fusion.weights_clipped, weight_rel_error_max=fusion.weight_errors[0],
+            weight_rel_error_mean=fusion.weight_errors[1], biases_total=fusion.biases_total,
+            biases_saturated=fusion.biases_saturated, bias_exp=None, bias_max_error=0.0,
+            thresholds={"vth_max": int(np.max(unit.vth))}, threshold_rel_error=None, dv=[],
+            alpha_max_error=0.0, input_bound=input_bound(w, 1), u_overflow_possible=False,
+            details=details))
+
     def _record(self, layer: str, report: LayerReport) -> None:
         self.report.layers[layer] = report
         self.scales[report.neuron] = report.scale
@@ -481,18 +556,21 @@ def _plain(value):
     return value
 
 
-#: The network variants the integer pipeline maps: PLIF neurons, a dense PLIF fusion layer,
-#: both streams or the ventral one (Lava's LIF has no adaptation state and no gated units).
+#: The network variants the integer pipeline maps: PLIF neurons, a dense PLIF fusion layer
+#: or a gated one (EGU: our own Process, ``eevact.quantize.gated``), both streams or the
+#: ventral one (Lava's LIF has no adaptation state).
 QUANTIZABLE_STREAMS = (("ventral", "dorsal"), ("ventral",))
+QUANTIZABLE_FUSION = ("dense", "egu")
 
 
 def _check_variant(config) -> None:
     """InputError naming the variant unless it is one :func:`quantize_model` covers."""
     neuron, fusion_unit, streams = config.neuron, config.fusion_unit, tuple(config.streams)
-    if neuron != "plif" or fusion_unit != "dense" or streams not in QUANTIZABLE_STREAMS:
+    if neuron != "plif" or fusion_unit not in QUANTIZABLE_FUSION or streams not in QUANTIZABLE_STREAMS:
         raise InputError(f"network variant neuron={neuron}, fusion_unit={fusion_unit}, "
                          f"streams={'+'.join(streams)} has no integer mapping (quantize covers "
-                         f"neuron=plif, fusion_unit=dense, streams ventral+dorsal or ventral)")
+                         f"neuron=plif, fusion_unit={' or '.join(QUANTIZABLE_FUSION)}, "
+                         f"streams ventral+dorsal or ventral)")
 
 
 def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, dt_us: int,
@@ -521,8 +599,9 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
         if not hasattr(model, attr):
             raise InputError(f"model {type(model).__name__} has no {attr!r}: not a two-stream network")
     _check_variant(model.config)
+    fusion_type = {"dense": DensePLIF, "egu": GatedEGU, "egru": GatedEGRU}[model.config.fusion_unit]
     allowed_top = {"common": ConvPLIF, "ventral": nn.ModuleList, "dorsal": nn.ModuleList,
-                   "fusion": DensePLIF, "readout": Readout}
+                   "fusion": fusion_type, "readout": Readout}
     for child_name, child in model.named_children():
         if child_name not in allowed_top:
             raise InputError(f"layer {child_name} ({type(child).__name__}) has no integer mapping")
@@ -564,7 +643,11 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
         b.edges.extend((f, src) for f in flats)  # ventral first, then dorsal: the float concat order
     else:
         src = flats[0]
-    src, fused = b.dense_layer(model.fusion, "fusion", src, features)
+    gated_fusion = None
+    if fusion_type is DensePLIF:
+        src, fused = b.dense_layer(model.fusion, "fusion", src, features)
+    else:
+        gated_fusion, src, fused = b.gated_layer(model.fusion, model.config.fusion_unit, src, features)
 
     _check_children(model.readout, "readout", {"linear": nn.Linear, "li": LI})
     linear = model.readout.linear
@@ -576,11 +659,17 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     if alpha.size != n_classes:
         raise InputError(f"layer readout.li has {alpha.size} decays for {n_classes} classes")
     bias = (linear.bias.detach().double().numpy() if linear.bias is not None else np.zeros(n_classes))
-    w_int, li_node, report = quantize_readout(
-        linear.weight.detach().double().numpy(), bias, alpha, synapse="readout.dense",
-        neuron="readout.li", early_threshold=early_threshold, mean_threshold=mean_threshold,
-        weight_percentile=weight_percentile, weight_bits=weight_bits)
-    b.add("readout.dense", Dense(weight=w_int, weight_exp=0, num_message_bits=0), src)
+    if gated_fusion is None:
+        w_int, li_node, report = quantize_readout(
+            linear.weight.detach().double().numpy(), bias, alpha, synapse="readout.dense",
+            neuron="readout.li", early_threshold=early_threshold, mean_threshold=mean_threshold,
+            weight_percentile=weight_percentile, weight_bits=weight_bits)
+        readout_dense = Dense(weight=w_int, weight_exp=0, num_message_bits=0)
+    else:
+        readout_dense, li_node, report = b.graded_readout(
+            gated_fusion, linear.weight.detach().double().numpy(), bias, alpha,
+            early_threshold, mean_threshold)
+    b.add("readout.dense", readout_dense, src)
     b._record("readout", report)
     b.add("readout.li", li_node, "readout.dense")
 
@@ -588,7 +677,8 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     metadata["quantization"] = {"weight_bits": weight_bits, "weight_percentile": weight_percentile,
                                 "early_threshold": early_threshold, "mean_threshold": mean_threshold}
     net = IntNetwork(nodes=b.nodes, edges=b.edges, dt_us=int(dt_us), class_names=[str(c) for c in class_names],
-                     encoding=enc.to_dict(), scales=b.scales, metadata=metadata)
+                     encoding=enc.to_dict(), scales=b.scales, metadata=metadata,
+                     recurrent_edges=b.recurrent_edges)
     net.validate()
     return net, b.report
 

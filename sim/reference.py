@@ -876,3 +876,6 @@ def _concat_batches(parts: list[ReferenceResult]) -> ReferenceResult:
         synops = {n: {k: torch.cat([p.synops[n][k] for p in parts]) for k in d}
                   for n, d in parts[0].synops.items()}
     return ReferenceResult(readout=readout, trace=trace, synops=synops)
+
+
+import eevact.sim.rules  # noqa: E402,F401  (registers the units' rules)

@@ -1,0 +1,1 @@
+"""Event-based gated unit (EGU) layer: Lava Process and fixed-point ProcessModel."""

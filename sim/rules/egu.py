@@ -1,0 +1,76 @@
+"""The EGU's integer rule in torch (IR :class:`eevact.quantize.ir.EGU`), registered with the
+reference; its numpy twin is :mod:`eevact.deploy.egu.models`.
+
+Per step, with ``a`` the ``2n`` values of its synapse and ``σ`` the piecewise-linear
+sigmoid (:data:`~eevact.quantize.ir.PWL_RULE`, values in [0, 4096])::
+
+    g  = σ(a[:n] + bias_u)                                 ∈ [0, 4096]      13 bits
+    z  = (a[n:] << 6) + bias_z                             state units      int64
+    c' = clip(((g·c + (4096 − g)·z + 2048) >> 12) − e, ±(2²³−1))            24 bits
+    e' = c' where c' ≥ vth, else 0                         the event       24 bits, ≥ 0
+    s  = e' >> event_shift                                 the payload     23 − event_shift bits
+
+``g·c`` is a 13 × 24-bit product (37 bits), ``(4096 − g)·z`` at most 13 + 38 bits: int64
+throughout, no wrap anywhere (the rule has none). ``>>`` is the floor shift (the +2048
+makes the blend round half up). The state ``(c, e)`` starts at zero.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from eevact.quantize.ir import ACT_SHIFT, EGU, GATE_ONE, GATE_SHIFT, STATE_MAX
+from eevact.sim.reference import NeuronRule, _as_long, register_rule
+from eevact.sim.rules.pwl import pwl
+
+HALF = 1 << (GATE_SHIFT - 1)   # 2048: rounds the blend half up
+
+
+@dataclass(frozen=True)
+class EGUConstants:
+    n: int
+    gate_lo: int
+    gate_shift: int
+    gate_table: torch.Tensor
+    bias_u: torch.Tensor
+    bias_z: torch.Tensor
+    vth: torch.Tensor
+    event_shift: int
+
+    @classmethod
+    def of(cls, p: EGU) -> "EGUConstants":
+        return cls(int(p.n), int(p.gate_lo), int(p.gate_shift), _as_long(p.gate_table).reshape(-1),
+                   _as_long(p.bias_u).reshape(-1), _as_long(p.bias_z).reshape(-1),
+                   _as_long(p.vth).reshape(-1), int(p.event_shift))
+
+
+def egu_step(a: torch.Tensor, c: torch.Tensor, e: torch.Tensor, k: EGUConstants):
+    """One EGU step: ``a (B, 2n)``, state ``c``, ``e`` ``(B, n)`` int64 → ``(s, c', e')``."""
+    n = k.n
+    g = pwl(a[:, :n] + k.bias_u, k.gate_lo, k.gate_shift, k.gate_table)
+    z = (a[:, n:] << ACT_SHIFT) + k.bias_z
+    c = (((g * c + (GATE_ONE - g) * z + HALF) >> GATE_SHIFT) - e).clamp_(-STATE_MAX, STATE_MAX)
+    e = torch.where(c >= k.vth, c, torch.zeros_like(c))
+    s = e >> k.event_shift
+    return s, c, e
+
+
+def _run(program, name, node, a, state, consts, record, recurrent):
+    c, e = state
+    n_steps = a.shape[0]
+    out = {v: torch.empty((n_steps, *c.shape), dtype=torch.int64) for v in ("c", "e", "s")}
+    for t in range(n_steps):
+        s, c, e = egu_step(a[t].to(torch.int64), c, e, consts)
+        out["c"][t], out["e"][t], out["s"][t] = c, e, s
+    return out["s"], out, (c, e)
+
+
+def _zeros(node, batch):
+    z = torch.zeros((batch, int(node.n)), dtype=torch.int64)
+    return z, z.clone()
+
+
+register_rule(EGU, NeuronRule(prepare=lambda program, name, node: EGUConstants.of(node),
+                              zeros=_zeros, run=_run, output_bound=STATE_MAX,
+                              binary_output=False))
