@@ -9,6 +9,7 @@ Var or an OutPort ``<var>_out`` (``eevact.sim.lava_runner`` probes them by those
 from __future__ import annotations
 
 import eevact.deploy  # noqa: F401  (installs the Python 3.11 shim before lava is imported)
+from eevact.deploy.egru.process import EGRU
 from eevact.deploy.egu.process import EGU
 from eevact.deploy.readout.process import LIReadout
 from eevact.quantize import ir
@@ -16,4 +17,5 @@ from eevact.quantize import ir
 OWN_PROCESSES: dict[type, type] = {
     ir.LIReadout: LIReadout,
     ir.EGU: EGU,
+    ir.EGRU: EGRU,
 }

@@ -557,10 +557,10 @@ def _plain(value):
 
 
 #: The network variants the integer pipeline maps: PLIF neurons, a dense PLIF fusion layer
-#: or a gated one (EGU: our own Process, ``eevact.quantize.gated``), both streams or the
+#: or a gated one (EGU, EGRU: our own Processes, ``eevact.quantize.gated``), both streams or the
 #: ventral one (Lava's LIF has no adaptation state).
 QUANTIZABLE_STREAMS = (("ventral", "dorsal"), ("ventral",))
-QUANTIZABLE_FUSION = ("dense", "egu")
+QUANTIZABLE_FUSION = ("dense", "egu", "egru")
 
 
 def _check_variant(config) -> None:

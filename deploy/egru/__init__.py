@@ -1,0 +1,1 @@
+"""Event-based GRU (EGRU) layer: Lava Process and fixed-point ProcessModel."""
