@@ -460,7 +460,8 @@ def test_shipped_tiny_and_paper_configs_are_valid():
         assert network_config(preset, doc["network"]) == PRESETS[preset]
 
 
-@pytest.mark.parametrize("overrides", [{"neuron": "adlif"}, {"fusion_unit": "egru"}, {"fusion_unit": "egu"},
+@pytest.mark.parametrize("overrides", [{"neuron": "adlif"}, {"neuron": "adlif", "fusion_unit": "egru"},
+                                       {"neuron": "adlif", "fusion_unit": "egu"},
                                        {"streams": ["dorsal"]}])
 def test_quantize_refuses_variants_without_integer_mapping(overrides):
     from eevact.quantize.convert import quantize_model
