@@ -226,3 +226,10 @@ def test_egru_float_vs_int_error_is_small():
     assert r["agreement"] >= 0.97
     assert r["err_mean"] < 0.05
     assert r["err_max_in_step"] < BOUND_IN_STEP
+
+
+def test_quantized_tiny_egru_network_is_bit_exact_on_lava():
+    from test_egu_int import lava_matches_reference_on_quantized_tiny
+    result = lava_matches_reference_on_quantized_tiny("egru")
+    assert result["bit_exact"], result["first_divergence"]
+    assert result["per_node"]["fusion.recurrent"]["mismatches"] == 0

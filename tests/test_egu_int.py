@@ -312,3 +312,20 @@ def test_egu_float_vs_int_error_is_small():
     assert r["agreement"] >= 0.99
     assert r["err_mean"] < 0.01 and r["err_max"] < 1.0
     assert r["err_max_in_step"] < BOUND_IN_STEP
+
+
+def lava_matches_reference_on_quantized_tiny(unit: str, steps: int = 12) -> dict:
+    """The quantized tiny model, whole network, one recording, Lava against the reference."""
+    from eevact.sim.lava_runner import run_lava
+    from eevact.sim.verify import compare_traces
+    _, net, _ = quantize_tiny(unit)
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 4, (steps, 2, 8, 8)) * (rng.random((steps, 2, 8, 8)) < 0.5)
+    ref = run_reference(net, torch.from_numpy(frames)[:, None], record=True)
+    assert (ref.trace[f"fusion.{unit}"]["e"] > 0).sum() > 0
+    return compare_traces(ref.trace, run_lava(net, frames).trace, net.topological_order())
+
+
+def test_quantized_tiny_egu_network_is_bit_exact_on_lava():
+    result = lava_matches_reference_on_quantized_tiny("egu")
+    assert result["bit_exact"], result["first_divergence"]
