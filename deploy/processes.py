@@ -10,10 +10,14 @@ from __future__ import annotations
 
 import eevact.deploy  # noqa: F401  (installs the Python 3.11 shim before lava is imported)
 from eevact.deploy.adlif.process import ADLIF
+from eevact.deploy.egru.process import EGRU
+from eevact.deploy.egu.process import EGU
 from eevact.deploy.readout.process import LIReadout
 from eevact.quantize import ir
 
 OWN_PROCESSES: dict[type, type] = {
     ir.LIReadout: LIReadout,
     ir.ADLIF: ADLIF,
+    ir.EGU: EGU,
+    ir.EGRU: EGRU,
 }

@@ -479,20 +479,37 @@ def test_shipped_tiny_and_paper_configs_are_valid():
         assert network_config(preset, doc["network"]) == PRESETS[preset]
 
 
-@pytest.mark.parametrize("overrides", [{"fusion_unit": "egru"}, {"fusion_unit": "egu"},
-                                       {"neuron": "adlif", "fusion_unit": "egu"},
-                                       {"neuron": "adlif", "fusion_unit": "egru", "streams": ["dorsal"]}])
-def test_quantize_refuses_variants_without_integer_mapping(overrides):
+@pytest.mark.parametrize("overrides", [{}, {"neuron": "adlif"}, {"fusion_unit": "egu"},
+                                       {"fusion_unit": "egru"}, {"neuron": "adlif", "fusion_unit": "egu"},
+                                       {"neuron": "adlif", "fusion_unit": "egru", "streams": ["dorsal"]},
+                                       {"streams": ["ventral"]}, {"streams": ["dorsal"]}])
+def test_quantize_maps_every_variant_of_the_model_family(overrides):
+    """Every variant the training side builds has an integer mapping (IR valid; the unit
+    node types are the expected ones)."""
     from eevact.quantize.convert import quantize_model
 
     config = network_config("tiny", {"input_size": [8, 8], **overrides})
     model = TwoStreamNet(config).eval()
     encoding = {"sensor_size": [8, 8], "crop_size": [8, 8], "downsample": 1, "bin_us": 2000, "max_count": 3}
-    variant = f"neuron={config.neuron}, fusion_unit={config.fusion_unit}, streams={'+'.join(config.streams)}"
-    with pytest.raises(InputError, match="no integer mapping") as info:
+    net, _ = quantize_model(model, class_names=[str(i) for i in range(10)], encoding=encoding,
+                            dt_us=2000, provenance={})
+    kinds = {type(n).__name__ for n in net.nodes.values()}
+    assert ("ADLIF" if config.neuron == "adlif" else "LIF") in kinds
+    assert {"dense": "LIF" if config.neuron == "plif" else "ADLIF", "egu": "EGU",
+            "egru": "EGRU"}[config.fusion_unit] in kinds
+    assert bool(net.recurrent_edges) == (config.fusion_unit == "egru")
+    assert all(s in {n.split(".")[0] for n in net.nodes} for s in config.streams)
+
+
+def test_quantize_refuses_a_layer_without_integer_mapping():
+    from eevact.quantize.convert import quantize_model
+
+    model = TwoStreamNet(network_config("tiny", {"input_size": [8, 8]})).eval()
+    model.fusion.plif = torch.nn.Tanh()  # not a unit the integer side knows
+    encoding = {"sensor_size": [8, 8], "crop_size": [8, 8], "downsample": 1, "bin_us": 2000, "max_count": 3}
+    with pytest.raises(InputError, match="no integer mapping"):
         quantize_model(model, class_names=[str(i) for i in range(10)], encoding=encoding, dt_us=2000,
                        provenance={})
-    assert variant in str(info.value)
 
 
 def test_adlif_order_reaches_every_adlif_layer_and_is_validated():

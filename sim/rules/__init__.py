@@ -2,3 +2,5 @@
 unit; importing this package registers each with :func:`eevact.sim.reference.register_rule`
 (``eevact.sim.reference`` imports it at its end). One import line per unit."""
 from eevact.sim.rules import adlif  # noqa: F401
+from eevact.sim.rules import egu  # noqa: F401
+from eevact.sim.rules import egru  # noqa: F401
