@@ -274,13 +274,14 @@ def test_quantizer_maps_single_stream_adlif_models(streams):
     assert net.predecessors("fusion.dense") == [f"{streams[0]}.flatten"]
 
 
-def test_quantizer_still_refuses_gated_fusion_with_adlif():
-    from eevact.errors import InputError
+@pytest.mark.parametrize("fusion_unit", ["egu", "egru"])
+def test_adlif_layers_with_a_gated_fusion_quantize(fusion_unit):
+    from eevact.quantize.ir import ADLIF as ADLIFNode
     from eevact.train.network import TwoStreamNet, preset_config
-    model = TwoStreamNet(preset_config("tiny").replace(neuron="adlif", fusion_unit="egu",
+    model = TwoStreamNet(preset_config("tiny").replace(neuron="adlif", fusion_unit=fusion_unit,
                                                        input_size=[16, 16])).eval()
-    with pytest.raises(InputError, match="no integer mapping"):
-        _quantize(model)
+    net, _ = _quantize(model)
+    assert isinstance(net.nodes["common.adlif"], ADLIFNode) and f"fusion.{fusion_unit}" in net.nodes
 
 
 # --- float against integer, the unit alone ------------------------------------------------------

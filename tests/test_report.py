@@ -202,19 +202,20 @@ def test_bad_inputs_exit_2_without_output(setup, tmp_path, capsys):
     text.write_text("not a checkpoint")
     artifact = tmp_path / "net.h5"
     artifact.write_bytes(b"an exported network is not a float model")
-    # a variant the integer pipeline does not map (an EGU fusion layer)
+    # a model trained on other classes than the dataset's
     meta = read_meta(data)
     encoding = Encoding.from_dict(meta["encoding"])
-    config = preset_config("tiny").replace(n_classes=len(meta["class_names"]), neuron="adlif",
-                                           fusion_unit="egu", input_size=encoding.frame_shape[1:])
-    adlif = save_checkpoint(tmp_path / "adlif.pt", TwoStreamNet(config), config, meta["class_names"],
-                            encoding.to_dict(), {})
+    config = preset_config("tiny").replace(n_classes=len(meta["class_names"]),
+                                           input_size=encoding.frame_shape[1:])
+    others = [f"other-{c}" for c in meta["class_names"]]
+    foreign = save_checkpoint(tmp_path / "foreign.pt", TwoStreamNet(config), config, others,
+                              encoding.to_dict(), {})
     model, out = str(model_path), str(tmp_path / "out")
     cases = [
         ([str(tmp_path / "missing.pt")], "missing.pt"),
         ([str(text)], "notes.pt"),
         ([str(artifact)], "net.h5"),
-        ([str(adlif)], "fusion_unit=egu"),
+        ([str(foreign)], "other-"),
         ([model, "--format", "csv"], "format"),
         ([model, "--weight-bits", "8,9"], "--weight-bits"),
         ([model, "--weight-bits", "1"], "--weight-bits"),
