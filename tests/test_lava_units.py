@@ -7,6 +7,7 @@ pin the orientation of Lava's tensors, the kernel flip, stride/padding order, th
 column permutation of Dense, the delays and the readout arithmetic.
 """
 import numpy as np
+import pytest
 import torch
 
 from eevact.deploy.readout.models import li_readout_step
@@ -184,3 +185,27 @@ def test_readout_triggers_switched_off_never_fire_even_saturated():
     assert v1.tolist() == [full, full] and early.all() and mean.all()  # on: the level is passed
     early, mean, v1, *_ = li_readout_step(**args, early_on=np.array([0]), mean_on=np.array([0]))
     assert v1.tolist() == [full, full] and not early.any() and not mean.any()
+
+
+def test_our_process_models_check_their_vars_against_the_ir_ranges():
+    """The one check every ProcessModel of ours runs (Vars can be .set() after building):
+    the ranges are the IR node type's, so a value the artifact reader would refuse is
+    refused by the model too."""
+    from types import SimpleNamespace
+
+    from eevact.deploy.param_check import check_parameters
+    from eevact.quantize.ir import ADLIF, EGU
+
+    ok = SimpleNamespace(dv=np.array([4095]), dw=np.array([0]), ka=np.array([-2048, 2047]),
+                         kb=np.array([0]), bias=np.array([2 ** 23 - 1]), vth=np.array([131071]),
+                         same_step=np.array([1]))
+    check_parameters(ok, ADLIF)
+    for key, bad in (("ka", 2048), ("dv", 4096), ("vth", 131072), ("same_step", 2), ("bias", 2 ** 23)):
+        model = SimpleNamespace(**{**vars(ok), key: np.array([bad])})
+        with pytest.raises(ValueError, match=f"ADLIF {key} outside"):
+            check_parameters(model, ADLIF)
+    egu = SimpleNamespace(gate_lo=np.array([0]), gate_shift=np.array([3]),
+                          gate_table=np.array([0, 4097]), bias_u=np.array([0]), bias_z=np.array([0]),
+                          vth=np.array([0]), event_shift=np.array([0]))
+    with pytest.raises(ValueError, match=r"EGU gate_table outside \[0, 4096\]"):
+        check_parameters(egu, EGU)

@@ -25,8 +25,9 @@ from lava.magma.core.resources import CPU
 from lava.magma.core.sync.protocols.loihi_protocol import LoihiProtocol
 
 from eevact.deploy.adlif.process import ADLIF
-from eevact.quantize.ir import (ACT_SHIFT, DECAY_BITS, DECAY_SHIFT, KA_BITS, KA_SHIFT,
-                                STATE_BITS, VTH_BITS, VTH_SHIFT)
+from eevact.deploy.param_check import check_parameters
+from eevact.quantize import ir
+from eevact.quantize.ir import ACT_SHIFT, DECAY_SHIFT, KA_SHIFT, STATE_BITS, VTH_SHIFT
 
 DECAY_UNITY = 1 << DECAY_SHIFT          # 4096
 V_MAX = (1 << (STATE_BITS - 1)) - 1     # 2²³−1: both states saturate at ±V_MAX
@@ -61,20 +62,6 @@ def adlif_step(a: np.ndarray, v: np.ndarray, w: np.ndarray, dv: np.ndarray, dw: 
     return s, v_new, w_new
 
 
-def check_adlif_params(dv, dw, ka, kb, bias, vth, same_step) -> None:
-    """Raises ValueError naming the first parameter outside its bit width (checked in the
-    model: Vars can be changed with ``.set()`` after the Process was built)."""
-    limits = (("dv", dv, 0, (1 << DECAY_BITS) - 1), ("dw", dw, 0, (1 << DECAY_BITS) - 1),
-              ("ka", ka, -(1 << (KA_BITS - 1)), (1 << (KA_BITS - 1)) - 1),
-              ("kb", kb, -V_MAX, V_MAX), ("bias", bias, -V_MAX, V_MAX),
-              ("vth", vth, 0, (1 << VTH_BITS) - 1), ("same_step", same_step, 0, 1))
-    for what, value, lo, hi in limits:
-        value = np.asarray(value)
-        if value.size and (value.min() < lo or value.max() > hi):
-            raise ValueError(f"ADLIF {what} outside [{lo}, {hi}] "
-                             f"(min {value.min()}, max {value.max()})")
-
-
 @implements(proc=ADLIF, protocol=LoihiProtocol)
 @requires(CPU)
 @tag("fixed_pt")
@@ -95,8 +82,7 @@ class PyADLIFModelFixed(PyLoihiProcessModel):
 
     def run_spk(self) -> None:
         a = self.a_in.recv()
-        check_adlif_params(self.dv, self.dw, self.ka, self.kb, self.bias, self.vth,
-                           self.same_step)
+        check_parameters(self, ir.ADLIF)
         s, v, w = adlif_step(a, self.v, self.w, self.dv, self.dw, self.ka, self.kb,
                              self.bias, self.vth, self.same_step)
         # In-place: the Var arrays are what probes and .get() read.

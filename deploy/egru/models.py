@@ -23,7 +23,9 @@ from lava.magma.core.resources import CPU
 from lava.magma.core.sync.protocols.loihi_protocol import LoihiProtocol
 
 from eevact.deploy.egru.process import EGRU
+from eevact.deploy.param_check import check_parameters
 from eevact.deploy.pwl import pwl
+from eevact.quantize import ir
 from eevact.quantize.ir import GATE_ONE, GATE_SHIFT, STATE_MAX
 
 HALF = 1 << (GATE_SHIFT - 1)
@@ -73,6 +75,7 @@ class PyEGRUModelFixed(PyLoihiProcessModel):
     event_shift: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=5)
 
     def run_spk(self) -> None:
+        check_parameters(self, ir.EGRU)
         a = self.a_in.recv()
         h = self.r_in.recv()
         s, c, e = egru_step(a, h, self.c, self.gate_lo[0], self.gate_shift[0], self.gate_table,

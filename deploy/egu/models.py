@@ -23,7 +23,9 @@ from lava.magma.core.resources import CPU
 from lava.magma.core.sync.protocols.loihi_protocol import LoihiProtocol
 
 from eevact.deploy.egu.process import EGU
+from eevact.deploy.param_check import check_parameters
 from eevact.deploy.pwl import pwl
+from eevact.quantize import ir
 from eevact.quantize.ir import ACT_SHIFT, GATE_ONE, GATE_SHIFT, STATE_MAX
 
 HALF = 1 << (GATE_SHIFT - 1)
@@ -61,6 +63,7 @@ class PyEGUModelFixed(PyLoihiProcessModel):
     event_shift: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=5)
 
     def run_spk(self) -> None:
+        check_parameters(self, ir.EGU)
         a = self.a_in.recv()
         s, c, e = egu_step(a, self.c, self.e, self.gate_lo[0], self.gate_shift[0],
                            self.gate_table, self.bias_u, self.bias_z, self.vth,

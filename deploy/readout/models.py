@@ -27,9 +27,10 @@ from lava.magma.core.model.py.type import LavaPyType
 from lava.magma.core.resources import CPU
 from lava.magma.core.sync.protocols.loihi_protocol import LoihiProtocol
 
+from eevact.deploy.param_check import check_parameters
 from eevact.deploy.readout.process import LIReadout
-from eevact.quantize.ir import (ACT_SHIFT, DECAY_BITS, DECAY_SHIFT, STATE_BITS, VTH_BITS,
-                                VTH_SHIFT)
+from eevact.quantize import ir
+from eevact.quantize.ir import ACT_SHIFT, DECAY_SHIFT, STATE_BITS, VTH_SHIFT
 
 DECAY_UNITY = 1 << DECAY_SHIFT          # 4096: a decay of dv removes dv/4096 per step
 V_MAX = (1 << (STATE_BITS - 1)) - 1     # 2²³−1: the membrane saturates at ±V_MAX
@@ -58,24 +59,6 @@ def li_readout_step(a: np.ndarray, v: np.ndarray, S: np.ndarray, M: np.ndarray,
     return early, mean, v, S, M
 
 
-def check_readout_params(dv: np.ndarray, bias: np.ndarray, vth_early: np.ndarray,
-                         vth_mean: np.ndarray) -> None:
-    """Raises ValueError naming the first parameter outside its bit width.
-
-    Checked inside the ProcessModel because Vars can be changed with ``.set()`` after the
-    Process was built: only the model sees the values the arithmetic will use.
-    """
-    limits = (("dv", dv, 0, (1 << DECAY_BITS) - 1),
-              ("bias", bias, -V_MAX, V_MAX),
-              ("vth_early", vth_early, 0, (1 << VTH_BITS) - 1),
-              ("vth_mean", vth_mean, 0, V_MAX))
-    for what, value, lo, hi in limits:
-        value = np.asarray(value)
-        if value.size and (value.min() < lo or value.max() > hi):
-            raise ValueError(f"LIReadout {what} outside [{lo}, {hi}] "
-                             f"(min {value.min()}, max {value.max()})")
-
-
 @implements(proc=LIReadout, protocol=LoihiProtocol)
 @requires(CPU)
 @tag("fixed_pt")
@@ -97,7 +80,7 @@ class PyLIReadoutModelFixed(PyLoihiProcessModel):
 
     def run_spk(self) -> None:
         a = self.a_in.recv()
-        check_readout_params(self.dv, self.bias, self.vth_early, self.vth_mean)
+        check_parameters(self, ir.LIReadout)
         early, mean, v, S, M = li_readout_step(a, self.v, self.S, self.M, self.dv,
                                                self.bias, self.vth_early, self.vth_mean,
                                                self.early_on, self.mean_on)
