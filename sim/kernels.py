@@ -42,3 +42,100 @@ def plif_chunk(a, bias, v, keep_v, vth, spikes):
             else:
                 spikes[t, i] = False
                 v[i] = x
+
+
+# --- integer time loops of our own units (int64, exact) ----------------------------------
+#
+# Each is the documented rule of its IR node type (quantize/ir.py), step by step, element
+# by element, in int64 (every intermediate is far inside it: see each rule module); the
+# torch step functions in sim/rules/ are the readable form, and tests/test_kernels.py
+# checks the two against each other through saturation, resets and the tables' ends.
+
+_STATE_MAX = (1 << (STATE_BITS - 1)) - 1
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _mulshift(x, k, n):
+    """``sign(x·k)·(|x·k| >> n)`` (rounds toward zero)."""
+    p = x * k
+    return p >> n if p >= 0 else -((-p) >> n)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _clip24(x):
+    return _STATE_MAX if x > _STATE_MAX else (-_STATE_MAX if x < -_STATE_MAX else x)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _pwl(x, lo, shift, table):
+    """The piecewise-linear function of ``PWL_RULE`` at one point (floor shifts)."""
+    last = table.shape[0] - 1
+    r = x - lo
+    k = r >> shift
+    if k < 0:
+        return table[0]
+    if k >= last:
+        return table[last]
+    return table[k] + (((table[k + 1] - table[k]) * (r - (k << shift))) >> shift)
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def adlif_chunk(a, v, w, keep_v, dv, keep_w, ka, kb, bias, vth, same_step, spikes, v_out, w_out,
+                record):
+    """The ADLIF rule over ``a (T, N)`` int64; ``v``, ``w`` ``(N,)`` updated in place;
+    parameters ``(N,)`` int64 per neuron; ``vth`` = ``vth << 6``; writes ``spikes (T, N)``
+    and, with ``record``, ``v_out``, ``w_out`` (the states after each step)."""
+    steps, n = a.shape
+    for t in range(steps):
+        for i in numba.prange(n):
+            vi, wi = v[i], w[i]
+            vh = _clip24(_mulshift(vi, keep_v[i], 12) - _mulshift(wi, dv[i], 12)
+                         + (a[t, i] << 6) + bias[i])
+            fired = vh > vth
+            coupling = vh if same_step else vi
+            wn = _mulshift(wi, keep_w[i], 12) + _mulshift(coupling, ka[i], 15)
+            if fired:
+                wn += kb[i]
+            w[i] = _clip24(wn)
+            v[i] = 0 if fired else vh
+            spikes[t, i] = fired
+            if record:
+                v_out[t, i] = v[i]
+                w_out[t, i] = w[i]
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def egu_chunk(g, z, vth, c, e, c_out, e_out):
+    """The EGU state recursion over precomputed gates ``g`` and candidates ``z`` ``(T, N)``
+    int64: ``c = clip(((g·c + (4096 − g)·z + 2048) >> 12) − e)``, ``e = c where c ≥ vth``;
+    ``c``, ``e`` ``(N,)`` updated in place, every step written to ``c_out``, ``e_out``."""
+    steps, n = g.shape
+    for t in range(steps):
+        for i in numba.prange(n):
+            ci = _clip24(((g[t, i] * c[i] + (4096 - g[t, i]) * z[t, i] + 2048) >> 12) - e[i])
+            ei = ci if ci >= vth[i] else 0
+            c[i] = ci
+            e[i] = ei
+            c_out[t, i] = ci
+            e_out[t, i] = ei
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def egru_cell(x_u, x_r, x_z, h_z, bias_hz, vth, gate_lo, gate_shift, gate_table, tanh_lo,
+              tanh_shift, tanh_table, c, c_out, e_out):
+    """One EGRU step for ``N`` units (int64): ``x_u``, ``x_r`` the gate pre-activations
+    (input, recurrent and bias summed), ``x_z`` the candidate's input part plus its bias,
+    ``h_z`` its recurrent part; ``c`` updated in place; ``c_out``, ``e_out`` written."""
+    for i in numba.prange(c.shape[0]):
+        g_u = _pwl(x_u[i], gate_lo, gate_shift, gate_table)
+        g_r = _pwl(x_r[i], gate_lo, gate_shift, gate_table)
+        z = _pwl(x_z[i] + ((g_r * (h_z[i] + bias_hz[i]) + 2048) >> 12), tanh_lo, tanh_shift,
+                 tanh_table)
+        c_hat = _clip24((g_u * c[i] + (4096 - g_u) * z + 2048) >> 12)
+        if c_hat >= vth[i]:
+            e_out[i] = c_hat
+            c[i] = c_hat - vth[i]
+        else:
+            e_out[i] = 0
+            c[i] = c_hat
+        c_out[i] = c[i]

@@ -99,17 +99,32 @@ def adlif_step(a: torch.Tensor, state: ADLIFState, consts: ADLIFConstants
     return s.to(torch.int64), ADLIFState(v_new, w_new)
 
 
+def _flat(param: torch.Tensor, batch_shape: tuple[int, ...]) -> "np.ndarray":
+    return torch.broadcast_to(param, batch_shape).reshape(-1).contiguous().numpy()
+
+
 def _run(program, name, node, a, state, consts, record, recurrent):
-    """:func:`adlif_step` over a chunk ``a (n, B, *shape)``; records ``v``, ``w``, ``s``."""
-    if a.is_floating_point():  # integer values; no synapse hands floats to this rule today
-        a = a.to(torch.int64)
-    s = torch.empty_like(a)
-    v, w = (torch.empty_like(a), torch.empty_like(a)) if record else (None, None)
-    for t in range(a.shape[0]):
-        s[t], state = adlif_step(a[t], state, consts)
-        if record:
-            v[t], w[t] = state.v, state.w
-    return s, ({"v": v, "w": w, "s": s} if record else {"s": s}), state
+    """The chunk ``a (n, B, *shape)`` through :func:`eevact.sim.kernels.adlif_chunk` (the
+    rule of :func:`adlif_step`, compiled: one pass per step instead of about twenty torch
+    operations); records ``v``, ``w``, ``s``."""
+    from eevact.sim.kernels import adlif_chunk
+
+    c = consts
+    a = a.to(torch.int64).contiguous()
+    steps, shape = a.shape[0], tuple(a.shape[1:])
+    v = state.v.reshape(-1).clone().contiguous()
+    w = state.w.reshape(-1).clone().contiguous()
+    spikes = torch.empty(a.shape, dtype=torch.bool)
+    v_out, w_out = ((torch.empty_like(a), torch.empty_like(a)) if record
+                    else (torch.empty((1, 1), dtype=torch.int64),) * 2)
+    adlif_chunk(a.reshape(steps, -1).numpy(), v.numpy(), w.numpy(), _flat(c.keep_v, shape),
+                _flat(c.dv, shape), _flat(c.keep_w, shape), _flat(c.ka, shape),
+                _flat(c.kb, shape), _flat(c.bias, shape), int(c.vth), bool(c.same_step),
+                spikes.reshape(steps, -1).numpy(), v_out.reshape(v_out.shape[0], -1).numpy(),
+                w_out.reshape(w_out.shape[0], -1).numpy(), bool(record))
+    new_state = ADLIFState(v.reshape(shape), w.reshape(shape))
+    s = spikes.to(torch.int64) if record else spikes
+    return s, ({"v": v_out, "w": w_out, "s": s} if record else {"s": s}), new_state
 
 
 register_rule(ADLIF, NeuronRule(

@@ -68,16 +68,35 @@ def egru_step(a: torch.Tensor, h: torch.Tensor, c: torch.Tensor, k: EGRUConstant
 
 
 def _run(program, name, node, a, state, consts, record, recurrent):
+    """The chunk ``a (n, B, 3n)``, one step at a time (the recurrence needs the last step's
+    payloads): ``h = R·(e >> event_shift)`` with the recurrent Dense's own operator, then
+    the cell compiled (:func:`eevact.sim.kernels.egru_cell`), the same integers as
+    :func:`egru_step`."""
+    from eevact.sim.kernels import egru_cell
+
+    k = consts
     c, e = state
-    n_steps = a.shape[0]
-    out = {v: torch.empty((n_steps, *c.shape), dtype=torch.int64) for v in ("c", "e", "s")}
-    zero_h = torch.zeros((c.shape[0], 3 * consts.n), dtype=torch.int64)
-    for t in range(n_steps):
-        s_prev = e >> consts.event_shift
-        h = zero_h if recurrent is None else recurrent.frames(s_prev)
-        s, c, e = egru_step(a[t].to(torch.int64), h, c, consts)
-        out["c"][t], out["e"][t], out["s"][t] = c, e, s
-    return out["s"], out, (c, e)
+    a = a.to(torch.int64)
+    steps, batch, n = a.shape[0], c.shape[0], k.n
+    x_u = (a[..., :n] + k.bias_u).contiguous()
+    x_r = (a[..., n:2 * n] + k.bias_r).contiguous()
+    x_z = (a[..., 2 * n:] + k.bias_z).contiguous()
+    bias_hz, vth = k.bias_hz.repeat(batch).numpy(), k.vth.repeat(batch).numpy()
+    gate, tanh = k.gate_table.contiguous().numpy(), k.tanh_table.contiguous().numpy()
+    c = c.reshape(-1).clone()
+    c_all = torch.empty((steps, batch, n), dtype=torch.int64)
+    e_all = torch.empty_like(c_all)
+    zero_h = torch.zeros((batch, 3 * n), dtype=torch.int64)
+    for t in range(steps):
+        h = zero_h if recurrent is None else recurrent.frames(e >> k.event_shift)
+        h_u, h_r, h_z = h[:, :n], h[:, n:2 * n], h[:, 2 * n:]
+        egru_cell((x_u[t] + h_u).reshape(-1).numpy(), (x_r[t] + h_r).reshape(-1).numpy(),
+                  x_z[t].reshape(-1).numpy(), h_z.contiguous().reshape(-1).numpy(), bias_hz, vth,
+                  k.gate_lo, k.gate_shift, gate, k.tanh_lo, k.tanh_shift, tanh, c.numpy(),
+                  c_all[t].reshape(-1).numpy(), e_all[t].reshape(-1).numpy())
+        e = e_all[t]
+    s = e_all >> k.event_shift
+    return s, {"c": c_all, "e": e_all, "s": s}, (c.reshape(batch, n), e.clone())
 
 
 def _zeros(node, batch):

@@ -57,13 +57,25 @@ def egu_step(a: torch.Tensor, c: torch.Tensor, e: torch.Tensor, k: EGUConstants)
 
 
 def _run(program, name, node, a, state, consts, record, recurrent):
+    """The chunk ``a (n, B, 2n)``: the gates and candidates depend on the input only, so
+    they are computed for every step at once; the state recursion runs compiled
+    (:func:`eevact.sim.kernels.egu_chunk`), the same integers as :func:`egu_step`."""
+    from eevact.sim.kernels import egu_chunk
+
+    k = consts
     c, e = state
-    n_steps = a.shape[0]
-    out = {v: torch.empty((n_steps, *c.shape), dtype=torch.int64) for v in ("c", "e", "s")}
-    for t in range(n_steps):
-        s, c, e = egu_step(a[t].to(torch.int64), c, e, consts)
-        out["c"][t], out["e"][t], out["s"][t] = c, e, s
-    return out["s"], out, (c, e)
+    a = a.to(torch.int64)
+    steps, batch, n = a.shape[0], c.shape[0], k.n
+    g = pwl(a[..., :n] + k.bias_u, k.gate_lo, k.gate_shift, k.gate_table).contiguous()
+    z = ((a[..., n:] << ACT_SHIFT) + k.bias_z).contiguous()
+    c, e = c.reshape(-1).clone(), e.reshape(-1).clone()
+    c_all = torch.empty((steps, batch, n), dtype=torch.int64)
+    e_all = torch.empty_like(c_all)
+    egu_chunk(g.reshape(steps, -1).numpy(), z.reshape(steps, -1).numpy(),
+              k.vth.repeat(batch).numpy(), c.numpy(), e.numpy(),
+              c_all.reshape(steps, -1).numpy(), e_all.reshape(steps, -1).numpy())
+    s = e_all >> k.event_shift
+    return s, {"c": c_all, "e": e_all, "s": s}, (c.reshape(batch, n), e.reshape(batch, n))
 
 
 def _zeros(node, batch):

@@ -1,0 +1,89 @@
+"""The compiled time loops of the reference (sim/kernels.py) against the torch step
+functions that state each unit's rule (sim/rules/), on random inputs that drive them
+through saturation, resets and both ends of the gate tables: equal integers, every step."""
+import numpy as np
+import pytest
+import torch
+
+from eevact.quantize.ir import ADLIF, EGRU, EGU, Dense
+from eevact.sim.reference import NEURON_RULES, _DenseOp
+from eevact.sim.rules.adlif import ADLIFConstants, ADLIFState, adlif_step
+from eevact.sim.rules.egru import EGRUConstants, egru_step
+from eevact.sim.rules.egu import EGUConstants, egu_step
+
+STATE_MAX = 2 ** 23 - 1
+
+
+def _run_rule(node, a, state, recurrent=None):
+    rule = NEURON_RULES[type(node)]
+    consts = rule.prepare(None, "unit", node)
+    return rule.run(None, "unit", node, a, state, consts, True, recurrent)
+
+
+@pytest.mark.parametrize("shape, same_step", [((40,), 0), ((3, 4, 5), 1), ((3, 4, 5), 0)])
+def test_adlif_kernel_equals_the_step_function(shape, same_step):
+    rng = np.random.default_rng(1)
+    channels = shape[0]
+    node = ADLIF(shape, dv=rng.integers(0, 4096, channels), dw=rng.integers(0, 200, channels),
+                 ka=rng.integers(-2048, 2048, channels), kb=rng.integers(-5000, 2 ** 22, channels),
+                 bias=rng.integers(-3000, 3000, channels), vth=int(rng.integers(100, 2000)),
+                 same_step=same_step)
+    # large inputs push v and w to both clips; small ones let them decay and fire
+    a = torch.from_numpy(rng.integers(-300000, 300000, (60, 2, *shape)) * (rng.random((60, 2, *shape)) < 0.3))
+    s, rec, final = _run_rule(node, a, ADLIFState.zeros(2, shape))
+    consts, state = ADLIFConstants.of(node), ADLIFState.zeros(2, shape)
+    for t in range(a.shape[0]):
+        s_t, state = adlif_step(a[t], state, consts)
+        assert torch.equal(rec["s"][t], s_t) and torch.equal(rec["v"][t], state.v) \
+            and torch.equal(rec["w"][t], state.w), t
+    assert torch.equal(final.v, state.v) and torch.equal(final.w, state.w)
+    assert int(rec["s"].sum()) > 0 and (rec["v"].abs() == STATE_MAX).any() and (rec["w"].abs() == STATE_MAX).any()
+
+
+def _tables():
+    return (-1024, 6, np.rint(4096 / (1 + np.exp(-np.linspace(-8, 8, 33)))).astype(np.int64),
+            -1024, 6, np.rint(65536 * np.tanh(np.linspace(-4, 4, 33))).astype(np.int64))
+
+
+def test_egu_kernel_equals_the_step_function():
+    rng = np.random.default_rng(2)
+    lo, shift, table, *_ = _tables()
+    n = 7
+    node = EGU(n, gate_lo=lo, gate_shift=shift, gate_table=table, bias_u=rng.integers(-500, 500, n),
+               bias_z=rng.integers(-10000, 10000, n), vth=rng.integers(0, 200000, n), event_shift=3)
+    a = torch.from_numpy(rng.integers(-3000, 3000, (80, 3, 2 * n)))
+    a[10:20, :, n:] = 300000  # candidate far above the clip
+    s, rec, (c, e) = _run_rule(node, a, (torch.zeros(3, n, dtype=torch.int64),) * 2)
+    consts = EGUConstants.of(node)
+    c_ref = e_ref = torch.zeros(3, n, dtype=torch.int64)
+    for t in range(a.shape[0]):
+        s_t, c_ref, e_ref = egu_step(a[t], c_ref, e_ref, consts)
+        assert torch.equal(rec["c"][t], c_ref) and torch.equal(rec["e"][t], e_ref) \
+            and torch.equal(s[t], s_t), t
+    assert torch.equal(c, c_ref) and torch.equal(e, e_ref)
+    assert int((rec["e"] > 0).sum()) > 0 and (rec["c"] == STATE_MAX).any()
+    pre = a[..., :n] + torch.from_numpy(node.bias_u)
+    assert (pre < lo).any() and (pre >= lo + 32 * 2 ** shift).any()  # below and above the table
+
+
+def test_egru_kernel_equals_the_step_function_with_its_recurrence():
+    rng = np.random.default_rng(3)
+    gl, gs, gt, tl, ts, tt = _tables()
+    n = 6
+    node = EGRU(n, gate_lo=gl, gate_shift=gs, gate_table=gt, tanh_lo=tl, tanh_shift=ts, tanh_table=tt,
+                bias_u=rng.integers(-300, 300, n), bias_r=rng.integers(-300, 300, n),
+                bias_z=rng.integers(-300, 300, n), bias_hz=rng.integers(-300, 300, n),
+                vth=rng.integers(0, 40000, n), event_shift=2)
+    recurrent = _DenseOp(Dense(rng.integers(-128, 128, (3 * n, n)), weight_exp=-12, num_message_bits=16))
+    a = torch.from_numpy(rng.integers(-3000, 3000, (80, 3, 3 * n)))
+    zero = torch.zeros(3, n, dtype=torch.int64)
+    s, rec, (c, e) = _run_rule(node, a, (zero, zero), recurrent)
+    consts, c_ref, e_ref = EGRUConstants.of(node), zero, zero
+    for t in range(a.shape[0]):
+        h = recurrent.frames(e_ref >> node.event_shift)
+        s_t, c_ref, e_ref = egru_step(a[t], h, c_ref, consts)
+        assert torch.equal(rec["c"][t], c_ref) and torch.equal(rec["e"][t], e_ref) \
+            and torch.equal(s[t], s_t), t
+    assert torch.equal(c, c_ref) and torch.equal(e, e_ref)
+    assert int((rec["e"] > 0).sum()) > 0
+    assert int(recurrent.frames(rec["s"].reshape(-1, n)).abs().sum()) > 0  # the recurrence carried values
