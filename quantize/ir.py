@@ -307,8 +307,8 @@ class ADLIF(NodeBase):
     the integer form of ``v̂ = α·v + (1−α)·(x − w)``, ``w' = β·w + (1−β)·(a·c + b·s)``
     with ``v_int ≈ scale·v`` and ``w_int ≈ scale·w``: ``dv = rint((1−α)·4096)`` and
     ``dw = rint((1−β)·4096)`` (12-bit, per channel), ``ka = rint((1−β)·a·2¹⁵)`` (signed
-    12-bit: |(1−β)·a| ≤ 0.033 in the float unit's clamped ranges, so 2¹⁵ keeps 10 bits of
-    it), ``kb = rint((1−β)·b·scale)`` (signed 24-bit, state units added on a spike),
+    12-bit: |(1−β)·a| ≤ 0.033 in the float unit's clamped ranges, so |ka| ≤ 1075; 2¹⁵ is the
+    largest scale whose values still fit 12 signed bits), ``kb = rint((1−β)·b·scale)`` (signed 24-bit, state units added on a spike),
     ``bias`` signed 24-bit in state units, ``vth`` 17-bit (compared as ``vth << 6``, as
     Lava's LIF). ``same_step``: 0 for the paper's order (``c = v[t−1]``), 1 for the adLIF
     authors' (``c = v̂[t]``). Per-channel parameters are ``(C,)`` for a ``(C, H, W)`` layer
@@ -330,7 +330,7 @@ class ADLIF(NodeBase):
         return tuple(self.shape)
 
 
-#: How EGU and EGRU compute their sigmoid and tanh (both interpreters, and docs/units-integer.md).
+#: How EGU and EGRU compute their sigmoid and tanh (both interpreters; docs/units.md).
 PWL_RULE = """A piecewise-linear function ``f(x)`` of an integer ``x`` is given by ``lo`` (the
     first knot), ``shift`` (knots every ``2^shift``) and ``table`` (``K + 1`` values at the
     knots ``lo + k·2^shift``)::

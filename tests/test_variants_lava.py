@@ -1,0 +1,58 @@
+"""Every variant of the model family, trained for a few epochs, through the whole pipeline:
+``export-lava`` → ``eevact verify --fast`` on Lava's CPU simulator against the reference.
+
+Each model trains for 3 epochs on 300-ms crops of the synthetic benchmark (seeded: the same
+model every run on one machine; a few minutes for all six on 2 cores), which gives it the
+weight and batch-norm statistics of a trained network rather than hand-set ones; one test
+recording then runs for 400 steps, long enough for the deepest layer of each variant to
+fire. The check is verify's own verdict: every value of every node bit-exact, the fast
+(unrecorded) reference's readout bit-exact, and no silent spiking node.
+"""
+import json
+
+import pytest
+
+from eevact.cli import export_lava_main, main
+
+VARIANTS = {
+    "plif": {},
+    "plif+egu": {"fusion_unit": "egu"},
+    "plif+egru": {"fusion_unit": "egru"},
+    "adlif": {"neuron": "adlif"},
+    "adlif+egu": {"neuron": "adlif", "fusion_unit": "egu"},
+    "adlif+egru": {"neuron": "adlif", "fusion_unit": "egru"},
+}
+STEPS = 400
+
+
+@pytest.fixture(scope="module")
+def benchmark(tmp_path_factory):
+    from eevact.eventdata.synth import generate
+    return generate(tmp_path_factory.mktemp("synth") / "data", seed=0)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_trained_variant_verifies_bit_exact_with_every_node_active(variant, benchmark, tmp_path,
+                                                                   single_threaded):
+    import torch
+
+    from eevact.train.training import train_model
+
+    torch.set_num_threads(2)
+    model = train_model(benchmark, preset="tiny", out_dir=tmp_path / "run", seed=0, epochs=3,
+                        crop_ms=300, network=VARIANTS[variant], progress=False, log=lambda s: None)
+    assert export_lava_main([str(model), "--out", str(tmp_path / "net.h5")]) == 0
+    code = main(["verify", str(tmp_path / "net.h5"), "--data", str(benchmark), "--samples", "1",
+                 "--steps", str(STEPS), "--json", str(tmp_path / "verify.json"), "--fast"])
+    report = json.loads((tmp_path / "verify.json").read_text())
+    assert report["bit_exact"] and report["mismatches"] == 0, report["first_divergence"]
+    assert report["fast"]["bit_exact"] and report["fast"]["values_compared"] > 0
+    assert report["silent_nodes"] == [], report["silent_nodes"]
+    assert report["passed"] and code == 0
+    spiking = [n for n, a in report["activity"].items() if a["spiking"]]
+    unit = {"plif": "lif", "adlif": "adlif"}[variant.split("+")[0]]
+    assert f"common.{unit}" in spiking and f"ventral.3.{unit}" in spiking
+    fusion = variant.split("+")[1] if "+" in variant else unit
+    assert f"fusion.{fusion}" in spiking
+    assert all(report["activity"][n]["events"] > 0 for n in spiking)
+    assert report["values_compared"] > 100_000
