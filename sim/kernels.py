@@ -82,7 +82,8 @@ def _pwl(x, lo, shift, table):
 @numba.njit(parallel=True, cache=True, nogil=True)
 def adlif_chunk(a, v, w, keep_v, dv, keep_w, ka, kb, bias, vth, same_step, spikes, v_out, w_out,
                 record):
-    """The ADLIF rule over ``a (T, N)`` int64; ``v``, ``w`` ``(N,)`` updated in place;
+    """The ADLIF rule over ``a (T, N)`` (int64, or float holding exact integers); ``v``,
+    ``w`` ``(N,)`` int64 updated in place;
     parameters ``(N,)`` int64 per neuron; ``vth`` = ``vth << 6``; writes ``spikes (T, N)``
     and, with ``record``, ``v_out``, ``w_out`` (the states after each step)."""
     steps, n = a.shape
@@ -90,7 +91,7 @@ def adlif_chunk(a, v, w, keep_v, dv, keep_w, ka, kb, bias, vth, same_step, spike
         for i in numba.prange(n):
             vi, wi = v[i], w[i]
             vh = _clip24(_mulshift(vi, keep_v[i], 12) - _mulshift(wi, dv[i], 12)
-                         + (a[t, i] << 6) + bias[i])
+                         + (np.int64(a[t, i]) << 6) + bias[i])
             fired = vh > vth
             coupling = vh if same_step else vi
             wn = _mulshift(wi, keep_w[i], 12) + _mulshift(coupling, ka[i], 15)

@@ -38,6 +38,11 @@ def test_adlif_kernel_equals_the_step_function(shape, same_step):
             and torch.equal(rec["w"][t], state.w), t
     assert torch.equal(final.v, state.v) and torch.equal(final.w, state.w)
     assert int(rec["s"].sum()) > 0 and (rec["v"].abs() == STATE_MAX).any() and (rec["w"].abs() == STATE_MAX).any()
+    # a synapse may hand over its float32 result (exact integers below 2²⁴): the same run
+    small = (a // 64).float()
+    s_f, rec_f, _ = _run_rule(node, small, ADLIFState.zeros(2, shape))
+    s_i, rec_i, _ = _run_rule(node, small.to(torch.int64), ADLIFState.zeros(2, shape))
+    assert torch.equal(rec_f["v"], rec_i["v"]) and torch.equal(rec_f["w"], rec_i["w"]) and rec_i["s"].any()
 
 
 def _tables():

@@ -110,7 +110,9 @@ def _run(program, name, node, a, state, consts, record, recurrent):
     from eevact.sim.kernels import adlif_chunk
 
     c = consts
-    a = a.to(torch.int64).contiguous()
+    if a.dtype not in (torch.int64, torch.float32, torch.float64):
+        a = a.to(torch.int64)
+    a = a.contiguous()  # float32 from a float_out synapse: exact integers (< 2²⁴)
     steps, shape = a.shape[0], tuple(a.shape[1:])
     v = state.v.reshape(-1).clone().contiguous()
     w = state.w.reshape(-1).clone().contiguous()
@@ -127,7 +129,18 @@ def _run(program, name, node, a, state, consts, record, recurrent):
     return s, ({"v": v_out, "w": w_out, "s": s} if record else {"s": s}), new_state
 
 
+def _prepare(program, name, node) -> ADLIFConstants:
+    """The constants; and the synapse before it may hand over its float result (exact
+    integers: ``exact_linear`` returns float only where float32 is exact), which the compiled
+    loop reads as it is, saving a conversion of the whole chunk."""
+    if program is not None:
+        (pred,) = program.preds[name]
+        if type(program.net.nodes[pred]).DELAY and program.consumers[pred] == 1:
+            program.float_out.add(pred)
+    return ADLIFConstants.of(node)
+
+
 register_rule(ADLIF, NeuronRule(
-    prepare=lambda program, name, node: ADLIFConstants.of(node),
+    prepare=_prepare,
     zeros=lambda node, batch: ADLIFState.zeros(batch, tuple(int(d) for d in node.shape)),
     run=_run, output_bound=1, binary_output=True))
