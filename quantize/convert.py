@@ -236,6 +236,32 @@ def weight_scale(weights: np.ndarray, percentile: float, weight_bits: int = WEIG
     return math.inf if ref == 0.0 else (1 << ACT_SHIFT) * w_hi / ref
 
 
+def spiking_scale(w_eff: np.ndarray, theta: float, percentile: float,
+                  weight_bits: int = WEIGHT_BITS, exact_threshold: bool = True) -> tuple[float, bool]:
+    """The state scale of a spiking layer (PLIF on the stock LIF, adLIF) and whether the
+    17-bit threshold capped it.
+
+    ``s = 64·W_hi / P(|W·(1−α)|)`` (:func:`weight_scale`), capped so ``vth = s·θ/64`` fits 17
+    bits; then, with ``exact_threshold``, lowered to the nearest scale at which ``s·θ`` is a
+    multiple of 64, so that ``vth << 6`` *is* ``s·θ``: Lava compares against ``vth << 6``, so
+    the threshold's resolution is 64 state units, and rounding ``s·θ/64`` moved the integer
+    threshold by up to half of that (0.57 % of θ at the trained tiny PLIF's first layer,
+    which then fired 1.1 % more than its float twin). The price is at most one step of
+    the largest mantissa (127 → 126 when ``64/(s·θ)`` exceeds 0.4 %).
+    """
+    scale = weight_scale(w_eff, percentile, weight_bits)
+    scale_cap = (1 << VTH_SHIFT) * VTH_MAX / theta if theta > 0 else math.inf
+    capped = scale > scale_cap
+    scale = min(scale, scale_cap)
+    if math.isinf(scale):  # all-zero weights and θ = 0: nothing to resolve, unit step
+        return float(1 << ACT_SHIFT), capped
+    if exact_threshold and theta > 0:
+        steps = math.floor(scale * theta / (1 << VTH_SHIFT))
+        if steps >= 1:
+            scale = (1 << VTH_SHIFT) * steps / theta
+    return scale, capped
+
+
 def quantize_weights(weights: np.ndarray, scale: float,
                      weight_bits: int = WEIGHT_BITS) -> tuple[np.ndarray, int, float, float]:
     """``rint(W·s/64)`` clipped to the ``weight_bits``-bit range ``[−2^(b−1), 2^(b−1) − 1]``
@@ -297,12 +323,7 @@ def quantize_plif_layer(weight: np.ndarray, bias: np.ndarray, alpha: float, thet
         raise InputError(f"layer {neuron}: decay α={alpha} outside (0, 1)")
     w_eff = weight * (1.0 - alpha)
     b_eff = bias * (1.0 - alpha)
-    scale = weight_scale(w_eff, weight_percentile, weight_bits)
-    scale_cap = (1 << VTH_SHIFT) * VTH_MAX / theta if theta > 0 else math.inf
-    capped = scale > scale_cap
-    scale = min(scale, scale_cap)
-    if math.isinf(scale):  # all-zero weights and θ = 0: nothing to resolve, unit step
-        scale = float(1 << ACT_SHIFT)
+    scale, capped = spiking_scale(w_eff, theta, weight_percentile, weight_bits)
     w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale, weight_bits)
     bias_mant, bias_exp, saturated = split_bias(b_eff * scale)
     vth = int(np.clip(np.rint(scale * theta / (1 << VTH_SHIFT)), 0, VTH_MAX))
@@ -361,12 +382,7 @@ def quantize_adlif_layer(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray
         raise InputError(f"layer {neuron}: adLIF order {order!r} has no integer mapping")
     w_eff = weight * (1.0 - alpha).reshape((n_out,) + (1,) * (weight.ndim - 1))
     b_eff = bias * (1.0 - alpha)
-    scale = weight_scale(w_eff, weight_percentile, weight_bits)
-    scale_cap = (1 << VTH_SHIFT) * VTH_MAX / theta if theta > 0 else math.inf
-    capped = scale > scale_cap
-    scale = min(scale, scale_cap)
-    if math.isinf(scale):  # all-zero weights and θ = 0: nothing to resolve, unit step
-        scale = float(1 << ACT_SHIFT)
+    scale, capped = spiking_scale(w_eff, theta, weight_percentile, weight_bits)
     w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale, weight_bits)
     raw_bias = np.rint(b_eff * scale)
     saturated = int(np.count_nonzero(np.abs(raw_bias) > STATE_MAX))

@@ -238,6 +238,7 @@ def test_quantizer_maps_a_tiny_adlif_model(order):
     w_eff = linear.weight.detach().double().numpy() * (1 - alpha)[:, None]
     s = 64 * 127 / np.abs(w_eff).max()
     assert s * 1.0 / 64 <= 2 ** 17 - 1        # the 17-bit threshold cap does not bind here
+    s = 64 * math.floor(s * 1.0 / 64) / 1.0   # lowered to an exact threshold (θ = 1): s·θ = vth·64
     assert net.scales["fusion.adlif"] == pytest.approx(s, rel=1e-12)
     node = net.nodes["fusion.adlif"]
     np.testing.assert_array_equal(net.nodes["fusion.dense"].weight, np.rint(w_eff * s / 64))
@@ -246,7 +247,7 @@ def test_quantizer_maps_a_tiny_adlif_model(order):
     np.testing.assert_array_equal(node.ka, np.rint((1 - beta) * a * 2 ** 15))
     np.testing.assert_array_equal(node.kb, np.rint((1 - beta) * b * s))
     np.testing.assert_array_equal(node.bias, np.rint((1 - alpha) * linear.bias.detach().double().numpy() * s))
-    assert node.vth == round(s / 64)
+    assert node.vth == s / 64
     r = report.layers["fusion"]
     assert r.neuron == "fusion.adlif" and r.adlif["ka"] == node.ka.tolist()
     assert r.adlif["ka_clipped"] == r.adlif["kb_saturated"] == r.biases_saturated == 0
@@ -258,6 +259,7 @@ def test_quantizer_maps_a_tiny_adlif_model(order):
     c_alpha = clamp(common.adlif.alpha, ADLIF_ALPHA_RANGE)
     w_c = common.conv.weight.detach().double().numpy() * (k * (1 - c_alpha))[:, None, None, None]
     s_c = 64 * 127 / np.abs(w_c).max()
+    s_c = 64 * math.floor(s_c * float(common.adlif.theta) / 64) / float(common.adlif.theta)
     np.testing.assert_array_equal(conv.weight, np.rint(w_c * s_c / 64))
 
     # a valid IR runs in the reference

@@ -73,27 +73,29 @@ HAND_ENCODING = {"sensor_size": [4, 4], "crop_size": [4, 4], "downsample": 1, "b
 def test_hand_worked_conv_layer():
     net, report = quantize_model(hand_model(), class_names=["a", "b"], encoding=HAND_ENCODING,
                                  dt_us=1000, provenance={})
-    # W' = W_folded·(1 − α) = [[1.0, −0.3], [0.25, 0.05]]; max 1.0 → s = 64·127 = 8128
-    # W_int = rint(W'·8128/64) = rint(W'·127) = [[127, −38.1], [31.75, 6.35]] → [[127, −38], [32, 6]]
+    # W' = W_folded·(1 − α) = [[1.0, −0.3], [0.25, 0.05]]; max 1.0 → s0 = 64·127 = 8128; the
+    # threshold is made exact: s0·θ/64 = 165.1 → 165 steps of 64, s = 64·165/θ = 8123.077
+    # W_int = rint(W'·s/64) = rint(W'·126.92) = [[126.92, −38.08], [31.73, 6.35]] → [[127, −38], [32, 6]]
     conv = net.nodes["common.conv"]
     assert isinstance(conv, Conv)
     assert conv.weight.dtype == np.int64
     np.testing.assert_array_equal(conv.weight.reshape(2, 2), [[127, -38], [32, 6]])
     assert conv.stride == (1, 1) and conv.padding == (0, 0)
     assert conv.in_shape == (2, 4, 4) and conv.out_shape == (2, 4, 4)
-    assert net.scales["common.lif"] == pytest.approx(8128.0, rel=1e-6)
+    theta = float(torch.tensor(1.3))  # the buffer is float32
+    assert net.scales["common.lif"] == pytest.approx(64 * 165 / theta, rel=1e-12)
     lif = net.nodes["common.lif"]
-    # bias (1 − α)·b·s = 0.5·[−3.0, 0.2]·8128 = [−12192, 812.8]: −12192 needs exponent 2
-    # (−12192/2 = −6096 < −4096), so mant = [−3048, rint(203.2)] = [−3048, 203], exp 2
-    np.testing.assert_array_equal(lif.bias_mant, [-3048, 203])
+    # bias (1 − α)·b·s = 0.5·[−3.0, 0.2]·8123.08 = [−12184.6, 812.3]: −12184.6 needs exponent 2
+    # (−12184.6/2 = −6092 < −4096), so mant = [rint(−3046.15), rint(203.08)] = [−3046, 203], exp 2
+    np.testing.assert_array_equal(lif.bias_mant, [-3046, 203])
     assert lif.bias_exp == 2
-    assert lif.vth == 165          # rint(8128·1.3/64) = rint(165.1)
+    assert lif.vth == 165          # s·θ/64 = 165 exactly
     assert lif.dv == 2048 and lif.du == 4095
     assert lif.shape == (2, 4, 4)
     r = report.layers["common"]
     assert (r.weights_clipped, r.biases_saturated, r.bias_exp, r.weight_mantissa_max) == (0, 0, 2, 127)
     assert r.thresholds == {"vth": 165}
-    assert r.threshold_rel_error == pytest.approx(abs(165 * 64 / 8128 - 1.3) / 1.3, rel=1e-4)  # θ is float32
+    assert r.threshold_rel_error == pytest.approx(0.0, abs=1e-12)  # vth << 6 is s·θ exactly
     # worst-case input: max_count · max over rows of (positive sum, negative sum) = 7 · 127
     assert r.input_bound == 889 and not r.u_overflow_possible
 

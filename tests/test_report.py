@@ -30,13 +30,15 @@ def test_hand_worked_4_bit_mantissas():
     # 4 bits: range [−8, 7]; max |w_eff| = 0.4 → s = 64·7/0.4 = 1120; W·s/64 = W·17.5
     assert weight_range(4) == (-8, 7) and weight_range(8) == (-128, 127) and weight_range(2) == (-2, 1)
     assert weight_scale(w_eff, 100.0, 4) == pytest.approx(1120.0, rel=1e-12)
-    # rint([[7.0, −3.5, 0.875], [−7.0, 2.1875, 0.4375]]) (−3.5 → −4: half to even)
+    # the PLIF layer lowers it to an exact threshold: 1120·θ/64 = 17.5 → 17 steps, s = 1088,
+    # W·17 = rint([[6.8, −3.4, 0.85], [−6.8, 2.125, 0.425]])
     q = quantize_plif_layer(HAND_W, np.zeros(2), 0.5, 1.0, synapse="s", neuron="n", shape=(2,),
                             max_input=1, weight_percentile=100.0, weight_bits=4)
-    np.testing.assert_array_equal(q.weight, [[7, -4, 1], [-7, 2, 0]])
-    assert q.lif.vth == 18                      # rint(1120·1.0/64) = rint(17.5) = 18 (even)
+    np.testing.assert_array_equal(q.weight, [[7, -3, 1], [-7, 2, 0]])
+    assert q.lif.vth == 17 and q.report.scale == 1088.0
     assert q.report.weight_mantissa_max == 7 and q.report.weights_clipped == 0
-    # the readout takes the same bits: α_c = 0.5 for both classes gives the same w_eff
+    # the readout (no threshold) keeps s = 1120: rint([[7.0, −3.5, 0.875], [−7.0, 2.1875, 0.4375]])
+    # (−3.5 → −4: half to even)
     w_int, _, report = quantize_readout(HAND_W, np.zeros(2), np.array([0.5, 0.5]), synapse="r",
                                         neuron="li", early_threshold=None, mean_threshold=None,
                                         weight_bits=4)
