@@ -9,6 +9,10 @@ dequantized, and compute in exact float arithmetic:
 * ``decays+thresholds``: only ``α = 1 − dv/4096`` and ``θ = vth·64/s`` of every layer;
 * ``weights+biases``: only the synapse mantissas (``W_int·64/(s·(1−α))``) and the biases;
 * ``all parameters``: both (the integer network with real arithmetic);
+* ``integer timing``: no parameter quantized, but every synapse layer's input delayed by
+  one step as the integer network's synapses are, while every bias acts from step 0 (the
+  integer network's start-up: a layer ``L`` synapses deep integrates its bias ``L`` steps
+  before its first input arrives), compared at the pipeline latency;
 
 and with the integer network itself (the bit-exact reference, aligned by its latency),
 which adds the integer arithmetic (decays rounded toward zero, ``>`` for ``≥``, the
@@ -77,6 +81,24 @@ def twin(model, net, weights: bool, dynamics: bool):
     return out
 
 
+def delayed(model):
+    """A copy of the float model with the integer network's timing: each synapse layer reads
+    its input one step late (zeros at step 0); biases, as in the integer network, act from
+    step 0."""
+    out = copy.deepcopy(model)
+
+    def shifted(forward):
+        return lambda x, *a, **k: forward(torch.cat([torch.zeros_like(x[:1]), x[:-1]], 0), *a, **k)
+
+    for name in CONV_LAYERS + ["fusion", "readout"]:
+        try:
+            layer = out.get_submodule(name)
+        except AttributeError:
+            continue
+        layer.forward = shifted(layer.forward)
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("model", type=Path)
@@ -104,6 +126,9 @@ def main(argv=None) -> int:
                         ("all parameters", True, True)):
         scores, *_ = float_scores(twin(model, net, w, d), dataset, 8, progress=False)
         result["agreement"][label] = prediction_agreement(reference, scores, lengths, 0)["agreement"]
+    latency = net.latency()[net.output_name]
+    scores, *_ = float_scores(delayed(model), dataset, 8, progress=False)
+    result["agreement"]["integer timing"] = prediction_agreement(reference, scores, lengths, latency)["agreement"]
     fixed = score_network(net, dataset, 8, progress=False, float_scores=reference)
     result["agreement"]["integer network"] = fixed["agreement"]["agreement"]
 
