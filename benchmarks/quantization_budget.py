@@ -9,10 +9,11 @@ dequantized, and compute in exact float arithmetic:
 * ``decays+thresholds``: only ``α = 1 − dv/4096`` and ``θ = vth·64/s`` of every layer;
 * ``weights+biases``: only the synapse mantissas (``W_int·64/(s·(1−α))``) and the biases;
 * ``all parameters``: both (the integer network with real arithmetic);
-* ``integer timing``: no parameter quantized, but every synapse layer's input delayed by
-  one step as the integer network's synapses are, while every bias acts from step 0 (the
-  integer network's start-up: a layer ``L`` synapses deep integrates its bias ``L`` steps
-  before its first input arrives), compared at the pipeline latency;
+* ``start-up not cancelled``: no parameter quantized, but every synapse layer's input
+  delayed by one step as the integer network's synapses are, while every bias acts from
+  step 0: the integer network's start-up without the quantizer's initial states
+  (``quantize/startup.py``: a layer ``L`` synapses deep would integrate its bias ``L``
+  steps before its first input arrives), compared at the pipeline latency;
 
 and with the integer network itself (the bit-exact reference, aligned by its latency),
 which adds the integer arithmetic (decays rounded toward zero, ``>`` for ``≥``, the
@@ -128,7 +129,7 @@ def main(argv=None) -> int:
         result["agreement"][label] = prediction_agreement(reference, scores, lengths, 0)["agreement"]
     latency = net.latency()[net.output_name]
     scores, *_ = float_scores(delayed(model), dataset, 8, progress=False)
-    result["agreement"]["integer timing"] = prediction_agreement(reference, scores, lengths, latency)["agreement"]
+    result["agreement"]["start-up not cancelled"] = prediction_agreement(reference, scores, lengths, latency)["agreement"]
     fixed = score_network(net, dataset, 8, progress=False, float_scores=reference)
     result["agreement"]["integer network"] = fixed["agreement"]["agreement"]
 

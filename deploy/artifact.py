@@ -19,7 +19,8 @@ problem; a round trip is exact (node and edge order, int64 arrays, ints, tuples)
 
 Version 1 files (eevact before recurrent edges) still load: they have no
 ``/recurrent_edges``, and a node field added since (e.g. ``LIReadout.early_on``) takes the
-value that reproduces version 1's behaviour, its dataclass default.
+value that reproduces version 1's behaviour, its dataclass default (``early_on = 1``,
+the initial states 0).
 """
 from __future__ import annotations
 
@@ -128,8 +129,9 @@ def _read_node(g: h5py.Group, name: str, version: int):
     if not isinstance(type_name, str) or type_name not in NODE_TYPES:
         raise ValueError(f"{where} has unknown type {type_name!r} (known: {', '.join(NODE_TYPES)})")
     values = {}
-    defaults = {f.name: f.default for f in dataclasses.fields(NODE_TYPES[type_name])
-                if f.default is not dataclasses.MISSING}
+    defaults = {f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()
+                for f in dataclasses.fields(NODE_TYPES[type_name])
+                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
     for key, kind in _kinds(type_name).items():
         if version == 1 and key in defaults and key not in g and key not in g.attrs:
             values[key] = defaults[key]  # a field added after version 1

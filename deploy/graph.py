@@ -335,9 +335,10 @@ class _Builder:
         self._set_layout(name, shape)
         bias = self.layout[name].to_lava(_per_neuron(node.bias_mant, shape,
                                                      f"LIF {name!r} bias_mant"))
+        v_init = self.layout[name].to_lava(_per_neuron(node.v_init, shape, f"LIF {name!r} v_init"))
         lif = LavaLIF(shape=lava_shape(shape), du=int(node.du), dv=int(node.dv),
                       vth=int(node.vth), bias_mant=np.ascontiguousarray(bias),
-                      bias_exp=int(node.bias_exp), name=name)
+                      bias_exp=int(node.bias_exp), v=np.ascontiguousarray(v_init), name=name)
         for port in inputs:
             port.connect(lif.a_in)
         self.processes[name] = [lif]

@@ -16,6 +16,8 @@ def check_parameters(model, node_type: type) -> None:
     """Raises ValueError naming the first parameter Var of ``model`` outside the range
     ``node_type`` declares for it."""
     for key, meta in parameter_fields(node_type).items():
+        if meta["role"] == "initial":
+            continue  # a state's start value: the state's Var holds it, and the state moves
         value = np.asarray(getattr(model, key))
         if value.size and (value.min() < meta["lo"] or value.max() > meta["hi"]):
             raise ValueError(f"{node_type.__name__} {key} outside [{meta['lo']}, {meta['hi']}] "

@@ -82,6 +82,7 @@ from eevact.train.network import ConvPLIF, DensePLIF, Readout, SequenceDropout, 
 from eevact.train.gated import EGRU as GatedEGRU, EGU as GatedEGU
 from eevact.train.neurons import ADLIF, LI, PLIF
 from eevact.quantize import gated
+from eevact.quantize.startup import cancel_startup
 
 W_MAX = 2 ** (WEIGHT_BITS - 1) - 1                  # 127: the largest mantissa at 8 bits
 W_MIN = -(2 ** (WEIGHT_BITS - 1))                   # -128
@@ -834,6 +835,8 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     net = IntNetwork(nodes=b.nodes, edges=b.edges, dt_us=int(dt_us), class_names=[str(c) for c in class_names],
                      encoding=enc.to_dict(), scales=b.scales, metadata=metadata,
                      recurrent_edges=b.recurrent_edges)
+    # the start-up: every layer starts where its bias-only warm-up ends at 0 (quantize/startup.py)
+    metadata["quantization"]["startup"] = cancel_startup(net)
     net.validate()
     return net, b.report
 

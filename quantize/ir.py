@@ -58,18 +58,21 @@ PAYLOAD_BITS_MAX = 24
 
 #: Roles of a parameter field; ``weight``, ``bias`` and ``decay`` are what the chip stores
 #: per synapse or neuron and what parameter counts count.
-ROLES = ("weight", "bias", "decay", "threshold", "exponent", "table", "config")
+ROLES = ("weight", "bias", "decay", "threshold", "exponent", "table", "config", "initial")
 COUNTED_ROLES = ("weight", "bias", "decay")
 
 
-def param(role: str, lo: int, hi: int, per: str = "scalar", default=None):
+def param(role: str, lo: int, hi: int, per: str = "scalar", default=None, zero_array: bool = False):
     """A parameter field: integers in ``[lo, hi]``; ``per`` says which shapes it may have:
     ``"scalar"`` (a Python int), ``"channel"`` (a scalar, one value per channel ``(C,)`` of a
     ``(C, H, W)`` layer, or one per neuron), ``"unit"`` (exactly one per unit, ``(n,)``),
-    ``"table"`` (a 1-D table), ``"any"`` (a weight tensor; its shape is the node's own check)."""
+    ``"table"`` (a 1-D table), ``"any"`` (a weight tensor; its shape is the node's own check).
+    Role ``"initial"``: a state's value before the first step (not a stored parameter)."""
     if role not in ROLES:
         raise ValueError(f"unknown parameter role {role!r}")
     meta = {"role": role, "lo": int(lo), "hi": int(hi), "per": per}
+    if zero_array:  # an array field that defaults to a 0-d zero (an array default must be fresh)
+        return field(default_factory=lambda: np.zeros((), dtype=np.int64), metadata=meta)
     if default is None:
         return field(metadata=meta)
     return field(default=default, metadata=meta)
@@ -234,6 +237,9 @@ class LIF(NodeBase):
     ``du``, ``dv``: 12-bit scalars. ``vth``: 17-bit. ``bias_mant``: 13-bit signed, one per
     channel (``(C,)``, broadcast over H, W) or per neuron; ``bias_exp``: 3-bit scalar.
     ``shape``: ``(C, H, W)`` or ``(N,)``. PLIF uses ``du = 4095`` (u = this step's input).
+    ``v_init``: ``v`` before the first step (0, or one per channel or neuron; 24-bit): the
+    quantizer uses it to cancel the bias the layer integrates while its first input is still
+    in the pipeline (``docs/design.md``, "Start-up").
     """
     shape: tuple[int, ...]
     du: int = param("decay", *unsigned(DECAY_BITS))
@@ -241,6 +247,7 @@ class LIF(NodeBase):
     vth: int = param("threshold", *unsigned(VTH_BITS))
     bias_mant: np.ndarray = param("bias", *signed(BIAS_MANT_BITS), per="channel")
     bias_exp: int = param("exponent", *unsigned(BIAS_EXP_BITS), default=0)
+    v_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="channel", zero_array=True)
     TRACE: ClassVar = ("u", "v", "s")
     EVENTS: ClassVar = "s"
 
@@ -266,6 +273,9 @@ class LIReadout(NodeBase):
     units. ``early_on`` / ``mean_on`` (0 or 1) switch a trigger off entirely: a trigger
     level alone cannot, since a saturated membrane (2²³ − 1) exceeds every 17-bit
     ``vth_early << 6``. The mean-membrane prediction at step t is ``argmax_c S_c``.
+    ``v_init``, ``S_init`` (per class) and ``M_init``: the states before the first step (0
+    unless the quantizer cancels the pipeline's start-up with them; ``S_init``, ``M_init``
+    within ±2⁴⁰).
     """
     n_classes: int
     dv: np.ndarray = param("decay", *unsigned(DECAY_BITS), per="unit")
@@ -274,6 +284,9 @@ class LIReadout(NodeBase):
     vth_mean: int = param("threshold", 0, STATE_MAX)
     early_on: int = param("config", 0, 1, default=1)
     mean_on: int = param("config", 0, 1, default=1)
+    v_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="channel", zero_array=True)
+    S_init: np.ndarray = param("initial", -(1 << 40), 1 << 40, per="channel", zero_array=True)
+    M_init: int = param("initial", -(1 << 40), 1 << 40, default=0)
     TRACE: ClassVar = ("v", "S", "early", "mean")
 
     def n_units(self):

@@ -117,6 +117,14 @@ class LIFState:
         z = torch.zeros((batch, *shape), dtype=torch.int64)
         return cls(z, z.clone())
 
+    @classmethod
+    def initial(cls, node: LIF, batch: int) -> "LIFState":
+        """``u = 0`` and ``v = v_init`` (scalar, per channel or per neuron) for every recording."""
+        shape = tuple(int(d) for d in node.shape)
+        v = _per_neuron(_as_long(node.v_init), shape, "LIF v_init")
+        return cls(torch.zeros((batch, *shape), dtype=torch.int64),
+                   torch.broadcast_to(v, (batch, *shape)).clone())
+
 
 @dataclass(frozen=True)
 class LIFConstants:
@@ -213,6 +221,17 @@ class ReadoutState:
     def zeros(cls, batch: int, n_classes: int) -> "ReadoutState":
         z = torch.zeros((batch, n_classes), dtype=torch.int64)
         return cls(z, z.clone(), z.clone())
+
+    @classmethod
+    def initial(cls, node: LIReadout, batch: int) -> "ReadoutState":
+        """``v = v_init``, ``S = S_init`` (per class), ``M = M_init`` for every recording."""
+        n = int(node.n_classes)
+
+        def per_class(value):
+            return torch.broadcast_to(_as_long(value).reshape(-1), (batch, n)).clone()
+
+        return cls(per_class(node.v_init), per_class(node.S_init),
+                   torch.full((batch, n), int(node.M_init), dtype=torch.int64))
 
 
 @dataclass(frozen=True)
@@ -797,10 +816,10 @@ def _readout_run(program, name, node, a, state, consts, record, recurrent):
 
 
 register_rule(LIF, NeuronRule(prepare=_lif_prepare,
-                              zeros=lambda node, batch: LIFState.zeros(batch, tuple(node.shape)),
+                              zeros=lambda node, batch: LIFState.initial(node, batch),
                               run=_lif_run, output_bound=1, binary_output=True))
 register_rule(LIReadout, NeuronRule(prepare=lambda program, name, node: ReadoutConstants.of(node),
-                                    zeros=lambda node, batch: ReadoutState.zeros(batch, int(node.n_classes)),
+                                    zeros=lambda node, batch: ReadoutState.initial(node, batch),
                                     run=_readout_run))
 
 

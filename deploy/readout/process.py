@@ -42,7 +42,8 @@ class LIReadout(AbstractProcess):
     shape: ``(n_classes,)``.
     dv, bias: one value per class (a scalar is broadcast).
     vth_early, vth_mean: scalars.
-    v: initial membrane (default 0). ``S`` and ``M`` always start at 0.
+    v_init, S_init, M_init: the states before the first step (default 0; per class, per
+    class, scalar).
     """
 
     def __init__(self, *,
@@ -53,21 +54,23 @@ class LIReadout(AbstractProcess):
                  vth_mean: int,
                  early_on: int = 1,
                  mean_on: int = 1,
-                 v: ty.Union[int, np.ndarray] = 0,
+                 v_init: ty.Union[int, np.ndarray] = 0,
+                 S_init: ty.Union[int, np.ndarray] = 0,
+                 M_init: int = 0,
                  name: ty.Optional[str] = None,
                  log_config: ty.Optional[LogConfig] = None) -> None:
         shape = tuple(int(n) for n in shape)
         if len(shape) != 1:
             raise ValueError(f"LIReadout shape must be (n_classes,), got {shape}")
         per_class = {k: np.broadcast_to(np.asarray(x, dtype=np.int64), shape).copy()
-                     for k, x in (("dv", dv), ("bias", bias), ("v", v))}
+                     for k, x in (("dv", dv), ("bias", bias), ("v", v_init), ("S", S_init))}
         super().__init__(shape=shape, name=name, log_config=log_config)
         self.a_in = InPort(shape=shape)
         self.early_out = OutPort(shape=shape)
         self.mean_out = OutPort(shape=shape)
         self.v = Var(shape=shape, init=per_class["v"])
-        self.S = Var(shape=shape, init=np.zeros(shape, dtype=np.int64))
-        self.M = Var(shape=(1,), init=np.zeros((1,), dtype=np.int64))
+        self.S = Var(shape=shape, init=per_class["S"])
+        self.M = Var(shape=(1,), init=np.array([int(M_init)], dtype=np.int64))
         self.dv = Var(shape=shape, init=per_class["dv"])
         self.bias = Var(shape=shape, init=per_class["bias"])
         self.vth_early = Var(shape=(1,), init=np.array([int(vth_early)], dtype=np.int64))
