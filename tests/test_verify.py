@@ -53,9 +53,11 @@ def _frames(steps=10, seed=0):
     return rng.integers(0, 4, (steps, 2, 4, 4)) * (rng.random((steps, 2, 4, 4)) < 0.4)
 
 
-def _children() -> set[int]:
-    """Live child processes of this process (psutil-free: /proc/<pid>/stat field 4)."""
-    me, out = os.getpid(), set()
+def _live_processes(field: int, value: int) -> set[int]:
+    """Live processes whose /proc/<pid>/stat field (after the name: 0 state, 1 parent pid,
+    2 process group) equals ``value``; psutil-free, zombies left out (they have ended, and
+    this machine's init does not reap orphans promptly)."""
+    out = set()
     for pid in os.listdir("/proc"):
         if pid.isdigit():
             try:
@@ -63,9 +65,14 @@ def _children() -> set[int]:
                     fields = f.read().rsplit(")", 1)[1].split()
             except OSError:
                 continue
-            if int(fields[1]) == me and fields[0] != "Z":
+            if int(fields[field]) == value and fields[0] != "Z":
                 out.add(int(pid))
     return out
+
+
+def _children() -> set[int]:
+    """Live child processes of this process."""
+    return _live_processes(1, os.getpid())
 
 
 # --- compare_traces --------------------------------------------------------------------
@@ -370,19 +377,8 @@ _PROGRESS = re.compile(r"lava: +\d+%\|[^|]*\| \d+/\d+ \[[^\]]*\]")
 
 
 def _group(pgid: int) -> set[int]:
-    """Live processes of process group ``pgid`` (zombies left out: they have ended, and
-    this machine's init does not reap orphans promptly)."""
-    out = set()
-    for pid in os.listdir("/proc"):
-        if pid.isdigit():
-            try:
-                with open(f"/proc/{pid}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[2]) == pgid and fields[0] != "Z":
-                out.add(int(pid))
-    return out
+    """Live processes of process group ``pgid``."""
+    return _live_processes(2, pgid)
 
 
 def _wait_until_lava_runs(pgid: int, timeout: float = 60.0) -> int:
