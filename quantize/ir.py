@@ -105,9 +105,8 @@ class NodeBase:
     EVENTS: ClassVar[str | None] = None
     #: Whether the node takes one recurrent input (an edge in ``IntNetwork.recurrent_edges``).
     RECURRENT_INPUT: ClassVar[bool] = False
-
-    def output_shape(self, name: str, inputs: list[tuple[int, ...]]) -> tuple[int, ...]:
-        raise NotImplementedError
+    # Every node type also defines ``output_shape(name, input_shapes) -> shape`` (its shape
+    # check); :func:`register_node_type` refuses a type without one.
 
     def n_units(self) -> int | None:
         """Units a ``"unit"`` parameter has one value for (None: no such parameters)."""
@@ -456,6 +455,8 @@ def register_node_type(cls: type) -> type:
     global SYNAPSES
     if not issubclass(cls, NodeBase):
         raise TypeError(f"{cls.__name__} is not a NodeBase")
+    if not callable(getattr(cls, "output_shape", None)):
+        raise TypeError(f"{cls.__name__} declares no output_shape(name, input_shapes)")
     NODE_TYPES[cls.__name__] = cls
     if cls.DELAY and cls not in SYNAPSES:
         SYNAPSES = SYNAPSES + (cls,)
