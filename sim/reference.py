@@ -325,7 +325,38 @@ def exact_linear(x: torch.Tensor, apply: Callable[[torch.Tensor], torch.Tensor],
     return exact_linear(hi, apply, row_l1) * (1 << k) + exact_linear(lo, apply, row_l1)
 
 
-class _ConvOp:
+#: Above this fraction of non-zero inputs a synapse's dense operator beats its event-driven
+#: kernel (measured: benchmarks/bench.py --kernels).
+EVENT_DENSITY_LIMIT = 0.15
+
+
+class _EventDriven:
+    """The event-driven half of a synapse operator: the exact integer sums of its linear map
+    by a scatter kernel of :mod:`eevact.sim.kernels` (work ∝ non-zero inputs), chosen while
+    the inputs stay sparse. Which half runs changes no value (both sums are exact), only the
+    time: the density seen on one call decides the next."""
+
+    def _init_events(self, kernel, taps: torch.Tensor, args: tuple, out_shape: tuple):
+        self._kernel, self._args, self._out_shape = kernel, args, out_shape
+        self._taps32 = taps.to(torch.float32).contiguous().numpy()
+        self._taps64 = taps.to(torch.int64).contiguous().numpy()
+        self._sparse = True
+
+    def _event_sums(self, x: torch.Tensor, bound: int, as_float: bool) -> torch.Tensor | None:
+        """``apply(x)`` exactly (float32 when ``as_float`` and ``bound < 2**24``, else
+        int64), or None when the last call's input was too dense for the kernel."""
+        if not self._sparse or x.is_floating_point() or x.numel() == 0:
+            return None
+        as_float = as_float and bound < _FLOAT32_EXACT
+        out = torch.zeros((x.shape[0], *self._out_shape),
+                          dtype=torch.float32 if as_float else torch.int64)
+        nonzero = self._kernel(x.contiguous().numpy(), self._taps32 if as_float else self._taps64,
+                               *self._args, out.numpy())
+        self._sparse = nonzero <= EVENT_DENSITY_LIMIT * x.numel()
+        return out
+
+
+class _ConvOp(_EventDriven):
     """A Conv node's weights in torch form; ``frames`` maps ``(N, C, H, W)`` int64 to the
     24-bit wrapped ``(N, C', H', W')`` int64 output, without delay."""
 
@@ -344,6 +375,9 @@ class _ConvOp:
         if (tuple(w.shape[:2]) + (Ho, Wo)) != expected or min(self.stride) < 1:
             raise InputError(f"conv weight {tuple(w.shape)}, stride {self.stride}, padding "
                              f"{self.padding} do not map {tuple(p.in_shape)} to {tuple(p.out_shape)}")
+        from eevact.sim.kernels import scatter_conv
+        self._init_events(scatter_conv, w.permute(1, 2, 3, 0), self.stride + self.padding,
+                          (Co, Ho, Wo))
 
     def _apply(self, xf: torch.Tensor) -> torch.Tensor:
         w = self.w32 if xf.dtype == torch.float32 else self.w64
@@ -358,7 +392,9 @@ class _ConvOp:
         if x_max is None:
             x_max = int(x.abs().max()) if x.numel() else 0
         in_24_bits = self.row_l1 * x_max < (1 << (STATE_BITS - 1))
-        out = exact_linear(x, self._apply, self.row_l1, x_max, as_float and in_24_bits)
+        out = self._event_sums(x, self.row_l1 * x_max, as_float and in_24_bits)
+        if out is None:
+            out = exact_linear(x, self._apply, self.row_l1, x_max, as_float and in_24_bits)
         if in_24_bits:
             return out
         return wrap_signed(out, STATE_BITS)
@@ -377,7 +413,7 @@ class _ConvOp:
         return fan[0].to(torch.int64)
 
 
-class _DenseOp:
+class _DenseOp(_EventDriven):
     """A Dense node's weights in torch form; ``frames`` maps ``(N, in)`` int64 to the
     ``(N, out)`` int64 output Lava's port carries, without delay."""
 
@@ -395,6 +431,8 @@ class _DenseOp:
         # Lava stores a mixed-sign matrix as 2·w with weight_exp − 1 (8-bit weights, the sign
         # sharing the field; eevact.deploy.graph.lava_dense_weights)
         self.doubled = bool((w > 0).any() and (w < 0).any())
+        from eevact.sim.kernels import scatter_dense
+        self._init_events(scatter_dense, w.t(), (), (w.shape[0],))
 
     def _apply(self, xf: torch.Tensor) -> torch.Tensor:
         return xf @ (self.wt32 if xf.dtype == torch.float32 else self.wt64)
@@ -419,8 +457,13 @@ class _DenseOp:
         if not self.graded:
             x, x_max = (x != 0), 1
             if self.exp == 0 and self.row_l1 < (1 << 31):  # no shift, no int32 wrap possible
-                return exact_linear(x, self._apply, self.row_l1, 1, as_float)
-        acc = exact_linear(x, self._apply, self.row_l1, x_max)
+                out = self._event_sums(x, self.row_l1, as_float)
+                return exact_linear(x, self._apply, self.row_l1, 1, as_float) if out is None else out
+        if x_max is None:
+            x_max = int(x.abs().max()) if x.numel() else 0
+        acc = self._event_sums(x, self.row_l1 * x_max, False)
+        if acc is None:
+            acc = exact_linear(x, self._apply, self.row_l1, x_max)
         exp = self.exp
         if self.doubled:
             acc, exp = acc * 2, exp - 1
@@ -835,14 +878,14 @@ def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants
     the exact rational and ``trunc`` of it is Lava's sign-magnitude
     ``sign(x)·((|x|·keep) >> 12)`` (both round toward zero). With ``du = 4095``
     (``keep_u = 0``, every PLIF) ``u_t = a_t << 6`` needs no recursion and the loop is
-    :func:`eevact.sim.kernels.plif_chunk`, one compiled pass per step; otherwise five
+    :func:`eevact.sim.kernels.plif_chunk`, one compiled pass over the chunk; otherwise five
     element-wise torch operations per step.
     """
     n, batch = a.shape[:2]
     keep_v = c.keep_v / DECAY_UNITY
     v = state.v.to(torch.float64)
     if c.keep_u == 0:
-        from eevact.sim.kernels import plif_chunk  # numba: one compiled pass per step
+        from eevact.sim.kernels import plif_chunk  # numba: one compiled pass over the chunk
         spikes = torch.empty(a.shape, dtype=torch.bool)
         bias = torch.broadcast_to(c.bias, v.shape).to(torch.float64).contiguous()
         v = v.contiguous()

@@ -92,3 +92,76 @@ def test_egru_kernel_equals_the_step_function_with_its_recurrence():
     assert torch.equal(c, c_ref) and torch.equal(e, e_ref)
     assert int((rec["e"] > 0).sum()) > 0
     assert int(recurrent.frames(rec["s"].reshape(-1, n)).abs().sum()) > 0  # the recurrence carried values
+
+
+# --- event-driven synapses: the same integers as the dense operators ------------------------
+
+def _inputs(rng, shape, density, kind):
+    on = rng.random(shape) < density
+    if kind == "spikes":
+        return torch.from_numpy(on)
+    if kind == "counts":  # the input frames: small non-negative counts
+        return torch.from_numpy((rng.integers(1, 8, shape) * on).astype(np.uint8))
+    return torch.from_numpy(rng.integers(-(2 ** 15), 2 ** 15, shape) * on)  # graded, int64
+
+
+@pytest.mark.parametrize("kind", ["spikes", "counts", "graded"])
+@pytest.mark.parametrize("kernel, stride, padding", [((3, 3), (1, 1), (1, 1)), ((3, 3), (2, 2), (1, 1)),
+                                                     ((5, 3), (2, 1), (2, 0)), ((2, 2), (2, 2), (0, 0))])
+def test_scatter_conv_equals_the_dense_convolution(kind, kernel, stride, padding):
+    """Every non-zero input's taps land where ``conv2d`` reads them: padding on each side,
+    strides that skip input rows or columns, non-square kernels; float32 and int64 sums."""
+    from eevact.sim.kernels import scatter_conv
+    rng = np.random.default_rng([len(kind), *kernel, *stride, *padding])
+    x = _inputs(rng, (5, 3, 11, 9), 0.2, kind)
+    w = torch.from_numpy(rng.integers(-128, 128, (4, 3, *kernel)))
+    expected = F_conv(x, w, stride, padding)
+    taps = w.permute(1, 2, 3, 0).contiguous()
+    for dtype in (np.float32, np.int64):
+        if dtype == np.float32 and kind == "graded":
+            continue  # graded sums exceed float32's exact range
+        out = np.zeros(expected.shape, dtype)
+        nonzero = scatter_conv(x.numpy(), taps.numpy().astype(dtype), *stride, *padding, out)
+        assert nonzero == int((x != 0).sum()) > 0
+        assert np.array_equal(out.astype(np.int64), expected.numpy())
+
+
+def F_conv(x, w, stride, padding):
+    """The dense cross-correlation in float64 (exact for these magnitudes), as int64."""
+    import torch.nn.functional as F
+    return F.conv2d(x.to(torch.float64), w.to(torch.float64), stride=stride,
+                    padding=padding).round().to(torch.int64)
+
+
+@pytest.mark.parametrize("kind", ["spikes", "counts", "graded"])
+def test_scatter_dense_equals_the_matrix_product(kind):
+    from eevact.sim.kernels import scatter_dense
+    rng = np.random.default_rng(7)
+    x = _inputs(rng, (17, 40), 0.1, kind)
+    w = torch.from_numpy(rng.integers(-128, 128, (6, 40)))
+    out = np.zeros((17, 6), np.int64)
+    assert scatter_dense(x.numpy(), w.t().contiguous().numpy(), out) == int((x != 0).sum()) > 0
+    assert np.array_equal(out, (x.to(torch.int64) @ w.t()).numpy())
+
+
+@pytest.mark.parametrize("density", [0.02, 0.6])
+def test_synapse_operators_give_the_same_integers_sparse_or_dense(density):
+    """The reference's Conv and Dense operators switch to their event-driven half while the
+    input is sparse (``EVENT_DENSITY_LIMIT``) and back when it is not: the output of a call
+    is the same integers either way, also across the switch."""
+    import eevact.sim.reference as R
+    from eevact.quantize.ir import Conv
+    rng = np.random.default_rng(3)
+    conv = R._ConvOp(Conv(weight=rng.integers(-128, 128, (4, 3, 3, 3)), stride=(2, 2), padding=(1, 1),
+                          in_shape=(3, 8, 8), out_shape=(4, 4, 4)))
+    dense = R._DenseOp(Dense(weight=rng.integers(-128, 128, (6, 20)), weight_exp=-2, num_message_bits=8))
+    for op, shape in ((conv, (9, 3, 8, 8)), (dense, (9, 20))):
+        for call in range(3):  # the first call is always event-driven; the next follow the density
+            was_sparse = op._sparse
+            x = _inputs(rng, shape, density, "counts").to(torch.int64)
+            got = op.frames(x)
+            op._sparse = False
+            assert torch.equal(got, op.frames(x)), (type(op).__name__, call)
+            op._sparse = was_sparse
+            op.frames(x)
+        assert op._sparse == (density < R.EVENT_DENSITY_LIMIT)
