@@ -76,7 +76,8 @@ def egu_step(u: torch.Tensor, z: torch.Tensor, state: tuple[torch.Tensor, torch.
 
 
 def egru_step(x_proj: torch.Tensor, recurrent: nn.Linear, state: tuple[torch.Tensor, torch.Tensor],
-              theta: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+              theta: torch.Tensor, sigmoid=torch.sigmoid,
+              tanh=torch.tanh) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
     """One step of the event-based GRU (EGRU, Subramoney et al. 2023)::
 
         [a_u, a_r, a_z] = W·s[t] + b                (``x_proj``, computed for all t at once)
@@ -94,14 +95,15 @@ def egru_step(x_proj: torch.Tensor, recurrent: nn.Linear, state: tuple[torch.Ten
     gradients through 500 steps grow without bound (docs/units.md has the measurement).
 
     ``state = (c, e)`` of the last step, ``c`` after its reset (zeros at the start).
-    Returns ``(e, (c, e))``.
+    ``sigmoid``, ``tanh``: the gate functions (a float twin of the integer unit passes the
+    piecewise-linear ones, ``benchmarks/quantization_budget.py``). Returns ``(e, (c, e))``.
     """
     c, e = state
     a_u, a_r, a_z = x_proj.chunk(3, dim=-1)
     h_u, h_r, h_z = recurrent(e).chunk(3, dim=-1)
-    u = torch.sigmoid(a_u + h_u)
-    r = torch.sigmoid(a_r + h_r)
-    z = torch.tanh(a_z + r * h_z)
+    u = sigmoid(a_u + h_u)
+    r = sigmoid(a_r + h_r)
+    z = tanh(a_z + r * h_z)
     c = u * c + (1 - u) * z
     fired = EventStep.apply(c - theta)
     e = c * fired
@@ -116,7 +118,12 @@ def _init_linear(layer: nn.Linear) -> nn.Linear:
 
 
 class _EventUnit(nn.Module):
-    """Shared parts: per-unit thresholds, dropout after the events, the ``threshold`` view."""
+    """Shared parts: per-unit thresholds, dropout after the events, the ``threshold`` view,
+    and the gate functions ``sigmoid`` / ``tanh`` (the exact ones; an instance may replace
+    them, as the float twin of the integer unit does with its piecewise-linear tables)."""
+
+    sigmoid = staticmethod(torch.sigmoid)
+    tanh = staticmethod(torch.tanh)
 
     def __init__(self, hidden: int, theta_init: float, dropout: float):
         super().__init__()
@@ -143,7 +150,7 @@ class EGU(_EventUnit):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         pre_u, z = self.linear(x).chunk(2, dim=-1)
-        u = torch.sigmoid(pre_u)
+        u = self.sigmoid(pre_u)
         theta = self.threshold
         state = (torch.zeros_like(z[0]), torch.zeros_like(z[0]))
         out = []
@@ -176,7 +183,7 @@ class EGRU(_EventUnit):
         state = (zero, zero)
         out = []
         for t in range(x.shape[0]):
-            e, state = egru_step(proj[t], self.recurrent, state, theta)
+            e, state = egru_step(proj[t], self.recurrent, state, theta, self.sigmoid, self.tanh)
             out.append(e)
         e_all = torch.stack(out)
         y = self.dropout(e_all)
