@@ -283,6 +283,10 @@ def test_float_scores_batched_equals_one_by_one(data_and_model):
             acs += float(ops["acs"].sum())
     assert synops["macs"] == pytest.approx(macs / len(dataset))
     assert synops["acs"] == pytest.approx(acs / len(dataset))
+    # without the counting: the same scores, labels and lengths, no SynOps
+    plain = float_scores(model, dataset, batch_size=5, progress=False, count_synops=False)
+    assert torch.equal(plain[0], scores) and torch.equal(plain[1], labels) and torch.equal(plain[2], lengths)
+    assert plain[3] is None
     assert synops["macs"] > 0 and synops["acs"] > 0
     assert sum(layer["acs"] + layer["macs"] for layer in synops["layers"].values()) == pytest.approx(
         synops["macs"] + synops["acs"])

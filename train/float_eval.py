@@ -17,7 +17,8 @@ from eevact.errors import InputError
 
 @torch.no_grad()
 def float_outputs(model, dataset, batch_size: int = 8, *, readouts=("mean",),
-                  progress: bool = True) -> tuple[dict, torch.Tensor, torch.Tensor, dict, dict]:
+                  progress: bool = True, count_synops: bool = True
+                  ) -> tuple[dict, torch.Tensor, torch.Tensor, dict | None, dict | None]:
     """Runs the float model (eval mode) once over a dataset of whole recordings.
 
     The batches run on the model's device. Returns ``(scores, labels (N,), lengths (N,),
@@ -26,7 +27,8 @@ def float_outputs(model, dataset, batch_size: int = 8, *, readouts=("mean",),
     recording's end, all from the same forward pass; ``synops`` the per-sample mean
     ``{"macs", "acs", "layers": {name: {"macs", "acs"}}}``; ``synops_over_time`` the
     per-sample mean cumulative counts ``{"macs": (T_max,), "acs": (T_max,)}`` float64
-    (module docstring).
+    (module docstring). ``count_synops=False`` skips the counting (both None): on the tiny
+    net it takes three quarters of the time, and scores alone need none of it.
     """
     from torch.utils.data import DataLoader
     from tqdm import tqdm
@@ -49,21 +51,25 @@ def float_outputs(model, dataset, batch_size: int = 8, *, readouts=("mean",),
     all_labels, all_lengths, sums, curves = [], [], None, []
     device = next(model.parameters()).device
     for frames, labels, lengths in tqdm(loader, desc="evaluate", unit="batch", disable=not progress):
-        counter = SynOpsCounter(model, lengths.to(device))
-        v = model(frames.to(device).float(), record=counter)
+        all_labels.append(labels)
+        all_lengths.append(lengths)
+        counter = SynOpsCounter(model, lengths.to(device)) if count_synops else None
+        v = model(frames.to(device).float(), record=counter if counter is not None else False)
         for readout in readouts:
             chunks[readout].append(readout_scores(v, readout).float().cpu())
+        if counter is None:
+            continue
         ops = counter.result()
         batch = {"macs": ops["macs"].sum(), "acs": ops["acs"].sum(),
                  "layers": {n: {"macs": o["macs"].sum(), "acs": o["acs"].sum()} for n, o in ops["layers"].items()}}
         sums = batch if sums is None else _add(sums, batch)
         curves.append({key: ops[f"{key}_over_time"].sum(dim=1).cpu() for key in ("macs", "acs")})
-        all_labels.append(labels)
-        all_lengths.append(lengths)
     model.train(was_training)
-    t_max = max(c["macs"].shape[0] for c in curves)
+    t_max = max(c.shape[0] for c in chunks[readouts[0]])
     scores = {r: torch.cat([torch.nn.functional.pad(c, (0, 0, 0, 0, 0, t_max - c.shape[0])) for c in cs], dim=1)
               for r, cs in chunks.items()}
+    if not count_synops:
+        return scores, torch.cat(all_labels), torch.cat(all_lengths), None, None
     n = sum(int(x.numel()) for x in all_labels)
     # a batch's counts stop growing at its end: pad each batch's curve with its last value
     over_time = {key: sum(torch.cat([c[key], c[key][-1:].expand(t_max - c[key].shape[0])]) for c in curves) / n
@@ -72,10 +78,11 @@ def float_outputs(model, dataset, batch_size: int = 8, *, readouts=("mean",),
 
 
 def float_scores(model, dataset, batch_size: int = 8, *, readout: str = "mean",
-                 progress: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+                 progress: bool = True, count_synops: bool = True
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict | None]:
     """:func:`float_outputs` for one readout: ``(scores (T_max, N, n), labels, lengths, synops)``."""
     scores, labels, lengths, synops, _ = float_outputs(model, dataset, batch_size, readouts=(readout,),
-                                                       progress=progress)
+                                                       progress=progress, count_synops=count_synops)
     return scores[readout], labels, lengths, synops
 
 
