@@ -33,6 +33,7 @@ enabled (otherwise torch may pick NNPACK, whose Winograd/FFT convolutions are no
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -325,34 +326,61 @@ def exact_linear(x: torch.Tensor, apply: Callable[[torch.Tensor], torch.Tensor],
     return exact_linear(hi, apply, row_l1) * (1 << k) + exact_linear(lo, apply, row_l1)
 
 
-#: Above this fraction of non-zero inputs a synapse's dense operator beats its event-driven
-#: kernel (measured: benchmarks/bench.py --kernels).
-EVENT_DENSITY_LIMIT = 0.15
+#: Every this many calls a synapse operator runs the half it has not been choosing, to
+#: follow a change in its input's sparsity (a network falls silent, or wakes up).
+REPROBE_CALLS = 16
 
 
 class _EventDriven:
-    """The event-driven half of a synapse operator: the exact integer sums of its linear map
-    by a scatter kernel of :mod:`eevact.sim.kernels` (work ∝ non-zero inputs), chosen while
-    the inputs stay sparse. Which half runs changes no value (both sums are exact), only the
-    time: the density seen on one call decides the next."""
+    """A synapse operator's two ways to the exact integer sums of its linear map: the dense
+    operator (:func:`exact_linear`: oneDNN's conv or matmul in float) and an event-driven
+    scatter kernel of :mod:`eevact.sim.kernels` (work ∝ non-zero inputs). Which is faster
+    depends on the input's density and on the layer's shape (measured,
+    ``make bench-kernels``: the event-driven conv wins below about 1.5–3 % non-zero inputs
+    on the tiny graph's spiking layers, below 10–30 % on the 2-channel input frames, the
+    dense layers below about 12 %), so each operator times both on its own inputs and runs
+    the faster, trying the other every :data:`REPROBE_CALLS` calls. Both sums are exact
+    integers, so the choice changes no value, only the time."""
 
     def _init_events(self, kernel, taps: torch.Tensor, args: tuple, out_shape: tuple):
         self._kernel, self._args, self._out_shape = kernel, args, out_shape
         self._taps32 = taps.to(torch.float32).contiguous().numpy()
         self._taps64 = taps.to(torch.int64).contiguous().numpy()
-        self._sparse = True
+        self._seconds_per_element = {"events": None, "dense": None}
+        self._calls = 0
+        self.force: str | None = None  # "events" or "dense": no timing (tests)
 
-    def _event_sums(self, x: torch.Tensor, bound: int, as_float: bool) -> torch.Tensor | None:
-        """``apply(x)`` exactly (float32 when ``as_float`` and ``bound < 2**24``, else
-        int64), or None when the last call's input was too dense for the kernel."""
-        if not self._sparse or x.is_floating_point() or x.numel() == 0:
-            return None
-        as_float = as_float and bound < _FLOAT32_EXACT
-        out = torch.zeros((x.shape[0], *self._out_shape),
-                          dtype=torch.float32 if as_float else torch.int64)
-        nonzero = self._kernel(x.contiguous().numpy(), self._taps32 if as_float else self._taps64,
-                               *self._args, out.numpy())
-        self._sparse = nonzero <= EVENT_DENSITY_LIMIT * x.numel()
+    def _choose(self) -> str:
+        if self.force is not None:
+            return self.force
+        cost = self._seconds_per_element
+        for way in ("events", "dense"):
+            if cost[way] is None:
+                return way
+        best = min(cost, key=cost.get)
+        if self._calls % REPROBE_CALLS == 0:
+            return "dense" if best == "events" else "events"
+        return best
+
+    def _exact_sums(self, x: torch.Tensor, x_max: int, as_float: bool) -> torch.Tensor:
+        """``apply(x)`` exactly, as :func:`exact_linear` returns it (int64, or float32 when
+        ``as_float`` and float32 is exact), the faster way."""
+        if x.is_floating_point() or x.numel() == 0:
+            return exact_linear(x, self._apply, self.row_l1, x_max, as_float)
+        way = self._choose()
+        self._calls += 1
+        t0 = time.perf_counter()
+        if way == "dense":
+            out = exact_linear(x, self._apply, self.row_l1, x_max, as_float)
+        else:
+            as_float = as_float and self.row_l1 * x_max < _FLOAT32_EXACT
+            out = torch.zeros((x.shape[0], *self._out_shape),
+                              dtype=torch.float32 if as_float else torch.int64)
+            self._kernel(x.contiguous().numpy(), self._taps32 if as_float else self._taps64,
+                         *self._args, out.numpy())
+        seconds = (time.perf_counter() - t0) / x.numel()
+        previous = self._seconds_per_element[way]
+        self._seconds_per_element[way] = seconds if previous is None else (previous + seconds) / 2
         return out
 
 
@@ -392,9 +420,7 @@ class _ConvOp(_EventDriven):
         if x_max is None:
             x_max = int(x.abs().max()) if x.numel() else 0
         in_24_bits = self.row_l1 * x_max < (1 << (STATE_BITS - 1))
-        out = self._event_sums(x, self.row_l1 * x_max, as_float and in_24_bits)
-        if out is None:
-            out = exact_linear(x, self._apply, self.row_l1, x_max, as_float and in_24_bits)
+        out = self._exact_sums(x, x_max, as_float and in_24_bits)
         if in_24_bits:
             return out
         return wrap_signed(out, STATE_BITS)
@@ -457,13 +483,10 @@ class _DenseOp(_EventDriven):
         if not self.graded:
             x, x_max = (x != 0), 1
             if self.exp == 0 and self.row_l1 < (1 << 31):  # no shift, no int32 wrap possible
-                out = self._event_sums(x, self.row_l1, as_float)
-                return exact_linear(x, self._apply, self.row_l1, 1, as_float) if out is None else out
+                return self._exact_sums(x, 1, as_float)
         if x_max is None:
             x_max = int(x.abs().max()) if x.numel() else 0
-        acc = self._event_sums(x, self.row_l1 * x_max, False)
-        if acc is None:
-            acc = exact_linear(x, self._apply, self.row_l1, x_max)
+        acc = self._exact_sums(x, x_max, False)
         exp = self.exp
         if self.doubled:
             acc, exp = acc * 2, exp - 1

@@ -145,10 +145,10 @@ def test_scatter_dense_equals_the_matrix_product(kind):
 
 
 @pytest.mark.parametrize("density", [0.02, 0.6])
-def test_synapse_operators_give_the_same_integers_sparse_or_dense(density):
-    """The reference's Conv and Dense operators switch to their event-driven half while the
-    input is sparse (``EVENT_DENSITY_LIMIT``) and back when it is not: the output of a call
-    is the same integers either way, also across the switch."""
+def test_synapse_operators_give_the_same_integers_either_way(density):
+    """The reference's Conv and Dense operators time their dense and event-driven halves and
+    run the faster: a call gives the same integers whichever runs (forced here), and
+    unforced calls try both, then keep choosing one by its measured time."""
     import eevact.sim.reference as R
     from eevact.quantize.ir import Conv
     rng = np.random.default_rng(3)
@@ -156,12 +156,13 @@ def test_synapse_operators_give_the_same_integers_sparse_or_dense(density):
                           in_shape=(3, 8, 8), out_shape=(4, 4, 4)))
     dense = R._DenseOp(Dense(weight=rng.integers(-128, 128, (6, 20)), weight_exp=-2, num_message_bits=8))
     for op, shape in ((conv, (9, 3, 8, 8)), (dense, (9, 20))):
-        for call in range(3):  # the first call is always event-driven; the next follow the density
-            was_sparse = op._sparse
-            x = _inputs(rng, shape, density, "counts").to(torch.int64)
-            got = op.frames(x)
-            op._sparse = False
-            assert torch.equal(got, op.frames(x)), (type(op).__name__, call)
-            op._sparse = was_sparse
-            op.frames(x)
-        assert op._sparse == (density < R.EVENT_DENSITY_LIMIT)
+        x = _inputs(rng, shape, density, "counts").to(torch.int64)
+        results = {}
+        for way in ("events", "dense"):
+            op.force = way
+            results[way] = op.frames(x)
+        assert torch.equal(results["events"], results["dense"]), type(op).__name__
+        op.force = None
+        for _ in range(R.REPROBE_CALLS + 2):
+            assert torch.equal(op.frames(x), results["dense"])
+        assert all(v is not None and v > 0 for v in op._seconds_per_element.values())
