@@ -4,7 +4,7 @@ VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.stack-installed
 OUT     ?= out
 
-.PHONY: venv test demo bench bench-lava bench-variants bench-train clean
+.PHONY: venv test demo bench bench-lava bench-variants bench-kernels bench-train clean
 
 venv: $(STAMP)
 
@@ -22,15 +22,20 @@ test: venv
 demo: venv
 	$(VPY) -m eevact.demo --out $(OUT)/demo
 
-bench: bench-lava bench-variants bench-train
+bench: bench-lava bench-variants bench-kernels bench-train
 
 # reference vs Lava throughput and memory (about 10 minutes)
 bench-lava: venv
 	$(VPY) benchmarks/bench.py --out benchmarks/results
 
-# reference vs Lava and verify wall time for every variant of the model family (tiny)
+# reference vs Lava and verify wall time for every variant of the model family (tiny, each
+# trained 3 epochs first: about 20 minutes)
 bench-variants: venv
 	$(VPY) benchmarks/bench.py --variants --out benchmarks/results
+
+# the event-driven synapse kernels against the dense operators over input density (a minute)
+bench-kernels: venv
+	$(VPY) benchmarks/bench.py --kernels --out benchmarks/results
 
 # training throughput and per-variant cost of the float model family (a few minutes)
 bench-train: venv

@@ -1,11 +1,15 @@
 """``make bench``: throughput and peak memory of the integer reference, Lava and the float model.
 
-All backends run the same network (a preset, initialised with a fixed seed and quantized
-the way ``export-lava`` does) on the same input (one recording of the synthetic benchmark,
-repeated to fill a batch): the ``tiny`` preset on 32×32 frames (the demo's graph), and the
-``paper`` preset on 100×100 frames (the paper's graph, fewer steps: Lava is slow there). Each measurement runs in a fresh Python process so
-that its peak resident memory (``ru_maxrss``) is its own; Lava's simulator processes are
-children of that process and are reported separately (``RUSAGE_CHILDREN``).
+All backends run the same network (a preset, seeded, quantized the way ``export-lava``
+does) on the same input (one recording of the synthetic benchmark, repeated to fill a
+batch): the ``tiny`` preset on 32×32 frames (the demo's graph), trained for a few epochs,
+and the ``paper`` preset on 100×100 frames (the paper's graph, untrained and made active;
+fewer steps: Lava is slow there). The network must fire as a trained one does, since the
+reference's synapses are event-driven: the activity of every node on the benchmark input
+is measured first and written with the results, and a node that never fires stops the
+benchmark (:func:`prepare`, :func:`activity`). Each measurement runs in a fresh Python
+process so that its peak resident memory (``ru_maxrss``) is its own; Lava's simulator
+processes are children of that process and are reported separately (``RUSAGE_CHILDREN``).
 
 Expected before measuring (ENVIRONMENT.md): stock Lava about 5 steps/s on a 4-layer conv
 stack, batched torch about 1,000 steps/s for one recording; at batch 32 the reference should
@@ -47,42 +51,102 @@ VARIANTS = {
     "plif, ventral only": {"streams": ["ventral"]},
     "plif, dorsal only": {"streams": ["dorsal"]},
 }
+#: how each graph's network is made (:func:`prepare`)
+NETWORKS = {"tiny": "trained 3 epochs (300-ms crops, seed 0)",
+            "paper": "untrained, made active (bench.make_active)"}
 #: steps of the verify-style check in ``--variants``
 VERIFY_STEPS = 60
 
 
-def _setup(tmp: Path, preset: str, variant: str | None = None):
+#: the training that gives each ``tiny`` network a trained one's weights and activity
+#: (as tests/test_variants_lava.py does): 3 epochs of 300-ms crops of the benchmark, seeded
+TRAIN = {"epochs": 3, "crop_ms": 300}
+
+
+def make_active(model) -> None:
+    """Makes an untrained model fire in every layer (in place, deterministic): BN gain ×3 and
+    BN bias 0.85·θ in every conv layer (a membrane resting just below threshold), fusion
+    weights ×10 and bias 0.8·θ. For the ``paper`` graph, too large to train here."""
+    import torch
+    with torch.no_grad():
+        for layer in [model.common, *model.ventral, *model.dorsal]:
+            layer.bn.weight.mul_(3.0)
+            layer.bn.bias.fill_(0.85 * float(layer.neuron.theta))
+        model.fusion.linear.weight.mul_(10.0)
+        model.fusion.linear.bias.fill_(0.8 * float(model.fusion.threshold.max()))
+
+
+def prepare(tmp: Path, preset: str, variant: str | None = None) -> tuple[Path, Path]:
+    """``(model.pt, data)``: the benchmark data and the network every phase measures.
+
+    The event-driven synapses of the reference (and Lava's binary Dense) work in proportion
+    to the spikes, so the network must fire as a trained one does: ``tiny`` trains
+    (:data:`TRAIN`, seed 0) on the synthetic benchmark; ``paper`` is untrained, seeded and
+    made active by :func:`make_active`."""
     import torch
 
-    import eevact
-    from eevact.quantize.convert import quantize_model
-    from eevact.eventdata.dataset import EventDataset
+    from eevact.eventdata.dataset import read_meta
     from eevact.eventdata.events import Encoding
-    from eevact.train.network import TwoStreamNet, preset_config
     from eevact.eventdata.synth import generate
+    from eevact.train.network import TwoStreamNet, network_config, save_checkpoint
+    from eevact.train.training import train_model
 
     frame_size = GRAPHS[preset][0]
+    overrides = VARIANTS.get(variant or "plif", {})
+    if preset == "tiny":
+        data = generate(tmp / "data", seed=SEED, frame_size=frame_size)
+        model = train_model(data, preset=preset, out_dir=tmp / "run", seed=SEED, network=overrides,
+                            progress=False, log=lambda s: None, **TRAIN)
+        return model, data
     data = generate(tmp / "data", seed=SEED, n_subjects=2, test_subjects=1, repeats=1,
                     frame_size=frame_size)
-    meta = json.loads((data / "dataset.json").read_text())
-    encoding = Encoding.from_dict(meta["encoding"])
+    meta = read_meta(data)
     torch.manual_seed(SEED)
-    config = preset_config(preset).replace(n_classes=len(meta["class_names"]),
-                                           input_size=(frame_size, frame_size),
-                                           **VARIANTS.get(variant or "plif", {}))
+    config = network_config(preset, {**overrides, "n_classes": len(meta["class_names"]),
+                                     "input_size": [frame_size, frame_size]})
     model = TwoStreamNet(config).eval()
-    net, _ = quantize_model(model, class_names=meta["class_names"], encoding=encoding.to_dict(),
-                            dt_us=encoding.bin_us, provenance={"tool_version": eevact.__version__})
-    frames, _ = EventDataset(data, "test", encoding)[0]
-    return model, net, frames
+    make_active(model)
+    encoding = Encoding.from_dict(meta["encoding"])
+    path = save_checkpoint(tmp / "run" / "model.pt", model, config, meta["class_names"],
+                           encoding.to_dict(), {"seed": SEED, "activated": "bench.make_active"})
+    return path, data
 
 
-def _phase(preset: str, name: str, batch: int, variant: str | None = None) -> dict:
+def _setup(model_path: Path, data: Path):
+    """The float model, its integer network (quantized as ``export-lava`` does) and the
+    first test recording's frames."""
+    from eevact.eventdata.dataset import EventDataset
+    from eevact.eventdata.events import Encoding
+    from eevact.quantize.convert import quantize_checkpoint
+    from eevact.train.network import load_checkpoint
+
+    model, ckpt = load_checkpoint(model_path)
+    net, _ = quantize_checkpoint(model_path)
+    frames, _ = EventDataset(data, "test", Encoding.from_dict(ckpt["encoding"]))[0]
+    return model.eval(), net, frames
+
+
+def activity(model_path: Path, data: Path, steps: int) -> dict:
+    """Per node of the integer network, the fraction of (step, element) output values that
+    are non-zero on the benchmark input (the reference, one recording, ``steps`` steps),
+    and the spiking nodes that never fired: a benchmark on a silent network measures
+    nothing the event-driven synapses would do on a real one."""
+    from eevact.sim.reference import run_reference
+    from eevact.sim.verify import silent_nodes, trace_activity
+
+    _, net, frames = _setup(model_path, data)
+    trace = run_reference(net, frames[:steps].unsqueeze(1), record=True).trace
+    order = net.topological_order()
+    found = trace_activity(trace, order, inputs=[net.input_name])
+    rates = {n: float((d["s"] != 0).float().mean()) for n, d in trace.items() if "s" in d}
+    return {"nonzero_fraction": rates, "silent_nodes": silent_nodes(found)}
+
+
+def _phase(preset: str, name: str, batch: int, model_path: Path, data: Path) -> dict:
     """One measurement; runs inside its own process."""
     import torch
     torch.set_num_threads(2)
-    with tempfile.TemporaryDirectory() as tmp:
-        model, net, frames = _setup(Path(tmp), preset, variant)
+    model, net, frames = _setup(model_path, data)
     _, steps, lava_steps = GRAPHS[preset]
     if name == "verify":
         import eevact.deploy  # noqa: F401  (Python 3.11 shim before lava)
@@ -129,10 +193,9 @@ def _phase(preset: str, name: str, batch: int, variant: str | None = None) -> di
     return result
 
 
-def _run_phase(preset: str, name: str, batch: int, variant: str | None = None) -> dict:
-    cmd = [sys.executable, __file__, "--graph", preset, "--phase", name, "--batch", str(batch)]
-    if variant is not None:
-        cmd += ["--variant", variant]
+def _run_phase(preset: str, name: str, batch: int, model_path: Path, data: Path) -> dict:
+    cmd = [sys.executable, __file__, "--graph", preset, "--phase", name, "--batch", str(batch),
+           "--model", str(model_path), "--data", str(data)]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
     if done.returncode != 0:
         raise SystemExit(f"bench phase {preset}/{name} (batch {batch}) failed:\n{done.stderr[-4000:]}")
@@ -147,30 +210,41 @@ def main(argv=None) -> int:
     parser.add_argument("--graph", help=argparse.SUPPRESS)
     parser.add_argument("--phase", help=argparse.SUPPRESS)
     parser.add_argument("--batch", type=int, default=1, help=argparse.SUPPRESS)
-    parser.add_argument("--variant", help=argparse.SUPPRESS)
+    parser.add_argument("--model", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--data", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--kernels", action="store_true",
+                        help="the event-driven synapse kernels against the dense operators "
+                             "over input density (kernels.json)")
     parser.add_argument("--variants", action="store_true",
                         help="every variant of the model family at tiny size (variants.json)")
     args = parser.parse_args(argv)
     if args.phase:
-        print(json.dumps(_phase(args.graph, args.phase, args.batch, args.variant)))
+        print(json.dumps(_phase(args.graph, args.phase, args.batch, args.model, args.data)))
         return 0
     if args.variants:
         return _bench_variants(args.out)
+    if args.kernels:
+        return _bench_kernels(args.out)
 
     from eevact.atomic import write_text
     graphs = {}
     for preset in args.graphs:
         runs = {}
-        for name, batch in (("lava", 1), ("reference", 1), ("reference", 32), ("float", 1), ("float", 32)):
-            key = f"{name}_b{batch}"
-            print(f"bench: {preset} {key} ...", flush=True)
-            runs[key] = _run_phase(preset, name, batch)
-            print(f"bench: {preset} {key}: {runs[key]['sample_steps_per_s']:,.1f} sample·steps/s, "
-                  f"peak {runs[key]['peak_rss_mib']:.0f} MiB", flush=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            print(f"bench: {preset}: preparing the network ...", flush=True)
+            model_path, data = prepare(Path(tmp), preset)
+            active = _checked_activity(preset, model_path, data, GRAPHS[preset][1])
+            for name, batch in (("lava", 1), ("reference", 1), ("reference", 32), ("float", 1), ("float", 32)):
+                key = f"{name}_b{batch}"
+                print(f"bench: {preset} {key} ...", flush=True)
+                runs[key] = _run_phase(preset, name, batch, model_path, data)
+                print(f"bench: {preset} {key}: {runs[key]['sample_steps_per_s']:,.1f} sample·steps/s, "
+                      f"peak {runs[key]['peak_rss_mib']:.0f} MiB", flush=True)
         lava = runs["lava_b1"]["sample_steps_per_s"]
         graphs[preset] = {
             "network": f"{preset} preset, seed 0, {GRAPHS[preset][0]}x{GRAPHS[preset][0]} frames, "
-                       "quantized like export-lava",
+                       f"{NETWORKS[preset]}, quantized like export-lava",
+            "activity": active,
             "runs": runs,
             "reference_vs_lava": runs["reference_b32"]["sample_steps_per_s"] / lava,
             "reference_b1_vs_lava": runs["reference_b1"]["sample_steps_per_s"] / lava,
@@ -204,25 +278,38 @@ def _machine() -> dict:
             "cpu_count": __import__("os").cpu_count(), "platform": platform.platform()}
 
 
+def _checked_activity(what: str, model_path: Path, data: Path, steps: int) -> dict:
+    found = activity(model_path, data, steps)
+    if found["silent_nodes"]:
+        raise SystemExit(f"bench: {what}: nodes {', '.join(found['silent_nodes'])} never fire on the "
+                         f"benchmark input; a benchmark of a silent network measures nothing")
+    return found["nonzero_fraction"]
+
+
 def _bench_variants(out: Path) -> int:
     from eevact.atomic import write_text
     variants = {}
     for variant in VARIANTS:
         runs = {}
-        for name, batch in (("lava", 1), ("reference", 32), ("verify", 1)):
-            key = f"{name}_b{batch}"
-            print(f"bench: {variant} {key} ...", flush=True)
-            runs[key] = _run_phase("tiny", name, batch, variant)
+        with tempfile.TemporaryDirectory() as tmp:
+            print(f"bench: {variant}: training ...", flush=True)
+            model_path, data = prepare(Path(tmp), "tiny", variant)
+            active = _checked_activity(variant, model_path, data, GRAPHS["tiny"][1])
+            for name, batch in (("lava", 1), ("reference", 32), ("verify", 1)):
+                key = f"{name}_b{batch}"
+                print(f"bench: {variant} {key} ...", flush=True)
+                runs[key] = _run_phase("tiny", name, batch, model_path, data)
         ratio = runs["reference_b32"]["sample_steps_per_s"] / runs["lava_b1"]["sample_steps_per_s"]
-        variants[variant] = {"config": VARIANTS[variant], "runs": runs, "reference_vs_lava": ratio,
+        variants[variant] = {"config": VARIANTS[variant], "activity": active, "runs": runs,
+                             "reference_vs_lava": ratio,
                              "verify_wall_s": runs["verify_b1"]["wall_s"],
                              "verify_bit_exact": runs["verify_b1"]["bit_exact"]}
         print(f"bench: {variant}: reference {runs['reference_b32']['sample_steps_per_s']:,.0f}, "
               f"Lava {runs['lava_b1']['sample_steps_per_s']:.1f} sample·steps/s -> {ratio:,.0f}x; "
               f"verify {VERIFY_STEPS} steps {runs['verify_b1']['wall_s']:.1f} s "
               f"({'bit-exact' if runs['verify_b1']['bit_exact'] else 'MISMATCH'})", flush=True)
-    result = {"name": "variants", "network": "tiny preset per variant, seed 0, 32x32 frames, "
-                                             "quantized like export-lava (untrained)",
+    result = {"name": "variants", "network": f"tiny preset per variant, seed 0, 32x32 frames, "
+                                             f"{NETWORKS['tiny']}, quantized like export-lava",
               "input": "synthetic benchmark recording (seed 0), 2 ms bins",
               "verify_steps": VERIFY_STEPS, "variants": variants,
               "min_reference_vs_lava": min(v["reference_vs_lava"] for v in variants.values()),
@@ -232,6 +319,70 @@ def _bench_variants(out: Path) -> int:
     write_text(path, json.dumps(result, indent=2) + "\n")
     print(f"bench: results -> {path}")
     return 0 if all(v["verify_bit_exact"] for v in variants.values()) else 1
+
+
+#: the tiny graph's synapses at batch 32 × 16 steps: (name, in (C, H, W) or (in,), out
+#: channels, stride); 3×3 kernels, padding 1
+KERNEL_SHAPES = [("common.conv", (2, 32, 32), 8, 2), ("ventral.0.conv", (8, 16, 16), 16, 2),
+                 ("dorsal.1.conv", (8, 8, 8), 12, 1), ("fusion.dense", (176,), 64, None)]
+KERNEL_DENSITIES = [0.003, 0.01, 0.03, 0.1, 0.15, 0.2, 0.3]
+
+
+def _bench_kernels(out: Path) -> int:
+    """Per synapse shape and input density: the dense operator (float32 conv2d / matmul of
+    the bool input, as the reference ran it before) against the event-driven scatter kernel
+    (:mod:`eevact.sim.kernels`), ms per call, the same integers checked. The density where
+    the two cross sets ``eevact.sim.reference.EVENT_DENSITY_LIMIT``."""
+    import numpy as np
+    import torch
+    import torch.nn.functional as F
+
+    from eevact.atomic import write_text
+    from eevact.sim.kernels import scatter_conv, scatter_dense
+    torch.set_num_threads(2)
+    rng = np.random.default_rng(SEED)
+
+    def ms(call):
+        call()
+        t0, repeats = time.perf_counter(), 0
+        while time.perf_counter() - t0 < 0.5 or repeats < 3:
+            call()
+            repeats += 1
+        return 1e3 * (time.perf_counter() - t0) / repeats
+
+    rows = []
+    for name, shape, co, stride in KERNEL_SHAPES:
+        for density in KERNEL_DENSITIES:
+            x = torch.from_numpy(rng.random((32 * 16, *shape)) < density)
+            if stride is None:
+                w = torch.from_numpy(rng.integers(-127, 128, (co, shape[0]))).float()
+                dense = lambda: x.float() @ w.t()  # noqa: E731
+                wt, result = w.t().contiguous().numpy(), np.zeros((x.shape[0], co), np.float32)
+
+                def events():
+                    result.fill(0)
+                    scatter_dense(x.numpy(), wt, result)
+            else:
+                w = torch.from_numpy(rng.integers(-127, 128, (co, shape[0], 3, 3))).float()
+                dense = lambda: F.conv2d(x.float(), w, stride=stride, padding=1)  # noqa: E731
+                taps = w.permute(1, 2, 3, 0).contiguous().numpy()
+                result = np.zeros(tuple(dense().shape), np.float32)
+
+                def events():
+                    result.fill(0)
+                    scatter_conv(x.numpy(), taps, stride, stride, 1, 1, result)
+            events()
+            assert np.array_equal(result, dense().numpy()), (name, density)
+            rows.append({"synapse": name, "density": density, "dense_ms": ms(dense),
+                         "event_ms": ms(events)})
+            print(f"bench: {name} density {density:.3f}: dense {rows[-1]['dense_ms']:.2f} ms, "
+                  f"event-driven {rows[-1]['event_ms']:.2f} ms", flush=True)
+    result = {"name": "kernels", "batch": "32 recordings x 16 steps per call", "rows": rows,
+              "machine": _machine(), "command": "python benchmarks/bench.py --kernels"}
+    path = out / "kernels.json"
+    write_text(path, json.dumps(result, indent=2) + "\n")
+    print(f"bench: results -> {path}")
+    return 0
 
 
 if __name__ == "__main__":

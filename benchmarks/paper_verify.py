@@ -2,8 +2,8 @@
 classes) of a variant, one synthetic recording, Lava against the recording reference,
 every value of every node compared, with the activity of every node.
 
-The network is untrained (seeded) and made active the way the test fixture does it (BN
-gain ×3 and BN bias 0.85·θ in every conv layer, fusion weights ×10 and bias 0.8·θ), so that the deepest
+The network is untrained (seeded) and made active by ``bench.make_active`` (BN gain ×3 and
+BN bias 0.85·θ in every conv layer, fusion weights ×10 and bias 0.8·θ), so that the deepest
 layer fires within the run. Lava's CPU simulator runs this graph at about 1.5 steps/s, so
 the run is short: ``--steps`` (default 40) covers the pipeline latency (7 steps) and
 enough integration for the deepest conv layers to fire. Writes
@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench import VARIANTS  # noqa: E402
+from bench import VARIANTS, make_active  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -54,12 +54,7 @@ def main(argv=None) -> int:
     config = network_config("paper", {**VARIANTS[args.variant], "n_classes": len(meta["class_names"]),
                                       "input_size": [100, 100]})
     model = TwoStreamNet(config).eval()
-    with torch.no_grad():
-        for layer in [model.common, *model.ventral, *model.dorsal]:
-            layer.bn.weight.mul_(3.0)
-            layer.bn.bias.fill_(0.85 * float(layer.neuron.theta))
-        model.fusion.linear.weight.mul_(10.0)
-        model.fusion.linear.bias.fill_(0.8 * float(model.fusion.threshold.max()))
+    make_active(model)
     net, _ = quantize_model(model, class_names=meta["class_names"], encoding=encoding.to_dict(),
                             dt_us=encoding.bin_us, provenance={"tool_version": eevact.__version__})
     x = frames[:args.steps].to(torch.int64)
