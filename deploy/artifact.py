@@ -20,7 +20,9 @@ problem; a round trip is exact (node and edge order, int64 arrays, ints, tuples)
 Version 1 files (eevact before recurrent edges) still load: they have no
 ``/recurrent_edges``, and a node field added since (e.g. ``LIReadout.early_on``) takes the
 value that reproduces version 1's behaviour, its dataclass default (``early_on = 1``,
-the initial states 0).
+the initial states 0). An initial state (role ``"initial"``, e.g. ``EGU.c_init``) absent
+from a version 2 file is 0 too: such a file was written before the field existed, when
+that state started at 0.
 """
 from __future__ import annotations
 
@@ -132,9 +134,14 @@ def _read_node(g: h5py.Group, name: str, version: int):
     defaults = {f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()
                 for f in dataclasses.fields(NODE_TYPES[type_name])
                 if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
+    initial = {k for k, m in ir.parameter_fields(NODE_TYPES[type_name]).items()
+               if m["role"] == "initial"}
     for key, kind in _kinds(type_name).items():
-        if version == 1 and key in defaults and key not in g and key not in g.attrs:
-            values[key] = defaults[key]  # a field added after version 1
+        if (version == 1 or key in initial) and key in defaults and key not in g \
+                and key not in g.attrs:
+            # a field added after version 1, or an initial state added within version 2
+            # (a file written before it started that state at 0, its default)
+            values[key] = defaults[key]
         elif kind == "array":
             if key not in g or not isinstance(g[key], h5py.Dataset):
                 raise KeyError(f"{where} lacks dataset {key!r}")

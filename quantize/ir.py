@@ -67,7 +67,8 @@ def param(role: str, lo: int, hi: int, per: str = "scalar", default=None, zero_a
     ``"scalar"`` (a Python int), ``"channel"`` (a scalar, one value per channel ``(C,)`` of a
     ``(C, H, W)`` layer, or one per neuron), ``"unit"`` (exactly one per unit, ``(n,)``),
     ``"table"`` (a 1-D table), ``"any"`` (a weight tensor; its shape is the node's own check).
-    Role ``"initial"``: a state's value before the first step (not a stored parameter)."""
+    Role ``"initial"``: a state's value before the first step (not a stored parameter); an
+    initial ``"unit"`` field may also be a scalar (its zero default: every unit starts there)."""
     if role not in ROLES:
         raise ValueError(f"unknown parameter role {role!r}")
     meta = {"role": role, "lo": int(lo), "hi": int(hi), "per": per}
@@ -129,7 +130,8 @@ class NodeBase:
             per = meta["per"]
             if per == "scalar" and arr.ndim != 0:
                 raise ValueError(f"node {name!r}: {key} must be a scalar, has shape {arr.shape}")
-            if per == "unit" and arr.shape != (self.n_units(),):
+            if per == "unit" and arr.shape != (self.n_units(),) and \
+                    not (meta["role"] == "initial" and arr.ndim == 0):
                 raise ValueError(f"node {name!r}: {key} has shape {arr.shape}, expected "
                                  f"({self.n_units()},)")
             if per == "table" and (arr.ndim != 1 or arr.size < 2):
@@ -324,7 +326,10 @@ class ADLIF(NodeBase):
     ``bias`` signed 24-bit in state units, ``vth`` 17-bit (compared as ``vth << 6``, as
     Lava's LIF). ``same_step``: 0 for the paper's order (``c = v[t−1]``), 1 for the adLIF
     authors' (``c = v̂[t]``). Per-channel parameters are ``(C,)`` for a ``(C, H, W)`` layer
-    or one per neuron. Outputs binary spikes ``s``.
+    or one per neuron. Outputs binary spikes ``s``. ``v_init``, ``w_init``: ``v`` and ``w``
+    before the first step (0, or one per channel or neuron; 24-bit): the quantizer uses them
+    to cancel the bias the layer integrates while its first input is still in the pipeline
+    (``docs/design.md``, "Start-up").
     """
     shape: tuple[int, ...]
     dv: np.ndarray = param("decay", *unsigned(DECAY_BITS), per="channel")
@@ -334,6 +339,8 @@ class ADLIF(NodeBase):
     bias: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="channel")
     vth: int = param("threshold", *unsigned(VTH_BITS))
     same_step: int = param("config", 0, 1, default=0)
+    v_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="channel", zero_array=True)
+    w_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="channel", zero_array=True)
     TRACE: ClassVar = ("v", "w", "s")
     EVENTS: ClassVar = "s"
 
@@ -375,7 +382,9 @@ class EGU(NodeBase):
     ``c_int ≈ scale·c``. ``bias_u`` (gate units), ``bias_z`` (state units), ``vth``
     (``rint(ϑ·scale)``, in [0, 2²³−1]): one per unit. ``event_shift`` narrows the payload
     so that the next graded Dense cannot overflow Lava's int32 accumulator; the state keeps
-    full precision (the reset subtracts ``e``, not the payload).
+    full precision (the reset subtracts ``e``, not the payload). ``c_init``: ``c`` before the
+    first step (0, or one per unit; 24-bit; ``e`` starts at 0), set by the quantizer to cancel
+    the pipeline's start-up (``docs/design.md``, "Start-up").
     """
     n: int
     gate_lo: int = param("table", -(1 << 31), (1 << 31) - 1)
@@ -385,6 +394,7 @@ class EGU(NodeBase):
     bias_z: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="unit")
     vth: np.ndarray = param("threshold", 0, STATE_MAX, per="unit")
     event_shift: int = param("exponent", 0, 23, default=0)
+    c_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="unit", zero_array=True)
     TRACE: ClassVar = ("c", "e", "s")
     EVENTS: ClassVar = "s"
 
@@ -414,7 +424,9 @@ class EGRU(NodeBase):
 
     the integer form of the EGRU with the EvNN reset (``c = ĉ − ϑ·o``). ``a_*``, ``h_*`` and
     the biases are in their gate's pre-activation units; ``bias_hz`` is the recurrent
-    candidate bias, which the reset gate multiplies. ``vth = rint(ϑ·scale)``.
+    candidate bias, which the reset gate multiplies. ``vth = rint(ϑ·scale)``. ``c_init``:
+    ``c`` before the first step (0, or one per unit; 24-bit), set by the quantizer to cancel
+    the pipeline's start-up (``docs/design.md``, "Start-up").
     """
     n: int
     gate_lo: int = param("table", -(1 << 31), (1 << 31) - 1)
@@ -429,6 +441,7 @@ class EGRU(NodeBase):
     bias_hz: np.ndarray = param("bias", -STATE_MAX, STATE_MAX, per="unit")
     vth: np.ndarray = param("threshold", 0, STATE_MAX, per="unit")
     event_shift: int = param("exponent", 0, 23, default=0)
+    c_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="unit", zero_array=True)
     TRACE: ClassVar = ("c", "e", "s")
     EVENTS: ClassVar = "s"
     RECURRENT_INPUT: ClassVar = True

@@ -145,11 +145,32 @@ def _random_params(rng, n: int) -> dict:
                 bias=rng.integers(-3000, 8000, size=n))
 
 
+def _random_start(rng, n: int) -> dict:
+    """Non-zero initial states ``v_init``, ``w_init`` (per neuron or per channel)."""
+    return dict(v_init=rng.integers(-20000, 20000, size=n), w_init=rng.integers(-3000, 3000, size=n))
+
+
 def _check_lava_against_reference(net: IntNetwork, frames: np.ndarray, neuron: str):
     lava = run_lava(net, frames)
     ref = run_reference(net, torch.as_tensor(frames)[:, None], record=True)
     result = compare_traces(ref.trace, lava.trace, order=net.topological_order())
     assert result["bit_exact"], result["first_divergence"]
+    # both started at (v_init, w_init): step 0 (a = 0, the synapse delays) is the numpy
+    # twin's step from there, which differs from its step from 0
+    node = net.nodes[neuron]
+    shape = tuple(node.shape)
+
+    def full(x):
+        x = np.asarray(x, dtype=np.int64)
+        return np.broadcast_to(x.reshape(-1, *([1] * (len(shape) - 1))) if x.ndim else x, shape)
+
+    params = [full(getattr(node, k)) for k in ("dv", "dw", "ka", "kb", "bias")]
+    args = (*params, np.array([node.vth]), np.array([node.same_step]))
+    _, v0, w0 = np_adlif.adlif_step(np.zeros(shape), full(node.v_init), full(node.w_init), *args)
+    _, v_zero, _ = np_adlif.adlif_step(np.zeros(shape), np.zeros(shape), np.zeros(shape), *args)
+    assert lava.trace[neuron]["v"][0, 0].tolist() == v0.tolist()
+    assert lava.trace[neuron]["w"][0, 0].tolist() == w0.tolist()
+    assert (v0 != v_zero).any()
     assert result["per_node"][neuron]["values_compared"] == 3 * frames.shape[0] * \
         math.prod(net.nodes[neuron].shape)
     s, v, w = (ref.trace[neuron][k][:, 0] for k in ("s", "v", "w"))
@@ -165,7 +186,8 @@ def test_dense_adlif_on_lava_matches_the_reference(same_step):
     n = 8
     nodes = {"input": Input((1, 1, 6), max_count=3), "flat": Flatten((1, 1, 6)),
              "dense": Dense(rng.integers(-128, 128, size=(n, 6)), weight_exp=0, num_message_bits=2),
-             "adlif": ADLIF(shape=(n,), vth=40, same_step=same_step, **_random_params(rng, n)),
+             "adlif": ADLIF(shape=(n,), vth=40, same_step=same_step, **_random_params(rng, n),
+                            **_random_start(rng, n)),
              **_readout(n, rng)}
     frames = rng.integers(0, 4, size=(40, 1, 1, 6))
     s, v, w = _check_lava_against_reference(_net(nodes), frames, "adlif")
@@ -179,7 +201,8 @@ def test_conv_adlif_per_channel_on_lava_matches_the_reference(same_step):
     nodes = {"input": Input((2, 4, 5), max_count=3),
              "conv": Conv(rng.integers(-128, 128, size=(C, 2, 3, 3)), stride=(1, 1),
                           padding=(1, 1), in_shape=(2, 4, 5), out_shape=(C, 4, 5)),
-             "adlif": ADLIF(shape=(C, 4, 5), vth=60, same_step=same_step, **_random_params(rng, C)),
+             "adlif": ADLIF(shape=(C, 4, 5), vth=60, same_step=same_step, **_random_params(rng, C),
+                            **_random_start(rng, C)),
              "flat": Flatten((C, 4, 5)), **_readout(C * 20, rng)}
     frames = rng.integers(0, 4, size=(30, 2, 4, 5))
     s, v, w = _check_lava_against_reference(_net(nodes), frames, "adlif")

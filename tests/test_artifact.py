@@ -63,15 +63,17 @@ def gated_network() -> IntNetwork:
         "input": Input((2, 2, 2), max_count=3), "flat": Flatten((2, 2, 2)),
         "d1": Dense(w(4, 8), num_message_bits=2),
         "adlif": ADLIF((4,), dv=np.array([100, 200, 300, 400]), dw=np.array(50), ka=np.array([-7, 0, 9, 1000]),
-                       kb=np.array([5, 6, 7, 8]), bias=np.array([0, -1, 2, 3]), vth=77, same_step=1),
+                       kb=np.array([5, 6, 7, 8]), bias=np.array([0, -1, 2, 3]), vth=77, same_step=1,
+                       v_init=np.array([-9, 0, 9, 99]), w_init=np.array(-4)),
         "d2": Dense(w(6, 4)),
         "egu": EGU(3, gate_lo=-512, gate_shift=7, gate_table=table, bias_u=np.array([1, 2, 3]),
-                   bias_z=np.array([-1, 0, 1]), vth=np.array([10, 20, 30]), event_shift=2),
+                   bias_z=np.array([-1, 0, 1]), vth=np.array([10, 20, 30]), event_shift=2,
+                   c_init=np.array([-300, 0, 5])),
         "d3": Dense(w(6, 3), weight_exp=-3, num_message_bits=16),
         "egru": EGRU(2, gate_lo=-512, gate_shift=7, gate_table=table, tanh_lo=-256, tanh_shift=6,
                      tanh_table=np.linspace(-4096, 4096, 9).astype(np.int64), bias_u=np.array([1, 2]),
                      bias_r=np.array([3, 4]), bias_z=np.array([5, 6]), bias_hz=np.array([7, 8]),
-                     vth=np.array([900, 1000]), event_shift=1),
+                     vth=np.array([900, 1000]), event_shift=1, c_init=np.array([-70, 8])),
         "rec": Dense(w(6, 2), weight_exp=-4, num_message_bits=16),
         "d4": Dense(w(2, 2), num_message_bits=16),
         "readout": LIReadout(2, np.array([10, 20]), np.array([0, 0]), 5, 6, early_on=0, mean_on=1),
@@ -92,8 +94,26 @@ def test_gated_node_types_and_a_recurrent_edge_round_trip(tmp_path):
     assert net.latency()["egru"] == 3 and net.latency()["rec"] == 4
 
 
+def test_initial_states_missing_from_a_version_2_file_read_as_zero(tmp_path):
+    """A version 2 file written before an initial state existed (no ``c_init``, ``v_init``,
+    ``w_init``) meant that state to start at 0; any other missing field is still an error."""
+    path = write_artifact(tmp_path / "gated.h5", gated_network(), report=None)
+    with h5py.File(path, "a") as f:
+        for key in ("egu/c_init", "egru/c_init", "adlif/v_init", "adlif/w_init"):
+            del f["nodes/" + key]
+    back = read_artifact(path)
+    for name, key in (("egu", "c_init"), ("egru", "c_init"), ("adlif", "v_init"), ("adlif", "w_init")):
+        assert np.asarray(getattr(back.nodes[name], key)).tolist() == 0, (name, key)
+    with h5py.File(path, "a") as f:
+        del f["nodes/egu/bias_z"]
+    with pytest.raises(InputError, match="'egu' lacks dataset 'bias_z'"):
+        read_artifact(path)
+
+
 @pytest.mark.parametrize("change, message", [
     (lambda n: n.recurrent_edges.append(("d4", "readout")), "takes no recurrent input"),
+    (lambda n: setattr(n.nodes["egu"], "c_init", np.array([1, 2])), "c_init has shape"),
+    (lambda n: setattr(n.nodes["adlif"], "w_init", np.array([2 ** 23, 0, 0, 0])), "w_init outside"),
     (lambda n: n.recurrent_edges.__setitem__(0, ("adlif", "egru")), "must start at a synapse"),
     (lambda n: n.recurrent_edges.__setitem__(0, ("d2", "egru")), "closes no cycle"),
     (lambda n: n.edges.append(("rec", "egru")), "cycle in its forward edges"),

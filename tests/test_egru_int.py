@@ -103,6 +103,8 @@ def random_egru_network(seed: int, n: int = 5, n_in: int = 8, hidden: int = 10):
         "d3": Dense(w_out, weight_exp=-10, num_message_bits=17 - es),
         "readout": LIReadout(3, np.array([100, 200, 300]), np.zeros(3, dtype=np.int64), 5, 6),
     }
+    # a non-zero start (its own generator: the draws above stay those the checks were made for)
+    nodes["egru"].c_init = np.random.default_rng(1000 + seed).integers(-S // 2, S // 2, n)
     chain = ["input", "flat", "d1", "lif", "d2", "egru", "d3", "readout"]
     net = IntNetwork(nodes=nodes, edges=list(zip(chain, chain[1:])) + [("egru", "rec")],
                      dt_us=1000, class_names=["a", "b", "c"], recurrent_edges=[("rec", "egru")])
@@ -142,6 +144,15 @@ def test_egru_network_lava_matches_reference(seed):
     assert result["bit_exact"], result["first_divergence"]
     assert result["per_node"]["egru"]["values_compared"] == 3 * T * n
     assert result["per_node"]["rec"]["values_compared"] == T * 3 * n
+    # both started at c_init: step 0 (a = h = 0: the synapses delay) is the numpy twin's step
+    # from there, which differs from its step from 0
+    args = (egru.gate_lo, egru.gate_shift, egru.gate_table, egru.tanh_lo, egru.tanh_shift,
+            egru.tanh_table, egru.bias_u, egru.bias_r, egru.bias_z, egru.bias_hz, egru.vth,
+            egru.event_shift)
+    zero = np.zeros(3 * n, np.int64)
+    _, c0, _ = np_egru_step(zero, zero, egru.c_init, *args)
+    assert lava.trace["egru"]["c"][0, 0].tolist() == c0.tolist()
+    assert (c0 != np_egru_step(zero, zero, np.zeros(n, np.int64), *args)[1]).any()
 
 
 def test_quantize_tiny_egru_model():

@@ -147,6 +147,8 @@ def random_egu_network(seed: int, n: int = 6, n_in: int = 8, hidden: int = 10):
         "d3": Dense(w_out, weight_exp=-12, num_message_bits=23 - es),
         "readout": LIReadout(3, np.array([100, 200, 300]), np.zeros(3, dtype=np.int64), 5, 6),
     }
+    # a non-zero start (its own generator: the draws above stay those the checks were made for)
+    nodes["egu"].c_init = np.random.default_rng(1000 + seed).integers(-50000, 50000, n)
     names = list(nodes)
     net = IntNetwork(nodes=nodes, edges=list(zip(names, names[1:])), dt_us=1000,
                      class_names=["a", "b", "c"])
@@ -185,6 +187,14 @@ def test_egu_network_lava_matches_reference(seed):
     result = compare_traces(ref.trace, lava.trace, net.topological_order())
     assert result["bit_exact"], result["first_divergence"]
     assert result["per_node"]["egu"]["values_compared"] == 3 * T * egu.n
+    # both started at c_init: step 0 (a = 0, the synapse delays) is the numpy twin's step
+    # from (c_init, e = 0), which differs from its step from 0
+    args = (egu.gate_lo, egu.gate_shift, egu.gate_table, egu.bias_u, egu.bias_z, egu.vth,
+            egu.event_shift)
+    zero = np.zeros(egu.n, np.int64)
+    _, c0, _ = np_egu_step(np.zeros(2 * egu.n, np.int64), egu.c_init, zero, *args)
+    assert lava.trace["egu"]["c"][0, 0].tolist() == c0.tolist()
+    assert (c0 != np_egu_step(np.zeros(2 * egu.n, np.int64), zero, zero, *args)[1]).any()
 
 
 # --- the quantizer --------------------------------------------------------------------------

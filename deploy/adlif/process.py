@@ -16,7 +16,8 @@ Ports and variables (all integers, ``shape`` in Lava's layout: ``(W, H, C)`` beh
 
 * ``a_in``: InPort ``shape``, synaptic input (signed, an int32 port value).
 * ``s_out``: OutPort ``shape``, binary spikes sent every step.
-* ``v``, ``w``: ``shape``, signed 24-bit membrane (after its reset) and adaptation.
+* ``v``, ``w``: ``shape``, signed 24-bit membrane (after its reset) and adaptation; they
+  start at ``v_init``, ``w_init`` (the IR's fields of those names).
 * ``dv``, ``dw``: ``shape``, unsigned 12-bit decays (units of 2⁻¹²).
 * ``ka``: ``shape``, signed 12-bit coupling (units of 2⁻¹⁵). ``kb``, ``bias``: ``shape``,
   signed 24-bit, in state units.
@@ -40,7 +41,8 @@ class ADLIF(AbstractProcess):
     shape: the layer's shape (Lava layout).
     dv, dw, ka, kb, bias: one value per neuron, or a scalar.
     vth, same_step: scalars.
-    v, w: initial states (default 0).
+    v_init, w_init: the states ``v``, ``w`` before the first step (default 0; per neuron or
+    a scalar).
     """
 
     def __init__(self, *,
@@ -52,14 +54,14 @@ class ADLIF(AbstractProcess):
                  bias: ty.Union[int, np.ndarray],
                  vth: int,
                  same_step: int = 0,
-                 v: ty.Union[int, np.ndarray] = 0,
-                 w: ty.Union[int, np.ndarray] = 0,
+                 v_init: ty.Union[int, np.ndarray] = 0,
+                 w_init: ty.Union[int, np.ndarray] = 0,
                  name: ty.Optional[str] = None,
                  log_config: ty.Optional[LogConfig] = None) -> None:
         shape = tuple(int(n) for n in shape)
         per_neuron = {k: np.broadcast_to(np.asarray(x, dtype=np.int64), shape).copy()
                       for k, x in (("dv", dv), ("dw", dw), ("ka", ka), ("kb", kb),
-                                   ("bias", bias), ("v", v), ("w", w))}
+                                   ("bias", bias), ("v", v_init), ("w", w_init))}
         super().__init__(shape=shape, name=name, log_config=log_config)
         self.a_in = InPort(shape=shape)
         self.s_out = OutPort(shape=shape)

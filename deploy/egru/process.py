@@ -6,7 +6,8 @@
   ``s_out``; Lava's Dense sends last step's result first, so ``r_in`` at step t carries
   ``R·s[t−1]`` (zero at the first step) and the cycle cannot deadlock.
 * ``s_out``: OutPort ``(n,)``, payloads ``e >> event_shift`` every step.
-* ``c`` ``(n,)`` state (after the reset), ``e`` ``(n,)`` this step's event, state units.
+* ``c`` ``(n,)`` state (after the reset), starting at ``c_init`` (the IR field; a scalar is
+  broadcast); ``e`` ``(n,)`` this step's event, state units, starting at 0.
 * ``gate_*`` / ``tanh_*``: the piecewise-linear sigmoid ([0, 4096]) and tanh (state units);
   ``bias_u``, ``bias_r``, ``bias_z``, ``bias_hz``, ``vth``: ``(n,)``; ``event_shift`` ``(1,)``.
 """
@@ -28,7 +29,8 @@ class EGRU(AbstractProcess):
 
     def __init__(self, *, shape: tuple[int], gate_lo: int, gate_shift: int, gate_table,
                  tanh_lo: int, tanh_shift: int, tanh_table, bias_u, bias_r, bias_z, bias_hz,
-                 vth, event_shift: int = 0, name: ty.Optional[str] = None,
+                 vth, event_shift: int = 0, c_init: ty.Union[int, np.ndarray] = 0,
+                 name: ty.Optional[str] = None,
                  log_config: ty.Optional[LogConfig] = None) -> None:
         shape = tuple(int(n) for n in shape)
         if len(shape) != 1:
@@ -41,7 +43,8 @@ class EGRU(AbstractProcess):
         self.a_in = InPort(shape=(3 * n,))
         self.r_in = InPort(shape=(3 * n,))
         self.s_out = OutPort(shape=shape)
-        self.c = Var(shape=shape, init=np.zeros(shape, dtype=np.int64))
+        self.c = Var(shape=shape, init=np.broadcast_to(np.asarray(c_init, dtype=np.int64),
+                                                       shape).copy())
         self.e = Var(shape=shape, init=np.zeros(shape, dtype=np.int64))
         for key in SCALARS:
             setattr(self, key, Var(shape=(1,), init=np.array([int(given[key])], dtype=np.int64)))

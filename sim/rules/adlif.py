@@ -51,6 +51,18 @@ class ADLIFState:
         z = torch.zeros((batch, *shape), dtype=torch.int64)
         return cls(z, z.clone())
 
+    @classmethod
+    def initial(cls, node: ADLIF, batch: int) -> "ADLIFState":
+        """``v = v_init``, ``w = w_init`` (scalar, per channel or per neuron) for every
+        recording: the states before the first step."""
+        shape = tuple(int(d) for d in node.shape)
+
+        def start(value, what):
+            value = _per_neuron(_as_long(value), shape, f"ADLIF {what}")
+            return torch.broadcast_to(value, (batch, *shape)).clone()
+
+        return cls(start(node.v_init, "v_init"), start(node.w_init, "w_init"))
+
 
 @dataclass(frozen=True)
 class ADLIFConstants:
@@ -142,5 +154,5 @@ def _prepare(program, name, node) -> ADLIFConstants:
 
 register_rule(ADLIF, NeuronRule(
     prepare=_prepare,
-    zeros=lambda node, batch: ADLIFState.zeros(batch, tuple(int(d) for d in node.shape)),
+    zeros=lambda node, batch: ADLIFState.initial(node, batch),
     run=_run, output_bound=1, binary_output=True))

@@ -14,7 +14,8 @@ and ``tanh`` piecewise-linear (:data:`~eevact.quantize.ir.PWL_RULE`)::
 ``h`` is computed inside the time loop exactly as the recurrent Dense computes it
 (``_DenseOp.frames`` of the previous step's payloads ``e >> event_shift``: int32 product,
 mixed-sign doubling, floor shift, int32 port), so the Dense node, run afterwards on the
-recorded payloads, reports the same ``h`` at every step. int64 throughout.
+recorded payloads, reports the same ``h`` at every step. int64 throughout. The state
+``(c, e)`` starts at ``(c_init, 0)``.
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ import torch
 
 from eevact.quantize.ir import EGRU, GATE_ONE, GATE_SHIFT, STATE_MAX
 from eevact.sim.reference import NeuronRule, _as_long, register_rule
+from eevact.sim.rules.egu import initial_state
 from eevact.sim.rules.pwl import pwl
 
 HALF = 1 << (GATE_SHIFT - 1)
@@ -53,13 +55,20 @@ class EGRUConstants:
                    vec(p.bias_r), vec(p.bias_z), vec(p.bias_hz), vec(p.vth), int(p.event_shift))
 
 
-def egru_step(a: torch.Tensor, h: torch.Tensor, c: torch.Tensor, k: EGRUConstants):
-    """One EGRU step: ``a``, ``h`` ``(B, 3n)``, state ``c`` ``(B, n)`` int64 → ``(s, c', e')``."""
+def gate_and_candidate(a: torch.Tensor, h: torch.Tensor, k: EGRUConstants
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(g_u, z)`` from ``a``, ``h`` ``(B, 3n)``: the update gate ∈ [0, 4096] and the
+    candidate (state units, through the reset gate and the tanh), int64 ``(B, n)`` each."""
     n = k.n
     g_u = pwl(a[:, :n] + h[:, :n] + k.bias_u, k.gate_lo, k.gate_shift, k.gate_table)
     g_r = pwl(a[:, n:2 * n] + h[:, n:2 * n] + k.bias_r, k.gate_lo, k.gate_shift, k.gate_table)
     reset = (g_r * (h[:, 2 * n:] + k.bias_hz) + HALF) >> GATE_SHIFT
-    z = pwl(a[:, 2 * n:] + k.bias_z + reset, k.tanh_lo, k.tanh_shift, k.tanh_table)
+    return g_u, pwl(a[:, 2 * n:] + k.bias_z + reset, k.tanh_lo, k.tanh_shift, k.tanh_table)
+
+
+def egru_step(a: torch.Tensor, h: torch.Tensor, c: torch.Tensor, k: EGRUConstants):
+    """One EGRU step: ``a``, ``h`` ``(B, 3n)``, state ``c`` ``(B, n)`` int64 → ``(s, c', e')``."""
+    g_u, z = gate_and_candidate(a, h, k)
     c_hat = ((g_u * c + (GATE_ONE - g_u) * z + HALF) >> GATE_SHIFT).clamp_(-STATE_MAX, STATE_MAX)
     fired = c_hat >= k.vth
     e = torch.where(fired, c_hat, torch.zeros_like(c_hat))
@@ -99,11 +108,6 @@ def _run(program, name, node, a, state, consts, record, recurrent):
     return s, {"c": c_all, "e": e_all, "s": s}, (c.reshape(batch, n), e.clone())
 
 
-def _zeros(node, batch):
-    z = torch.zeros((batch, int(node.n)), dtype=torch.int64)
-    return z, z.clone()
-
-
 register_rule(EGRU, NeuronRule(prepare=lambda program, name, node: EGRUConstants.of(node),
-                               zeros=_zeros, run=_run, output_bound=STATE_MAX,
+                               zeros=initial_state, run=_run, output_bound=STATE_MAX,
                                binary_output=False))

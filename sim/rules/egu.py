@@ -12,7 +12,7 @@ sigmoid (:data:`~eevact.quantize.ir.PWL_RULE`, values in [0, 4096])::
 
 ``g·c`` is a 13 × 24-bit product (37 bits), ``(4096 − g)·z`` at most 13 + 38 bits: int64
 throughout, no wrap anywhere (the rule has none). ``>>`` is the floor shift (the +2048
-makes the blend round half up). The state ``(c, e)`` starts at zero.
+makes the blend round half up). The state ``(c, e)`` starts at ``(c_init, 0)``.
 """
 from __future__ import annotations
 
@@ -45,11 +45,17 @@ class EGUConstants:
                    _as_long(p.vth).reshape(-1), int(p.event_shift))
 
 
+def gate_and_candidate(a: torch.Tensor, k: EGUConstants) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(g, z)`` from the synapse's ``a (..., 2n)``: ``g = σ(a[:n] + bias_u)`` ∈ [0, 4096],
+    ``z = (a[n:] << 6) + bias_z`` (state units), int64 ``(..., n)`` each."""
+    n = k.n
+    g = pwl(a[..., :n] + k.bias_u, k.gate_lo, k.gate_shift, k.gate_table)
+    return g, (a[..., n:] << ACT_SHIFT) + k.bias_z
+
+
 def egu_step(a: torch.Tensor, c: torch.Tensor, e: torch.Tensor, k: EGUConstants):
     """One EGU step: ``a (B, 2n)``, state ``c``, ``e`` ``(B, n)`` int64 → ``(s, c', e')``."""
-    n = k.n
-    g = pwl(a[:, :n] + k.bias_u, k.gate_lo, k.gate_shift, k.gate_table)
-    z = (a[:, n:] << ACT_SHIFT) + k.bias_z
+    g, z = gate_and_candidate(a, k)
     c = (((g * c + (GATE_ONE - g) * z + HALF) >> GATE_SHIFT) - e).clamp_(-STATE_MAX, STATE_MAX)
     e = torch.where(c >= k.vth, c, torch.zeros_like(c))
     s = e >> k.event_shift
@@ -66,8 +72,7 @@ def _run(program, name, node, a, state, consts, record, recurrent):
     c, e = state
     a = a.to(torch.int64)
     steps, batch, n = a.shape[0], c.shape[0], k.n
-    g = pwl(a[..., :n] + k.bias_u, k.gate_lo, k.gate_shift, k.gate_table).contiguous()
-    z = ((a[..., n:] << ACT_SHIFT) + k.bias_z).contiguous()
+    g, z = (x.contiguous() for x in gate_and_candidate(a, k))
     c, e = c.reshape(-1).clone(), e.reshape(-1).clone()
     c_all = torch.empty((steps, batch, n), dtype=torch.int64)
     e_all = torch.empty_like(c_all)
@@ -78,11 +83,14 @@ def _run(program, name, node, a, state, consts, record, recurrent):
     return s, {"c": c_all, "e": e_all, "s": s}, (c.reshape(batch, n), e.reshape(batch, n))
 
 
-def _zeros(node, batch):
-    z = torch.zeros((batch, int(node.n)), dtype=torch.int64)
-    return z, z.clone()
+def initial_state(node, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(c, e)`` before the first step, ``(B, n)`` int64 each: ``c = c_init`` (a scalar or
+    one per unit), ``e = 0``. The EGRU's state is the same pair."""
+    n = int(node.n)
+    c = torch.broadcast_to(_as_long(node.c_init).reshape(-1), (batch, n)).clone()
+    return c, torch.zeros((batch, n), dtype=torch.int64)
 
 
 register_rule(EGU, NeuronRule(prepare=lambda program, name, node: EGUConstants.of(node),
-                              zeros=_zeros, run=_run, output_bound=STATE_MAX,
+                              zeros=initial_state, run=_run, output_bound=STATE_MAX,
                               binary_output=False))
