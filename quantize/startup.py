@@ -17,18 +17,50 @@ integer is reached). The readout also starts its running sum and the mean trigge
 accumulator at minus what the start-up adds (``S_init``, ``M_init``), so that its running
 mean, and so the prediction, counts only the steps the float readout counts.
 
-Where the exact start would itself spike (a negative bias needs a positive start that can
-cross the threshold) or saturate, the layer keeps ``v_init = 0`` and is counted.
+The same holds for the units of our own Processes, each inverted step by step from the
+target state (0) at step ``L − 1`` back to the start, the synaptic input being zero (every
+layer before it was cancelled and does not fire during its own start-up):
+
+* adLIF (``v_init``, ``w_init``; the step of :class:`~eevact.quantize.ir.ADLIF` with
+  ``a = 0``, no spike). With ``same_step`` (``c = v̂``) the step is exactly invertible, as
+  PLIF's: ``w`` from ``w' − mulshift(v̂, ka, 15)``, then ``v`` from
+  ``v̂ + mulshift(w, dv, 12) − bias``. In the paper's order (``c = v``, the previous
+  membrane) ``w'`` needs the ``v`` being solved for: the two exact half-inversions are
+  alternated (Gauss–Seidel; the coupling ``|ka|/2¹⁵ ≤ 0.033`` makes it converge in a few
+  rounds) and the pair whose forward step lands nearest is kept, so the state at ``L − 1``
+  is 0 or, where no integer pair lands exactly, within :data:`ADLIF_TOLERANCE` LSBs of it.
+* EGU and EGRU (``c_init``; ``e`` starts at 0). With zero input, gates and candidate are
+  constant, ``g = σ(bias_u)``, ``z = bias_z`` (EGU) or ``z = tanh(bias_z + ((σ(bias_r)·bias_hz
+  + 2048) >> 12))`` (EGRU, whose recurrent input is zero while it does not fire), and the step
+  is the blend ``c' = (g·c + (4096 − g)·z + 2048) >> 12``: for ``g > 0`` the integers ``c``
+  that land on a given ``c'`` form a run of ``≥ 4096/g ≥ 1`` values around the rational
+  inverse ``(4096·c' − (4096 − g)·z)/g``, so its rounding or a neighbour lands exactly.
+
+Every start is then run forward with the reference's own rule (``eevact.sim.rules``) for
+the ``L`` steps and accepted only if it stays within 24 bits, never spikes or sends an event,
+and ends at 0 (adLIF in the paper's order: within the tolerance). Where the start would
+itself spike (a negative bias needs a positive start that can cross the threshold),
+saturate, or cannot land (an EGU gate shut at ``g = 0`` has no memory), the layer (channel,
+unit) keeps its start 0 and is counted.
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import torch
 
-from eevact.quantize.ir import DECAY_SHIFT, STATE_MAX, VTH_SHIFT, IntNetwork, LIF, LIReadout
+from eevact.quantize.ir import (ADLIF, DECAY_SHIFT, EGRU, EGU, GATE_ONE, KA_SHIFT, STATE_MAX,
+                                VTH_SHIFT, IntNetwork, LIF, LIReadout)
+from eevact.sim.rules import adlif as adlif_rule, egru as egru_rule, egu as egu_rule
 
 UNITY = 1 << DECAY_SHIFT
+#: How far (state LSBs; a threshold step is 64) an adLIF layer in the paper's order may end
+#: from 0 at step L − 1 where no integer start lands exactly (same_step, PLIF and the gated
+#: units land exactly).
+ADLIF_TOLERANCE = 4
+#: Rounds of the paper-order adLIF inversion (it converges in 2–3 where it converges).
+ADLIF_ROUNDS = 8
 
 
 def _decay(x: int, keep: int) -> int:
@@ -65,13 +97,210 @@ def start_state(bias: int, keep: int, steps: int) -> tuple[int, list[int]]:
     return v_init, path
 
 
+def _undecay_tensor(d: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """:func:`_undecay` elementwise on int64 tensors (``0 < keep ≤ 4096``), in integers:
+    ``sign(d)·ceil(|d|·4096/keep)``."""
+    x = (d.abs() * UNITY + keep - 1) // keep
+    return torch.where(d < 0, -x, x)
+
+
+def adlif_preimage(v1: torch.Tensor, w1: torch.Tensor, k: "adlif_rule.ADLIFConstants"):
+    """``(v, w)`` whose bias-only adLIF step (``a = 0``, no spike) lands on ``(v1, w1)``
+    (int64 tensors broadcasting with ``k``'s parameters), and the elementwise miss
+    ``|v̂ − v1| + |w' − w1|`` of that step (0: exact; always 0 with ``same_step``).
+
+    The step to invert is ``v̂ = mulshift(v, 4096 − dv, 12) − mulshift(w, dv, 12) + bias``,
+    ``w' = mulshift(w, 4096 − dw, 12) + mulshift(c, ka, 15)``; each equation alone is
+    inverted exactly by :func:`_undecay_tensor`, given the other state: ``w`` from
+    ``w1 − mulshift(c, ka, 15)``, ``v`` from ``v1 + mulshift(w, dv, 12) − bias``. With
+    ``same_step`` ``c = v̂ = v1`` is known, so that is the whole inverse; otherwise ``c = v``
+    is the unknown, and the two are alternated (module docstring)."""
+    def w_given(c):
+        return _undecay_tensor(w1 - adlif_rule.mulshift(c, k.ka, KA_SHIFT), k.keep_w)
+
+    def v_given(w):
+        return _undecay_tensor(v1 + adlif_rule.mulshift(w, k.dv, DECAY_SHIFT) - k.bias, k.keep_v)
+
+    def miss(v, w):
+        _, after = adlif_rule.adlif_step(torch.zeros_like(v), adlif_rule.ADLIFState(v, w), k)
+        return (after.v - v1).abs() + (after.w - w1).abs()
+
+    if k.same_step:
+        w = w_given(v1)
+        v = v_given(w)
+        return v, w, miss(v, w)
+    w = w_given(v1)          # round 0 takes the unknown previous membrane to be v1
+    best_v, best_w = v_given(w), w
+    best = miss(best_v, best_w)
+    v = best_v
+    for _ in range(ADLIF_ROUNDS):
+        if not bool(best.any()):
+            break            # every element lands exactly
+        w = w_given(v)
+        v = v_given(w)
+        err = miss(v, w)
+        better = err < best
+        best_v, best_w = torch.where(better, v, best_v), torch.where(better, w, best_w)
+        best = torch.where(better, err, best)
+    return best_v, best_w, best
+
+
+def adlif_start(node: ADLIF, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(v_init, w_init, accepted)`` of an adLIF layer ``steps`` synapses deep: tensors of
+    its parameters' broadcast shape (scalar, ``(C, 1, 1)`` or per neuron), the start of
+    ``steps`` bias-only steps inverted from ``(0, 0)`` at step ``steps − 1``, and where the
+    reference's rule, run forward from it, stays below 2²³ − 1, never spikes and ends within
+    :data:`ADLIF_TOLERANCE` of 0 (exactly 0 with ``same_step``); 0 where not accepted."""
+    k = adlif_rule.ADLIFConstants.of(node)
+    shape = torch.broadcast_shapes(*(x.shape for x in (k.keep_v, k.keep_w, k.ka, k.kb, k.bias)))
+    v = w = torch.zeros(shape, dtype=torch.int64)
+    for _ in range(steps):
+        v, w, _ = adlif_preimage(v, w, k)
+    v_init, w_init = v, w
+    ok = (v.abs() < STATE_MAX) & (w.abs() < STATE_MAX)
+    state = adlif_rule.ADLIFState(v, w)
+    for _ in range(steps):  # the forward check: the reference's rule itself
+        s, state = adlif_rule.adlif_step(torch.zeros_like(v), state, k)
+        ok &= (s == 0) & (state.v.abs() < STATE_MAX) & (state.w.abs() < STATE_MAX)
+    tolerance = 0 if k.same_step else ADLIF_TOLERANCE
+    ok &= (state.v.abs() <= tolerance) & (state.w.abs() <= tolerance)
+    zero = torch.zeros_like(v)
+    return torch.where(ok, v_init, zero), torch.where(ok, w_init, zero), ok
+
+
+def blend_preimage(d: torch.Tensor, g: torch.Tensor, z: torch.Tensor, step) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(c, landed)``: per unit a ``c`` whose bias-only gated step ``step(c) -> (e, c')``
+    (the rule of ``c' = (g·c + (4096 − g)·z + 2048) >> 12``) lands exactly on ``d``, tried
+    at the rounded rational inverse ``(4096·d − (4096 − g)·z)/g`` and its two neighbours;
+    ``landed`` is False where none does (``g = 0``: ``c'`` is ``z`` whatever ``c``, which
+    lands only where ``d = z``, with the candidate 0)."""
+    num = GATE_ONE * d - (GATE_ONE - g) * z
+    g_safe = g.clamp(min=1)
+    rounded = torch.div(2 * num + g_safe, 2 * g_safe, rounding_mode="floor")
+    c = torch.zeros_like(d)
+    landed = torch.zeros_like(d, dtype=torch.bool)
+    for offset in (0, -1, 1):
+        candidate = rounded + offset
+        _, after = step(candidate)
+        hit = (after == d) & ~landed
+        c, landed = torch.where(hit, candidate, c), landed | hit
+    return c, landed
+
+
+def gated_start(node: EGU | EGRU, steps: int, recurrent: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(c_init, accepted)``, ``(n,)`` each, of an EGU or EGRU layer ``steps`` synapses deep:
+    the start of ``steps`` bias-only steps (:func:`blend_preimage`, from ``c = 0`` at step
+    ``steps − 1`` back), accepted where the reference's rule, run forward from it, stays
+    below 2²³ − 1, sends no event and lands on 0; 0 where not accepted. ``recurrent``: an
+    EGRU's recurrent input ``h`` at each start-up step, ``(steps, 3n)`` (None: zero)."""
+    n = int(node.n)
+    if isinstance(node, EGU):
+        k = egu_rule.EGUConstants.of(node)
+        a = torch.zeros((1, 2 * n), dtype=torch.int64)
+
+        def at(t):
+            def step(c):
+                _, c, e = egu_rule.egu_step(a, c, torch.zeros_like(c), k)
+                return e, c
+            return (*egu_rule.gate_and_candidate(a, k), step)
+    else:
+        k = egru_rule.EGRUConstants.of(node)
+        a = torch.zeros((1, 3 * n), dtype=torch.int64)
+        h = torch.zeros((steps, 3 * n), dtype=torch.int64) if recurrent is None else recurrent
+
+        def at(t):
+            def step(c):
+                _, c, e = egru_rule.egru_step(a, h[t:t + 1], c, k)
+                return e, c
+            return (*egru_rule.gate_and_candidate(a, h[t:t + 1], k), step)
+    parts = [at(t) for t in range(steps)]
+    c = torch.zeros((1, n), dtype=torch.int64)
+    ok = torch.ones((1, n), dtype=torch.bool)
+    for g, z, step in reversed(parts):
+        c, landed = blend_preimage(c, g, z, step)
+        ok &= landed
+    c_init = c
+    ok &= c.abs() < STATE_MAX
+    for _, _, step in parts:  # the forward check: the reference's rule itself
+        e, c = step(c)
+        ok &= (e == 0) & (c.abs() < STATE_MAX)
+    ok &= c == 0
+    return torch.where(ok, c_init, 0).reshape(n), ok.reshape(n)
+
+
+def egru_start(net: IntNetwork, name: str, steps: int) -> tuple[np.ndarray, torch.Tensor]:
+    """``(c_init, accepted)`` of the EGRU node ``name``, its recurrence included: the units
+    left at 0 may fire during the start-up, and their events reach every unit through the
+    recurrent Dense one step later, so the start-up input is not zero. Alternates
+    :func:`gated_start` under the recurrent input ``h`` seen so far with a run of the whole
+    network (the reference, ``steps`` steps: before step ``steps`` nothing of the input has
+    reached the layer) that measures ``h``, until the run sees the ``h`` assumed and every
+    accepted unit lands on 0 without an event in it. A unit refused once stays at 0, so
+    ``h`` (made by those units alone) settles and the rounds end (at most ``n + 2``; else
+    every unit starts at 0). Leaves ``node.c_init`` set to the result."""
+    from eevact.sim.reference import run_reference
+
+    node = net.nodes[name]
+    n = int(node.n)
+    synapse = net.recurrent_input(name)
+    frames = torch.zeros((steps, 1, *net.nodes[net.input_name].shape), dtype=torch.int64)
+    h = torch.zeros((steps, 3 * n), dtype=torch.int64)
+    dropped = torch.zeros(n, dtype=torch.bool)
+    for _ in range(n + 2):
+        c_init, ok = gated_start(node, steps, h)
+        dropped |= ~ok             # once refused, a unit stays at 0: the rounds must end
+        ok = ~dropped
+        node.c_init = torch.where(ok, c_init, 0).numpy()
+        trace = run_reference(net, frames, record=True, count_synops=False).trace
+        e, c_end = trace[name]["e"][:, 0], trace[name]["c"][-1, 0]
+        landed = ok & ~(e != 0).any(0) & (c_end == 0)
+        seen = h if synapse is None else trace[synapse]["a"][:, 0]
+        if torch.equal(seen, h):   # h as assumed: a unit that missed had forward input
+            if torch.equal(landed, ok):
+                return node.c_init, ok
+            dropped |= ~landed
+        h = seen
+    node.c_init = np.zeros(n, dtype=np.int64)
+    return node.c_init, torch.zeros(n, dtype=torch.bool)
+
+
+def _channel_form(values: torch.Tensor, shape: tuple[int, ...]) -> np.ndarray:
+    """A tensor of a parameter's broadcast shape (scalar, ``(C, 1, 1)``, per neuron) as the
+    IR stores a per-channel field (scalar, ``(C,)``, per neuron)."""
+    out = values.numpy().astype(np.int64)
+    if len(shape) == 3 and out.shape == (shape[0], 1, 1):
+        return out.reshape(shape[0])
+    return out
+
+
 def cancel_startup(net: IntNetwork) -> dict:
-    """Sets the initial states of every ``LIF`` node and of the readout (in place) so that the
-    start-up cancels; returns ``{"lif_channels": n, "lif_kept_zero": n, "readout": bool}``."""
+    """Sets the initial states of every ``LIF``, ``ADLIF``, ``EGU`` and ``EGRU`` node and of
+    the readout (in place) so that the start-up cancels; returns the counts
+    ``{"<unit>_channels" (LIF, ADLIF) or "<unit>_units" (EGU, EGRU): n, "<unit>_kept_zero": n,
+    "readout": bool}``: the channels or units looked at, and those left at 0 because their
+    start would spike, saturate or not land."""
     latency = net.latency()
-    stats = {"lif_channels": 0, "lif_kept_zero": 0, "readout": False}
+    stats = {"lif_channels": 0, "lif_kept_zero": 0, "adlif_channels": 0, "adlif_kept_zero": 0,
+             "egu_units": 0, "egu_kept_zero": 0, "egru_units": 0, "egru_kept_zero": 0,
+             "readout": False}
     for name, node in net.nodes.items():
-        if isinstance(node, LIF) and node.du == UNITY - 1:  # PLIF: u is this step's input only
+        if isinstance(node, ADLIF):
+            v_init, w_init, ok = adlif_start(node, latency[name])
+            shape = tuple(int(d) for d in node.shape)
+            node.v_init, node.w_init = _channel_form(v_init, shape), _channel_form(w_init, shape)
+            stats["adlif_channels"] += int(ok.numel())
+            stats["adlif_kept_zero"] += int((~ok).sum())
+        elif isinstance(node, EGU):
+            c_init, ok = gated_start(node, latency[name])
+            node.c_init = c_init.numpy().astype(np.int64)
+            stats["egu_units"] += int(ok.numel())
+            stats["egu_kept_zero"] += int((~ok).sum())
+        elif isinstance(node, EGRU):
+            _, ok = egru_start(net, name, latency[name])
+            stats["egru_units"] += int(ok.numel())
+            stats["egru_kept_zero"] += int((~ok).sum())
+        elif isinstance(node, LIF) and node.du == UNITY - 1:  # PLIF: u is this step's input only
             steps = latency[name]
             keep = UNITY - int(node.dv)
             bias = (np.asarray(node.bias_mant, dtype=np.int64) << int(node.bias_exp)).reshape(-1)
