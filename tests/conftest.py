@@ -17,7 +17,8 @@ def one_thread():
 @pytest.fixture(scope="module")
 def single_threaded():
     """torch and the reference's numba kernels on one thread for a module, restored after:
-    on 2 busy cores numba's per-step parallel region costs far more than the work."""
+    on 2 busy cores (the test run shares them with Lava's processes) a thread pool waits
+    on threads that are not scheduled, which costs far more than the small tests' work."""
     import numba
     threads, numba_threads = torch.get_num_threads(), numba.get_num_threads()
     torch.set_num_threads(1)
