@@ -117,8 +117,8 @@ def _flat(param: torch.Tensor, batch_shape: tuple[int, ...]) -> "np.ndarray":
 
 def _run(program, name, node, a, state, consts, record, recurrent):
     """The chunk ``a (n, B, *shape)`` through :func:`eevact.sim.kernels.adlif_chunk` (the
-    rule of :func:`adlif_step`, compiled: one pass per step instead of about twenty torch
-    operations); records ``v``, ``w``, ``s``."""
+    rule of :func:`adlif_step`, compiled: one pass over the chunk instead of about twenty
+    torch operations per step); records ``v``, ``w``, ``s``."""
     from eevact.sim.kernels import adlif_chunk
 
     c = consts
