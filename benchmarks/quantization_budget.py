@@ -51,6 +51,11 @@ Also measured, as before:
   integer arithmetic (decays rounded toward zero, ``>`` for ``≥``, floored PWL and shifts,
   the start-up where it is not cancelled). ``all parameters`` minus this is reported as
   ``gap_all_parameters_to_integer``;
+* ``integer network, <unit> start-up ideal`` (per neuron type of the variant) and ``…,
+  every start-up ideal``: the integer network with those nodes started at their latency
+  from zero (:func:`ideal_startup`), i.e. without the start-up the quantizer's initial
+  states leave uncancelled (``startup`` counts the channels and units it could not cancel):
+  what that start-up costs, in the integer arithmetic itself;
 * ``no integer group``: the twin machinery with every value taken from the float model;
   asserted to agree exactly (1.0): the machinery itself changes nothing;
 * per layer (every 6th recording): events of float and integer (spikes, or the graded
@@ -69,6 +74,7 @@ import argparse
 import copy
 import json
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -355,6 +361,46 @@ def delayed(model):
     return out
 
 
+@contextmanager
+def ideal_startup(net, node_types: tuple[type, ...]):
+    """While open, the integer reference runs the neuron nodes of ``node_types`` as if each
+    started at the step its input first arrives (its latency ``l``): its output is zero
+    before ``l`` and its state is reset to zero (not to the quantizer's initial states) at
+    ``l``, which removes its start-up entirely, cancellable or not. A diagnostic, not a
+    network Lava could run: what the start-up still costs, measured in the integer
+    arithmetic itself. Runs one step per chunk (slow)."""
+    import dataclasses
+
+    import eevact.sim.reference as R
+    from eevact.quantize.ir import parameter_fields
+
+    latency = net.latency()
+    zeroed = {}
+    for name, node in net.nodes.items():
+        if isinstance(node, node_types) and type(node) in R.NEURON_RULES:
+            initial = [k for k, m in parameter_fields(node).items() if m["role"] == "initial"]
+            zeroed[name] = dataclasses.replace(node, **{k: 0 for k in initial})
+    run_node, chunk_steps = R._run_node, R._Program.chunk_steps
+
+    def patched(program, name, node, ins, frames, max_count, carry, synops, record):
+        if name not in zeroed:
+            return run_node(program, name, node, ins, frames, max_count, carry, synops, record)
+        steps = carry.setdefault("ideal-startup steps", {})  # no node has this name
+        t = steps[name] = steps.get(name, -1) + 1
+        if t == latency[name]:
+            carry[name] = R.NEURON_RULES[type(node)].zeros(zeroed[name], ins[0].shape[1])
+        out, recorded = run_node(program, name, node, ins, frames, max_count, carry, synops, record)
+        if t < latency[name]:
+            out, recorded = torch.zeros_like(out), {k: torch.zeros_like(v) for k, v in recorded.items()}
+        return out, recorded
+
+    R._run_node, R._Program.chunk_steps = patched, lambda self, batch, T: 1
+    try:
+        yield sorted(zeroed)
+    finally:
+        R._run_node, R._Program.chunk_steps = run_node, chunk_steps
+
+
 def variant_name(config: dict, loss: str, readout: str) -> str:
     """``plif``, ``plif-egu``, ``adlif-egru-tet-last``, …: neuron, fusion unless dense, loss
     unless CEM, readout unless mean, stream unless both."""
@@ -418,7 +464,9 @@ def main(argv=None) -> int:
     from eevact.early.evaluate import prediction_agreement
     from eevact.eventdata.dataset import collate_padded
     from eevact.quantize.convert import quantize_checkpoint
+    from eevact.quantize.ir import LIReadout
     from eevact.sim.evaluate_cli import open_test_split, score_network
+    from eevact.sim.reference import NEURON_RULES
     from eevact.train.float_eval import float_scores
     from eevact.train.network import load_checkpoint
 
@@ -451,6 +499,18 @@ def main(argv=None) -> int:
     agreement["integer network"] = fixed["agreement"]["agreement"]
     for label in ("start-up not cancelled", "integer network"):
         print(f"agreement with float, {label}: {100 * agreement[label]:.2f} %", flush=True)
+    ideal = {}
+    types = sorted({type(n) for n in net.nodes.values()
+                    if type(n) in NEURON_RULES and not isinstance(n, LIReadout)}, key=lambda t: t.__name__)
+    for label, chosen in [(f"{t.__name__} start-up ideal", (t,)) for t in types] + \
+            ([("every start-up ideal", tuple(types))] if len(types) > 1 else []):
+        with ideal_startup(net, chosen) as nodes:
+            run = score_network(net, dataset, args.batch_size, readout=args.readout,
+                                progress=False, float_scores=reference)
+        agreement[f"integer network, {label}"] = run["agreement"]["agreement"]
+        ideal[label] = nodes
+        print(f"agreement with float, integer network, {label}: "
+              f"{100 * agreement[f'integer network, {label}']:.2f} %", flush=True)
 
     frames, _, _ = collate_padded([dataset[i] for i in range(0, len(dataset), 6)])
     present = {type(m).__name__ for m in model.modules() if type(m) in UNITS}
@@ -466,6 +526,7 @@ def main(argv=None) -> int:
         "not_expressible": {k: v for k, v in NOT_EXPRESSIBLE.items() if k in present},
         "startup": net.metadata["quantization"]["startup"],
         "latency_steps": latency,
+        "ideal_startup_nodes": ideal,
         "layers": layer_events(model, net, frames),
         "command": "python benchmarks/quantization_budget.py " + " ".join(argv or sys.argv[1:]),
     }

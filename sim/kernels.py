@@ -1,10 +1,18 @@
-"""Compiled time loops of the integer reference (numba), for what torch cannot batch.
+"""Compiled loops of the integer reference (numba), for what torch cannot batch.
 
-A neuron layer's time loop is inherently sequential; written with torch it costs five
-element-wise operations (and their dispatch) per step. Here one compiled pass does it,
-parallel over blocks of neurons (:data:`BLOCK`). The arithmetic is exactly that of
-:func:`eevact.sim.reference.lif_chunk_in_range` (float64, exact in range), and
-``tests/test_reference.py`` checks it against the integer step :func:`lif_step`.
+A neuron layer's time loop is inherently sequential; written with torch it costs five to
+twenty element-wise operations (and their dispatch) per step. Here one compiled pass does
+it, parallel over blocks of neurons (:data:`BLOCK`); the event-driven synapses add each
+non-zero input's weights into the outputs it reaches. Each is the documented rule of its
+IR node type, and ``tests/test_kernels.py`` / ``tests/test_reference.py`` check each
+against the torch step function that states the rule.
+
+**Vectorization.** The neuron loops index one block's slices (``v[lo:hi]``) from 0: a loop
+over ``range(lo, hi)`` on the whole arrays is not vectorized by numba's LLVM (the negative-
+index wraparound it must allow for blocks it), the same loop on slices is (``vroundpd`` on
+``ymm`` registers in ``inspect_asm()``: 3× on the adLIF loop). This machine has AVX2, which
+has no 64-bit integer vector multiply, so rules with decay products run in float64, exact
+(see each kernel).
 """
 from __future__ import annotations
 
@@ -37,27 +45,24 @@ def plif_chunk(a, bias, v, keep_v, vth, spikes):
     steps, n = a.shape
     for block in numba.prange((n + BLOCK - 1) // BLOCK):
         lo, hi = block * BLOCK, min(n, block * BLOCK + BLOCK)
+        vb, bb = v[lo:hi], bias[lo:hi]
         for t in range(steps):
-            for i in range(lo, hi):
-                x = np.trunc(v[i] * keep_v) + a[t, i] * _DRIVE + bias[i]
-                if x > _V_LIMIT:
-                    x = _V_LIMIT
-                elif x < -_V_LIMIT:
-                    x = -_V_LIMIT
-                if x > vth:
-                    spikes[t, i] = True
-                    v[i] = 0.0
-                else:
-                    spikes[t, i] = False
-                    v[i] = x
+            at, st = a[t, lo:hi], spikes[t, lo:hi]
+            for i in range(vb.shape[0]):
+                x = np.trunc(vb[i] * keep_v) + at[i] * _DRIVE + bb[i]
+                x = min(max(x, -_V_LIMIT), _V_LIMIT)
+                fired = x > vth
+                st[i] = fired
+                vb[i] = 0.0 if fired else x
 
 
-# --- integer time loops of our own units (int64, exact) ----------------------------------
+# --- time loops of our own units (exact integers) ----------------------------------------
 #
 # Each is the documented rule of its IR node type (quantize/ir.py), step by step, element
-# by element, in int64 (every intermediate is far inside it: see each rule module); the
-# torch step functions in sim/rules/ are the readable form, and tests/test_kernels.py
-# checks the two against each other through saturation, resets and the tables' ends.
+# by element, in int64 (every intermediate is far inside it: see each rule module) or, for
+# adLIF, in float64 where every value is an exact integer; the torch step functions in
+# sim/rules/ are the readable form, and tests/test_kernels.py checks the two against each
+# other through saturation, resets and the tables' ends.
 
 _STATE_MAX = (1 << (STATE_BITS - 1)) - 1
 
@@ -90,29 +95,40 @@ def _pwl(x, lo, shift, table):
 @numba.njit(parallel=True, cache=True, nogil=True)
 def adlif_chunk(a, v, w, keep_v, dv, keep_w, ka, kb, bias, vth, same_step, spikes, v_out, w_out,
                 record):
-    """The ADLIF rule over ``a (T, N)`` (int64, or float holding exact integers); ``v``,
-    ``w`` ``(N,)`` int64 updated in place;
-    parameters ``(N,)`` int64 per neuron; ``vth`` = ``vth << 6``; writes ``spikes (T, N)``
-    and, with ``record``, ``v_out``, ``w_out`` (the states after each step)."""
+    """The ADLIF rule over ``a (T, N)`` (float32, float64 or int64; integers), in float64.
+
+    ``v``, ``w``: ``(N,)`` float64 states (integers), updated in place. Per neuron ``(N,)``
+    float64: the decays and the coupling as dyadic fractions, ``keep_v = (4096 − dv)/4096``,
+    ``dv = dv/4096``, ``keep_w = (4096 − dw)/4096``, ``ka = ka/2¹⁵``, and ``kb``, ``bias``;
+    ``vth = vth << 6``. Writes ``spikes (T, N)`` bool and, with ``record``, ``v_out``,
+    ``w_out`` ``(T, N)`` float64 (the states after each step).
+
+    The same integers as the int64 rule (:func:`eevact.sim.rules.adlif.adlif_step`), in a
+    form the machine vectorizes (AVX2 has no 64-bit integer multiply; it has float64 ones):
+    ``x·(k/2ⁿ)`` of a 24-bit state and a 12-bit ``k`` has at most 36 significant bits, so the
+    float64 product is the exact rational and ``trunc`` of it is ``mulshift``'s rounding toward
+    zero; every sum stays below 2⁵³ (``|a << 6| < 2³⁸``).
+    """
     steps, n = a.shape
     for block in numba.prange((n + BLOCK - 1) // BLOCK):
         lo, hi = block * BLOCK, min(n, block * BLOCK + BLOCK)
+        vb, wb, bb = v[lo:hi], w[lo:hi], bias[lo:hi]
+        kvb, dvb, kwb, kab, kbb = keep_v[lo:hi], dv[lo:hi], keep_w[lo:hi], ka[lo:hi], kb[lo:hi]
         for t in range(steps):
-            for i in range(lo, hi):
-                vi, wi = v[i], w[i]
-                vh = _clip24(_mulshift(vi, keep_v[i], 12) - _mulshift(wi, dv[i], 12)
-                             + (np.int64(a[t, i]) << 6) + bias[i])
+            at, st = a[t, lo:hi], spikes[t, lo:hi]
+            for i in range(vb.shape[0]):
+                vi, wi = vb[i], wb[i]
+                vh = np.trunc(vi * kvb[i]) - np.trunc(wi * dvb[i]) + at[i] * _DRIVE + bb[i]
+                vh = min(max(vh, -_V_LIMIT), _V_LIMIT)
                 fired = vh > vth
                 coupling = vh if same_step else vi
-                wn = _mulshift(wi, keep_w[i], 12) + _mulshift(coupling, ka[i], 15)
-                if fired:
-                    wn += kb[i]
-                w[i] = _clip24(wn)
-                v[i] = 0 if fired else vh
-                spikes[t, i] = fired
-                if record:
-                    v_out[t, i] = v[i]
-                    w_out[t, i] = w[i]
+                wn = np.trunc(wi * kwb[i]) + np.trunc(coupling * kab[i]) + (kbb[i] if fired else 0.0)
+                wb[i] = min(max(wn, -_V_LIMIT), _V_LIMIT)
+                vb[i] = 0.0 if fired else vh
+                st[i] = fired
+            if record:
+                v_out[t, lo:hi] = vb
+                w_out[t, lo:hi] = wb
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
@@ -164,25 +180,48 @@ def egru_cell(x_u, x_r, x_z, h_z, bias_hz, vth, gate_lo, gate_shift, gate_table,
 # these give bit for bit what the dense operator gives (tests/test_kernels.py).
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _any_nonzero(row):
+    """Whether the C-contiguous 1-D ``row`` (any integer or bool dtype) holds a non-zero
+    value; read as 64-bit words when its length allows (8 bool spikes per compare: at a
+    1 % firing rate most image rows are all zero)."""
+    per_word = 8 // row.itemsize
+    if row.shape[0] % per_word == 0:
+        words = row.view(np.uint64)
+        for j in range(words.shape[0]):
+            if words[j] != 0:
+                return True
+        return False
+    for f in range(row.shape[0]):
+        if row[f] != 0:
+            return True
+    return False
+
+
 @numba.njit(parallel=True, cache=True, nogil=True)
 def scatter_conv(x, w, sy, sx, py, px, out):
-    """``out[n] += conv2d(x[n], w)`` (cross-correlation, stride ``(sy, sx)``, zero padding
+    """``out[n] = conv2d(x[n], w)`` (cross-correlation, stride ``(sy, sx)``, zero padding
     ``(py, px)``) by scattering each non-zero ``x[n, c, y, x']`` into the outputs it reaches;
     returns the number of non-zero inputs.
 
-    ``x``: ``(N, C, H, W)`` (bool or integers); ``w``: ``(C, kh, kw, C')``, the weights with
-    the output channel last (one contiguous row per input tap); ``out``: ``(N, C', H', W')``
-    zeroed, float32 or int64 (one item's output is a few KiB: it stays in L1 however it is
-    strided)."""
+    ``x``: ``(N, C, H, W)`` C-contiguous (bool or integers), skipped a row at a time where a
+    row is all zero; ``w``: ``(C, kh, kw, C')``, the weights with the output channel last
+    (one contiguous row per input tap); ``out``: ``(N, C', H', W')`` float32 or int64,
+    overwritten (zeroed here, item by item, so that each item's output is in cache when its
+    events arrive: a few KiB, in L1 however it is strided)."""
     n_items, channels, height, width = x.shape
     kh, kw = w.shape[1], w.shape[2]
     co, ho, wo = out.shape[1], out.shape[2], out.shape[3]
     nonzero = 0
     for n in numba.prange(n_items):
+        out[n] = 0
         for c in range(channels):
             for y in range(height):
+                row = x[n, c, y]
+                if not _any_nonzero(row):
+                    continue
                 for xx in range(width):
-                    value = x[n, c, y, xx]
+                    value = row[xx]
                     if value == 0:
                         continue
                     nonzero += 1
@@ -203,18 +242,41 @@ def scatter_conv(x, w, sy, sx, py, px, out):
 
 @numba.njit(parallel=True, cache=True, nogil=True)
 def scatter_dense(x, wt, out):
-    """``out[n] += x[n] @ wt`` by adding the row ``wt[i]`` for each non-zero ``x[n, i]``;
+    """``out[n] = x[n] @ wt`` by adding the row ``wt[i]`` for each non-zero ``x[n, i]``;
     returns the number of non-zero inputs. ``x``: ``(N, in)`` (bool or integers); ``wt``:
-    ``(in, out)``; ``out``: ``(N, out)`` zeroed (float32 or int64)."""
+    ``(in, out)``; ``out``: ``(N, out)`` float32 or int64, overwritten."""
     n_items, n_in = x.shape
-    n_out = wt.shape[1]
     nonzero = 0
     for n in numba.prange(n_items):
+        row = out[n]
+        row[:] = 0
         for i in range(n_in):
             value = x[n, i]
             if value == 0:
                 continue
             nonzero += 1
-            for o in range(n_out):
-                out[n, o] += value * wt[i, o]
+            weights = wt[i]
+            for o in range(row.shape[0]):
+                row[o] += value * weights[o]
     return nonzero
+
+# serial: a readout is a few classes per recording, far less work than a fork/join
+@numba.njit(cache=True, nogil=True)
+def readout_chunk(a, keep, bias, vth_early, vth_mean, early_on, mean_on, v, S, M,
+                  v_out, S_out, early, mean):
+    """The LIReadout rule (:func:`eevact.sim.reference.li_readout_step`) over ``a (T, B, n)``
+    int64: ``v``, ``S``, ``M`` ``(B, n)`` int64 updated in place, ``keep = 4096 − dv`` and
+    ``bias`` ``(n,)`` int64, ``vth_early`` = ``vth_early << 6``; writes the states after each
+    step to ``v_out``, ``S_out`` and the triggers (0/1) to ``early``, ``mean`` ``(T, B, n)``."""
+    steps, batch, n = a.shape
+    for t in range(steps):
+        for b in range(batch):
+            for k in range(n):
+                vk = _clip24(_mulshift(v[b, k], keep[k], 12) + (a[t, b, k] << 6) + bias[k])
+                v[b, k] = vk
+                S[b, k] += vk
+                M[b, k] += vth_mean
+                v_out[t, b, k] = vk
+                S_out[t, b, k] = S[b, k]
+                early[t, b, k] = 1 if early_on and vk > vth_early else 0
+                mean[t, b, k] = 1 if mean_on and S[b, k] > M[b, k] else 0

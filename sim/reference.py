@@ -326,9 +326,13 @@ def exact_linear(x: torch.Tensor, apply: Callable[[torch.Tensor], torch.Tensor],
     return exact_linear(hi, apply, row_l1) * (1 << k) + exact_linear(lo, apply, row_l1)
 
 
-#: Every this many calls a synapse operator runs the half it has not been choosing, to
-#: follow a change in its input's sparsity (a network falls silent, or wakes up).
+#: Every this many calls a synapse operator times both its ways again, to follow a change in
+#: its input's sparsity (a network falls silent, or wakes up).
 REPROBE_CALLS = 16
+#: The fraction of a call's items (at least one) that a timing probe runs both ways: the
+#: same items, so that the two per-item costs compare like with like, and few of them, so
+#: that running the slower way costs little (a dense conv of sparse spikes can be 8× slower).
+PROBE_FRACTION = 1 / 16
 
 
 class _EventDriven:
@@ -336,10 +340,10 @@ class _EventDriven:
     operator (:func:`exact_linear`: oneDNN's conv or matmul in float) and an event-driven
     scatter kernel of :mod:`eevact.sim.kernels` (work ∝ non-zero inputs). Which is faster
     depends on the input's density and on the layer's shape (measured,
-    ``make bench-kernels``: the event-driven conv wins below about 1.5–3 % non-zero inputs
-    on the tiny graph's spiking layers, below 10–30 % on the 2-channel input frames, the
-    dense layers below about 12 %), so each operator times both on its own inputs and runs
-    the faster, trying the other every :data:`REPROBE_CALLS` calls. Both sums are exact
+    ``make bench-kernels``: the event-driven conv wins below about 2–3 % non-zero inputs
+    on every conv of the tiny graph, the input frames' included, the Dense below about
+    16 %), so each operator times both on a slice of its own inputs (:data:`PROBE_FRACTION`,
+    every :data:`REPROBE_CALLS` calls) and runs the rest the faster way. Both sums are exact
     integers, so the choice changes no value, only the time."""
 
     def _init_events(self, kernel, taps: torch.Tensor, args: tuple, out_shape: tuple):
@@ -350,37 +354,42 @@ class _EventDriven:
         self._calls = 0
         self.force: str | None = None  # "events" or "dense": no timing (tests)
 
-    def _choose(self) -> str:
-        if self.force is not None:
-            return self.force
+    def _sums(self, way: str, x: torch.Tensor, x_max: int, out: torch.Tensor) -> None:
+        """``out = apply(x)`` one way (``out``: float32 where float32 is exact, else int64)."""
+        as_float = out.dtype == torch.float32
+        if way == "dense":
+            out.copy_(exact_linear(x, self._apply, self.row_l1, x_max, as_float))
+        else:
+            self._kernel(x.contiguous().numpy(), self._taps32 if as_float else self._taps64,
+                         *self._args, out.numpy())
+
+    def _probe(self, x: torch.Tensor, x_max: int, out: torch.Tensor) -> None:
+        """Times both ways on ``x`` (the first probe twice: its first calls load kernels)."""
         cost = self._seconds_per_element
-        for way in ("events", "dense"):
-            if cost[way] is None:
-                return way
-        best = min(cost, key=cost.get)
-        if self._calls % REPROBE_CALLS == 0:
-            return "dense" if best == "events" else "events"
-        return best
+        for _ in range(2 if cost["events"] is None else 1):
+            for way in cost:
+                t0 = time.perf_counter()
+                self._sums(way, x, x_max, out)
+                seconds = (time.perf_counter() - t0) / x.numel()
+                cost[way] = seconds if cost[way] is None else (cost[way] + seconds) / 2
 
     def _exact_sums(self, x: torch.Tensor, x_max: int, as_float: bool) -> torch.Tensor:
         """``apply(x)`` exactly, as :func:`exact_linear` returns it (int64, or float32 when
         ``as_float`` and float32 is exact), the faster way."""
         if x.is_floating_point() or x.numel() == 0:
             return exact_linear(x, self._apply, self.row_l1, x_max, as_float)
-        way = self._choose()
-        self._calls += 1
-        t0 = time.perf_counter()
-        if way == "dense":
-            out = exact_linear(x, self._apply, self.row_l1, x_max, as_float)
-        else:
-            as_float = as_float and self.row_l1 * x_max < _FLOAT32_EXACT
-            out = torch.zeros((x.shape[0], *self._out_shape),
-                              dtype=torch.float32 if as_float else torch.int64)
-            self._kernel(x.contiguous().numpy(), self._taps32 if as_float else self._taps64,
-                         *self._args, out.numpy())
-        seconds = (time.perf_counter() - t0) / x.numel()
-        previous = self._seconds_per_element[way]
-        self._seconds_per_element[way] = seconds if previous is None else (previous + seconds) / 2
+        as_float = as_float and self.row_l1 * x_max < _FLOAT32_EXACT and _float32_is_exact()
+        out = torch.empty((x.shape[0], *self._out_shape),
+                          dtype=torch.float32 if as_float else torch.int64)
+        cost, done = self._seconds_per_element, 0
+        if self.force is None:
+            if self._calls % REPROBE_CALLS == 0 or None in cost.values():
+                done = max(1, int(x.shape[0] * PROBE_FRACTION))
+                self._probe(x[:done], x_max, out[:done])
+            self._calls += 1
+        way = self.force or min(cost, key=cost.get)
+        if done < x.shape[0]:
+            self._sums(way, x[done:], x_max, out[done:])
         return out
 
 
@@ -704,7 +713,8 @@ def _prepare_frames(frames, node: Input) -> torch.Tensor:
                          f"{', '.join(str(d) for d in node.shape)})")
     if frames.shape[0] == 0 or frames.shape[1] == 0:
         raise InputError(f"frames have shape {tuple(frames.shape)}: no steps or no recordings")
-    if frames.dtype != torch.bool and bool((frames < 0).any()):
+    # unsigned counts cannot be negative; a min is one pass without a temporary
+    if frames.dtype not in (torch.bool, torch.uint8) and int(frames.min()) < 0:
         raise InputError("frames hold negative event counts")
     return frames
 
@@ -874,11 +884,19 @@ def _lif_run(program, name, node, a, state, consts, record, recurrent):
 
 
 def _readout_run(program, name, node, a, state, consts, record, recurrent):
-    v, S, early, mean = (torch.empty_like(a) for _ in range(4))
-    for t in range(a.shape[0]):
-        early[t], mean[t], state = li_readout_step(a[t], state, node, consts)
-        v[t], S[t] = state.v, state.S
-    return v, {"v": v, "S": S, "early": early, "mean": mean}, state
+    """The chunk through :func:`eevact.sim.kernels.readout_chunk` (the rule of
+    :func:`li_readout_step`, compiled: one pass instead of about ten torch operations per
+    step); the readout is the network's output, so its trace is always kept."""
+    from eevact.sim.kernels import readout_chunk
+
+    c = consts
+    a = a.to(torch.int64).contiguous()
+    v, S, M = (x.clone().contiguous() for x in (state.v, state.S, state.M))
+    v_out, S_out, early, mean = (torch.empty_like(a) for _ in range(4))
+    readout_chunk(a.numpy(), c.keep.contiguous().numpy(), c.bias.contiguous().numpy(),
+                  c.vth_early, c.vth_mean, c.early_on, c.mean_on, v.numpy(), S.numpy(),
+                  M.numpy(), v_out.numpy(), S_out.numpy(), early.numpy(), mean.numpy())
+    return v_out, {"v": v_out, "S": S_out, "early": early, "mean": mean}, ReadoutState(v, S, M)
 
 
 register_rule(LIF, NeuronRule(prepare=_lif_prepare,

@@ -108,19 +108,21 @@ def _inputs(rng, shape, density, kind):
 @pytest.mark.parametrize("kind", ["spikes", "counts", "graded"])
 @pytest.mark.parametrize("kernel, stride, padding", [((3, 3), (1, 1), (1, 1)), ((3, 3), (2, 2), (1, 1)),
                                                      ((5, 3), (2, 1), (2, 0)), ((2, 2), (2, 2), (0, 0))])
-def test_scatter_conv_equals_the_dense_convolution(kind, kernel, stride, padding):
+@pytest.mark.parametrize("in_shape", [(3, 11, 9), (2, 8, 8)])  # 1-byte rows read bytewise, by words
+def test_scatter_conv_equals_the_dense_convolution(kind, kernel, stride, padding, in_shape):
     """Every non-zero input's taps land where ``conv2d`` reads them: padding on each side,
-    strides that skip input rows or columns, non-square kernels; float32 and int64 sums."""
+    strides that skip input rows or columns, non-square kernels; float32 and int64 sums,
+    written over whatever the output held."""
     from eevact.sim.kernels import scatter_conv
-    rng = np.random.default_rng([len(kind), *kernel, *stride, *padding])
-    x = _inputs(rng, (5, 3, 11, 9), 0.2, kind)
-    w = torch.from_numpy(rng.integers(-128, 128, (4, 3, *kernel)))
+    rng = np.random.default_rng([len(kind), *kernel, *stride, *padding, *in_shape])
+    x = _inputs(rng, (5, *in_shape), 0.2, kind)
+    w = torch.from_numpy(rng.integers(-128, 128, (4, in_shape[0], *kernel)))
     expected = F_conv(x, w, stride, padding)
     taps = w.permute(1, 2, 3, 0).contiguous()
     for dtype in (np.float32, np.int64):
         if dtype == np.float32 and kind == "graded":
             continue  # graded sums exceed float32's exact range
-        out = np.zeros(expected.shape, dtype)
+        out = np.full(expected.shape, 7, dtype)
         nonzero = scatter_conv(x.numpy(), taps.numpy().astype(dtype), *stride, *padding, out)
         assert nonzero == int((x != 0).sum()) > 0
         assert np.array_equal(out.astype(np.int64), expected.numpy())
@@ -134,12 +136,13 @@ def F_conv(x, w, stride, padding):
 
 
 @pytest.mark.parametrize("kind", ["spikes", "counts", "graded"])
-def test_scatter_dense_equals_the_matrix_product(kind):
+@pytest.mark.parametrize("n_in", [40, 37])
+def test_scatter_dense_equals_the_matrix_product(kind, n_in):
     from eevact.sim.kernels import scatter_dense
-    rng = np.random.default_rng(7)
-    x = _inputs(rng, (17, 40), 0.1, kind)
-    w = torch.from_numpy(rng.integers(-128, 128, (6, 40)))
-    out = np.zeros((17, 6), np.int64)
+    rng = np.random.default_rng(n_in)
+    x = _inputs(rng, (17, n_in), 0.1, kind)
+    w = torch.from_numpy(rng.integers(-128, 128, (6, n_in)))
+    out = np.full((17, 6), -3, np.int64)
     assert scatter_dense(x.numpy(), w.t().contiguous().numpy(), out) == int((x != 0).sum()) > 0
     assert np.array_equal(out, (x.to(torch.int64) @ w.t()).numpy())
 
@@ -166,3 +169,28 @@ def test_synapse_operators_give_the_same_integers_either_way(density):
         for _ in range(R.REPROBE_CALLS + 2):
             assert torch.equal(op.frames(x), results["dense"])
         assert all(v is not None and v > 0 for v in op._seconds_per_element.values())
+
+
+@pytest.mark.parametrize("early_on, mean_on", [(1, 1), (0, 1), (1, 0)])
+def test_readout_kernel_equals_the_step_function(early_on, mean_on):
+    from eevact.quantize.ir import LIReadout
+    from eevact.sim.reference import ReadoutState, li_readout_step
+    rng = np.random.default_rng(5)
+    n = 5
+    node = LIReadout(n, dv=rng.integers(0, 4096, n), bias=rng.integers(-2000, 2000, n),
+                     vth_early=int(rng.integers(100, 5000)), vth_mean=int(rng.integers(0, 300000)),
+                     early_on=early_on, mean_on=mean_on, v_init=rng.integers(-9000, 9000, n),
+                     S_init=rng.integers(-50000, 50000, n), M_init=-1234)
+    # bursts far past both clips, then quiet stretches in which v decays back
+    a = torch.from_numpy(rng.integers(-200000, 200000, (90, 3, n)) * (rng.random((90, 3, n)) < 0.2))
+    v, rec, final = _run_rule(node, a, ReadoutState.initial(node, 3))
+    state = ReadoutState.initial(node, 3)
+    for t in range(a.shape[0]):
+        early, mean, state = li_readout_step(a[t], state, node)
+        assert torch.equal(rec["v"][t], state.v) and torch.equal(rec["S"][t], state.S) \
+            and torch.equal(rec["early"][t], early) and torch.equal(rec["mean"][t], mean), t
+    assert torch.equal(final.v, state.v) and torch.equal(final.S, state.S) and torch.equal(final.M, state.M)
+    assert (rec["v"].abs() == STATE_MAX).any() and torch.equal(v, rec["v"])
+    for on, trigger in ((early_on, rec["early"]), (mean_on, rec["mean"])):
+        fired = int(trigger.sum())
+        assert (0 < fired < trigger.numel()) if on else fired == 0  # both values when on

@@ -81,3 +81,39 @@ def test_variant_names(budget):
         == "adlif-egu"
     assert budget.variant_name({"neuron": "plif", "fusion_unit": "egru", "streams": both}, "tet", "last") \
         == "plif-egru-tet-last"
+
+
+def test_ideal_startup_starts_each_lif_at_its_latency_from_zero(budget, one_thread):
+    """While open, every LIF node outputs nothing before its latency ``l`` and takes its
+    step ``l`` from ``v = 0`` (``v_l = clip((a_l << 6) + bias)``, reset where above ``vth``,
+    worked out here from the recorded input ``a``), whatever its quantizer's ``v_init``;
+    the plain run's start-up is not that; and the reference is itself again afterwards."""
+    import eevact.sim.reference as R
+    from eevact.quantize.ir import LIF
+    import dataclasses
+    _, net, _ = quantize_tiny("egru")
+    rng = np.random.default_rng(4)
+    for name, node in net.nodes.items():  # the untrained model's folded biases are all 0
+        if isinstance(node, LIF):
+            net.nodes[name] = dataclasses.replace(
+                node, bias_mant=rng.integers(-300, 300, np.shape(node.bias_mant) or (node.shape[0],)))
+    x = frames(30).to(torch.int64)
+    plain = R.run_reference(net, x, record=True).trace
+    latency = net.latency()
+    with budget.ideal_startup(net, (LIF,)) as nodes:
+        ideal = R.run_reference(net, x, record=True).trace
+    assert nodes and all(isinstance(net.nodes[n], LIF) for n in nodes)
+    assert R._run_node.__name__ == "_run_node" and R._Program.chunk_steps.__name__ == "chunk_steps"
+    start_up_seen = False
+    for name in nodes:
+        lif, l = net.nodes[name], latency[name]
+        (synapse,) = net.predecessors(name)
+        assert not ideal[name]["v"][:l].any() and not ideal[name]["s"][:l].any()
+        bias = torch.from_numpy(np.broadcast_to(
+            np.asarray(lif.bias_mant).reshape(-1, *([1] * (len(lif.shape) - 1))) << int(lif.bias_exp),
+            lif.shape).copy())
+        v = ((ideal[synapse]["a"][l] << 6) + bias).clamp(-(2 ** 23 - 1), 2 ** 23 - 1)
+        expected = torch.where(v > int(lif.vth) << 6, torch.zeros_like(v), v)
+        assert torch.equal(ideal[name]["v"][l], expected), name
+        start_up_seen |= bool(plain[name]["v"][:l].any())
+    assert start_up_seen   # the plain network has a start-up for the hook to remove

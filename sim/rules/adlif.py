@@ -111,14 +111,15 @@ def adlif_step(a: torch.Tensor, state: ADLIFState, consts: ADLIFConstants
     return s.to(torch.int64), ADLIFState(v_new, w_new)
 
 
-def _flat(param: torch.Tensor, batch_shape: tuple[int, ...]) -> "np.ndarray":
-    return torch.broadcast_to(param, batch_shape).reshape(-1).contiguous().numpy()
+def _flat(param: torch.Tensor, batch_shape: tuple[int, ...], scale: int = 1) -> "np.ndarray":
+    """``param / scale`` broadcast to ``batch_shape``, flat float64 (exact: a power-of-2 scale)."""
+    return (torch.broadcast_to(param, batch_shape).reshape(-1).to(torch.float64) / scale).numpy()
 
 
 def _run(program, name, node, a, state, consts, record, recurrent):
     """The chunk ``a (n, B, *shape)`` through :func:`eevact.sim.kernels.adlif_chunk` (the
-    rule of :func:`adlif_step`, compiled: one pass over the chunk instead of about twenty
-    torch operations per step); records ``v``, ``w``, ``s``."""
+    rule of :func:`adlif_step`, compiled and in float64, exact: one pass over the chunk
+    instead of about twenty torch operations per step); records ``v``, ``w``, ``s``."""
     from eevact.sim.kernels import adlif_chunk
 
     c = consts
@@ -126,19 +127,22 @@ def _run(program, name, node, a, state, consts, record, recurrent):
         a = a.to(torch.int64)
     a = a.contiguous()  # float32 from a float_out synapse: exact integers (< 2²⁴)
     steps, shape = a.shape[0], tuple(a.shape[1:])
-    v = state.v.reshape(-1).clone().contiguous()
-    w = state.w.reshape(-1).clone().contiguous()
+    v = state.v.reshape(-1).to(torch.float64)
+    w = state.w.reshape(-1).to(torch.float64)
     spikes = torch.empty(a.shape, dtype=torch.bool)
-    v_out, w_out = ((torch.empty_like(a), torch.empty_like(a)) if record
-                    else (torch.empty((1, 1), dtype=torch.int64),) * 2)
-    adlif_chunk(a.reshape(steps, -1).numpy(), v.numpy(), w.numpy(), _flat(c.keep_v, shape),
-                _flat(c.dv, shape), _flat(c.keep_w, shape), _flat(c.ka, shape),
-                _flat(c.kb, shape), _flat(c.bias, shape), int(c.vth), bool(c.same_step),
+    trace_shape = a.shape if record else (1, 1)
+    v_out, w_out = (torch.empty(trace_shape, dtype=torch.float64) for _ in range(2))
+    adlif_chunk(a.reshape(steps, -1).numpy(), v.numpy(), w.numpy(),
+                _flat(c.keep_v, shape, DECAY_UNITY), _flat(c.dv, shape, DECAY_UNITY),
+                _flat(c.keep_w, shape, DECAY_UNITY), _flat(c.ka, shape, 1 << KA_SHIFT),
+                _flat(c.kb, shape), _flat(c.bias, shape), float(c.vth), bool(c.same_step),
                 spikes.reshape(steps, -1).numpy(), v_out.reshape(v_out.shape[0], -1).numpy(),
                 w_out.reshape(w_out.shape[0], -1).numpy(), bool(record))
-    new_state = ADLIFState(v.reshape(shape), w.reshape(shape))
-    s = spikes.to(torch.int64) if record else spikes
-    return s, ({"v": v_out, "w": w_out, "s": s} if record else {"s": s}), new_state
+    new_state = ADLIFState(v.to(torch.int64).reshape(shape), w.to(torch.int64).reshape(shape))
+    if not record:
+        return spikes, {"s": spikes}, new_state
+    s = spikes.to(torch.int64)
+    return s, {"v": v_out.to(torch.int64), "w": w_out.to(torch.int64), "s": s}, new_state
 
 
 def _prepare(program, name, node) -> ADLIFConstants:
