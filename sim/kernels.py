@@ -10,7 +10,7 @@ against the torch step function that states the rule.
 **Vectorization.** The neuron loops index one block's slices (``v[lo:hi]``) from 0: a loop
 over ``range(lo, hi)`` on the whole arrays is not vectorized by numba's LLVM (the negative-
 index wraparound it must allow for blocks it), the same loop on slices is (``vroundpd`` on
-``ymm`` registers in ``inspect_asm()``: 3× on the adLIF loop). This machine has AVX2, which
+``ymm`` registers in ``inspect_asm()``; measured in ``docs/design.md``). This machine has AVX2, which
 has no 64-bit integer vector multiply, so rules with decay products run in float64, exact
 (see each kernel).
 """
@@ -259,6 +259,7 @@ def scatter_dense(x, wt, out):
             for o in range(row.shape[0]):
                 row[o] += value * weights[o]
     return nonzero
+
 
 # serial: a readout is a few classes per recording, far less work than a fork/join
 @numba.njit(cache=True, nogil=True)

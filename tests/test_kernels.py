@@ -38,6 +38,12 @@ def test_adlif_kernel_equals_the_step_function(shape, same_step):
             and torch.equal(rec["w"][t], state.w), t
     assert torch.equal(final.v, state.v) and torch.equal(final.w, state.w)
     assert int(rec["s"].sum()) > 0 and (rec["v"].abs() == STATE_MAX).any() and (rec["w"].abs() == STATE_MAX).any()
+    # the fast path evaluate and report run (no trace): the same spikes and final state
+    rule = NEURON_RULES[ADLIF]
+    s_fast, _, fast = rule.run(None, "unit", node, a, ADLIFState.zeros(2, shape),
+                               rule.prepare(None, "unit", node), False, None)
+    assert torch.equal(s_fast.to(torch.int64), rec["s"]) and torch.equal(fast.v, state.v) \
+        and torch.equal(fast.w, state.w)
     # a synapse may hand over its float32 result (exact integers below 2²⁴): the same run
     small = (a // 64).float()
     s_f, rec_f, _ = _run_rule(node, small, ADLIFState.zeros(2, shape))
