@@ -25,6 +25,18 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                              "included, 2..8 (default 8: Loihi 2's full mantissa, [-128, 127]); "
                              "B maps the largest |weight| to 2^(B-1)-1 and clips to "
                              "[-2^(B-1), 2^(B-1)-1]")
+    parser.add_argument("--decay-bits", type=int, default=12, metavar="D",
+                        help="leading bits kept of every 12-bit decay (LIF/adLIF dv, adLIF dw, "
+                             "readout dv), 2..12 (default 12: all of them)")
+    parser.add_argument("--threshold-bits", type=int, default=None, metavar="T",
+                        help="unsigned threshold mantissa width, 2..17: LIF/adLIF vth fits T bits "
+                             "(the layer's scale is capped so it does), EGU/EGRU thresholds become "
+                             "a T-bit mantissa times a power of two (default: each unit's own "
+                             "width, 17 bits for vth)")
+    parser.add_argument("--layer-bits", default=None, metavar="LAYER=B[,...]",
+                        help="weight mantissa widths of single layers, overriding --weight-bits "
+                             "for them, e.g. 'fusion=4,readout=6' (layers: common, ventral.0, ..., "
+                             "dorsal.0, ..., fusion, readout)")
     parser.add_argument("--report-json", default=None, metavar="PATH",
                         help="also write the per-layer quantization report as JSON")
     parser.set_defaults(func=export_lava)
@@ -49,8 +61,12 @@ def _command(args: argparse.Namespace) -> str:
                         ("--mean-threshold", args.mean_threshold), ("--report-json", args.report_json)):
         if value is not None:
             argv += [flag, str(value)]
-    if args.weight_bits != 8:
-        argv += ["--weight-bits", str(args.weight_bits)]
+    for flag, value, default in (("--weight-bits", args.weight_bits, 8),
+                                 ("--decay-bits", args.decay_bits, 12),
+                                 ("--threshold-bits", args.threshold_bits, None),
+                                 ("--layer-bits", args.layer_bits, None)):
+        if value != default:
+            argv += [flag, str(value)]
     return shlex.join(argv)
 
 
@@ -59,6 +75,7 @@ def summary(net, report, out) -> str:
     import numpy as np
 
     from eevact.quantize.ir import parameter_fields
+    from eevact.quantize.widths import Widths
 
     def count(role):
         return sum(int(np.size(getattr(n, k))) for n in net.nodes.values()
@@ -68,7 +85,7 @@ def summary(net, report, out) -> str:
     lines = [f"{len(net.nodes)} nodes, {len(net.edges)} edges, {weights:,} integer weights, "
              f"{biases:,} biases, {len(net.class_names)} classes, dt {net.dt_us} us",
              f"weights clipped: {report.weights_clipped}, biases saturated: {report.biases_saturated}"
-             + ("" if report.weight_bits == 8 else f", {report.weight_bits}-bit weights")]
+             + ("" if report.widths == Widths() else f"; {report.widths.label()}")]
     lines += [f"warning: {w}" for w in report.warnings]
     lines.append(f"wrote {out}")
     return "\n".join(lines)
@@ -80,6 +97,7 @@ def export_lava(args: argparse.Namespace) -> int:
     from eevact.deploy.artifact import write_artifact
     from eevact.paths import check_output_file
     from eevact.quantize.convert import quantize_checkpoint
+    from eevact.quantize.widths import Widths, parse_layer_bits
 
     for flag, target in (("--out", args.out), ("--report-json", args.report_json)):
         if target is not None:
@@ -87,9 +105,12 @@ def export_lava(args: argparse.Namespace) -> int:
     provenance = {"command": _command(args),
                   "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                   "created_by": f"eevact {__version__} export-lava"}
+    widths = Widths.of(weight_bits=args.weight_bits, decay_bits=args.decay_bits,
+                       threshold_bits=args.threshold_bits,
+                       layer_weight_bits=parse_layer_bits(args.layer_bits, "--layer-bits"))
     net, report = quantize_checkpoint(args.model, early_threshold=args.early_threshold,
-                                      mean_threshold=args.mean_threshold,
-                                      weight_bits=args.weight_bits, provenance=provenance)
+                                      mean_threshold=args.mean_threshold, widths=widths,
+                                      provenance=provenance)
     report_dict = report.to_dict()
     write_artifact(args.out, net, report=report_dict)
     if args.report_json:

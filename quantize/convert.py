@@ -83,11 +83,11 @@ from eevact.train.gated import EGRU as GatedEGRU, EGU as GatedEGU
 from eevact.train.neurons import ADLIF, LI, PLIF
 from eevact.quantize import gated
 from eevact.quantize.startup import cancel_startup
+from eevact.quantize.widths import (WEIGHT_BITS_MIN, Widths, check_bits, decay_mantissa,
+                                    threshold_mantissa)
 
 W_MAX = 2 ** (WEIGHT_BITS - 1) - 1                  # 127: the largest mantissa at 8 bits
 W_MIN = -(2 ** (WEIGHT_BITS - 1))                   # -128
-#: The fewest weight bits ``weight_bits`` may ask for (sign + one magnitude bit: [−2, 1]).
-WEIGHT_BITS_MIN = 2
 DECAY_ONE = 2 ** DECAY_BITS                         # 4096 = a decay factor of 1
 DV_MAX = DECAY_ONE - 1                              # 4095
 VTH_MAX = 2 ** VTH_BITS - 1                         # 131071
@@ -112,11 +112,7 @@ def weight_range(weight_bits: int = WEIGHT_BITS) -> tuple[int, int]:
 
 def check_weight_bits(weight_bits) -> int:
     """``weight_bits`` as an int in ``WEIGHT_BITS_MIN..WEIGHT_BITS`` (2..8), else InputError."""
-    if isinstance(weight_bits, bool) or not isinstance(weight_bits, (int, np.integer)) \
-            or not WEIGHT_BITS_MIN <= int(weight_bits) <= WEIGHT_BITS:
-        raise InputError(f"weight bits must be an integer in {WEIGHT_BITS_MIN}..{WEIGHT_BITS}, "
-                         f"got {weight_bits!r}")
-    return int(weight_bits)
+    return check_bits(weight_bits, WEIGHT_BITS_MIN, WEIGHT_BITS, "weight bits")
 
 
 @dataclass
@@ -165,6 +161,7 @@ class QuantReport:
     warnings: list[str] = field(default_factory=list)
     weight_bits: int = WEIGHT_BITS
     weight_percentile: float = 100.0
+    widths: Widths = field(default_factory=Widths)
 
     @property
     def weights_clipped(self) -> int:
@@ -178,6 +175,7 @@ class QuantReport:
         return {"layers": {k: asdict(v) for k, v in self.layers.items()},
                 "weight_bits": int(self.weight_bits),
                 "weight_percentile": float(self.weight_percentile),
+                "widths": self.widths.to_dict(),
                 "weights_clipped": self.weights_clipped,
                 "biases_saturated": self.biases_saturated,
                 "warnings": list(self.warnings)}
@@ -219,9 +217,10 @@ def split_bias(values: np.ndarray) -> tuple[np.ndarray, int, int]:
     return np.clip(mant, BIAS_MANT_MIN, BIAS_MANT_MAX).astype(np.int64), BIAS_EXP_MAX, saturated
 
 
-def decay_of(alpha: np.ndarray) -> np.ndarray:
-    """``dv = clip(rint((1 − α)·4096), 0, 4095)`` (12-bit; Lava multiplies by 4096 − dv)."""
-    return np.clip(np.rint((1.0 - np.asarray(alpha, np.float64)) * DECAY_ONE), 0, DV_MAX).astype(np.int64)
+def decay_of(alpha: np.ndarray, decay_bits: int = DECAY_BITS) -> np.ndarray:
+    """``dv = clip(rint((1 − α)·4096), 0, 4095)`` (12-bit; Lava multiplies by 4096 − dv); with
+    ``decay_bits`` D < 12 its D leading bits only (:func:`eevact.quantize.widths.decay_mantissa`)."""
+    return decay_mantissa(1.0 - np.asarray(alpha, np.float64), decay_bits)
 
 
 def weight_scale(weights: np.ndarray, percentile: float, weight_bits: int = WEIGHT_BITS) -> float:
@@ -238,9 +237,10 @@ def weight_scale(weights: np.ndarray, percentile: float, weight_bits: int = WEIG
 
 
 def spiking_scale(w_eff: np.ndarray, theta: float, percentile: float,
-                  weight_bits: int = WEIGHT_BITS, exact_threshold: bool = True) -> tuple[float, bool]:
+                  weight_bits: int = WEIGHT_BITS, exact_threshold: bool = True,
+                  vth_max: int = VTH_MAX) -> tuple[float, bool]:
     """The state scale of a spiking layer (PLIF on the stock LIF, adLIF) and whether the
-    17-bit threshold capped it.
+    threshold's width (17 bits, or ``vth_max``) capped it.
 
     ``s = 64·W_hi / P(|W·(1−α)|)`` (:func:`weight_scale`), capped so ``vth = s·θ/64`` fits 17
     bits; then, with ``exact_threshold``, lowered to the nearest scale at which ``s·θ`` is a
@@ -251,7 +251,7 @@ def spiking_scale(w_eff: np.ndarray, theta: float, percentile: float,
     the largest mantissa (127 → 126 when ``64/(s·θ)`` exceeds 0.4 %).
     """
     scale = weight_scale(w_eff, percentile, weight_bits)
-    scale_cap = (1 << VTH_SHIFT) * VTH_MAX / theta if theta > 0 else math.inf
+    scale_cap = (1 << VTH_SHIFT) * vth_max / theta if theta > 0 else math.inf
     capped = scale > scale_cap
     scale = min(scale, scale_cap)
     if math.isinf(scale):  # all-zero weights and θ = 0: nothing to resolve, unit step
@@ -314,9 +314,11 @@ class _Quantized:
 
 def quantize_plif_layer(weight: np.ndarray, bias: np.ndarray, alpha: float, theta: float, *,
                         synapse: str, neuron: str, shape: tuple[int, ...], max_input: int,
-                        weight_percentile: float = 100.0, weight_bits: int = WEIGHT_BITS) -> _Quantized:
+                        weight_percentile: float = 100.0, weight_bits: int = WEIGHT_BITS,
+                        decay_bits: int = DECAY_BITS, vth_max: int = VTH_MAX) -> _Quantized:
     """One synapse + PLIF layer with folded float ``weight`` (out, ...) and ``bias`` (out,);
-    mantissas of ``weight_bits`` bits (module docstring)."""
+    mantissas of ``weight_bits`` bits, ``dv`` of ``decay_bits`` leading bits, ``vth`` at most
+    ``vth_max`` (module docstring; :mod:`eevact.quantize.widths`)."""
     if not math.isfinite(theta) or theta < 0:
         raise InputError(f"layer {neuron}: threshold θ={theta} is not representable "
                          f"(Lava's vth is an unsigned integer)")
@@ -324,11 +326,11 @@ def quantize_plif_layer(weight: np.ndarray, bias: np.ndarray, alpha: float, thet
         raise InputError(f"layer {neuron}: decay α={alpha} outside (0, 1)")
     w_eff = weight * (1.0 - alpha)
     b_eff = bias * (1.0 - alpha)
-    scale, capped = spiking_scale(w_eff, theta, weight_percentile, weight_bits)
+    scale, capped = spiking_scale(w_eff, theta, weight_percentile, weight_bits, vth_max=vth_max)
     w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale, weight_bits)
     bias_mant, bias_exp, saturated = split_bias(b_eff * scale)
-    vth = int(np.clip(np.rint(scale * theta / (1 << VTH_SHIFT)), 0, VTH_MAX))
-    dv = int(decay_of(alpha))
+    vth = int(np.clip(np.rint(scale * theta / (1 << VTH_SHIFT)), 0, vth_max))
+    dv = int(decay_of(alpha, decay_bits))
     report = _layer_report(
         synapse, neuron, scale, w_int, (clipped, err_max, err_mean), max_input,
         bias_mant.astype(np.float64) * 2 ** bias_exp, b_eff, saturated, np.array([dv]), alpha,
@@ -343,7 +345,8 @@ def quantize_adlif_layer(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray
                          a: np.ndarray, b: np.ndarray, theta: float, order: str, *, synapse: str,
                          neuron: str, shape: tuple[int, ...], max_input: int,
                          weight_percentile: float = 100.0,
-                         weight_bits: int = WEIGHT_BITS) -> _Quantized:
+                         weight_bits: int = WEIGHT_BITS, decay_bits: int = DECAY_BITS,
+                         vth_max: int = VTH_MAX) -> _Quantized:
     """One synapse + adLIF layer (IR :class:`~eevact.quantize.ir.ADLIF`) from folded float
     ``weight (out, ...)``, ``bias (out,)`` and the clamped per-channel ``α, β, a, b`` (out,).
 
@@ -383,13 +386,13 @@ def quantize_adlif_layer(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray
         raise InputError(f"layer {neuron}: adLIF order {order!r} has no integer mapping")
     w_eff = weight * (1.0 - alpha).reshape((n_out,) + (1,) * (weight.ndim - 1))
     b_eff = bias * (1.0 - alpha)
-    scale, capped = spiking_scale(w_eff, theta, weight_percentile, weight_bits)
+    scale, capped = spiking_scale(w_eff, theta, weight_percentile, weight_bits, vth_max=vth_max)
     w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale, weight_bits)
     raw_bias = np.rint(b_eff * scale)
     saturated = int(np.count_nonzero(np.abs(raw_bias) > STATE_MAX))
     bias_int = np.clip(raw_bias, -STATE_MAX, STATE_MAX).astype(np.int64)
-    vth = int(np.clip(np.rint(scale * theta / (1 << VTH_SHIFT)), 0, VTH_MAX))
-    dv, dw = decay_of(alpha), decay_of(beta)
+    vth = int(np.clip(np.rint(scale * theta / (1 << VTH_SHIFT)), 0, vth_max))
+    dv, dw = decay_of(alpha, decay_bits), decay_of(beta, decay_bits)
     ka_float = (1.0 - beta) * a
     raw_ka = np.rint(ka_float * (1 << KA_SHIFT))
     ka_clipped = int(np.count_nonzero((raw_ka < KA_MIN) | (raw_ka > KA_MAX)))
@@ -434,8 +437,8 @@ def _trigger_level(value: float | None, scale: float, shift: int, hi: int, what:
 
 def quantize_readout(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray, *, synapse: str,
                      neuron: str, early_threshold: float | None, mean_threshold: float | None,
-                     weight_percentile: float = 100.0,
-                     weight_bits: int = WEIGHT_BITS) -> tuple[np.ndarray, LIReadout, LayerReport]:
+                     weight_percentile: float = 100.0, weight_bits: int = WEIGHT_BITS,
+                     decay_bits: int = DECAY_BITS) -> tuple[np.ndarray, LIReadout, LayerReport]:
     """The LI readout: one scale for all classes (so argmax is preserved), ``(1 − α_c)`` folded
     into each class's row, ``dv_c = rint((1 − α_c)·4096)``, bias in state units (24 bits),
     ``weight_bits``-bit weight mantissas like every other synapse layer."""
@@ -450,7 +453,7 @@ def quantize_readout(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray, *,
     raw_bias = np.rint(b_eff * scale)
     saturated = int(np.count_nonzero(np.abs(raw_bias) > STATE_MAX))
     bias_int = np.clip(raw_bias, -STATE_MAX, STATE_MAX).astype(np.int64)
-    dv = decay_of(alpha)
+    dv = decay_of(alpha, decay_bits)
     vth_early = _trigger_level(early_threshold, scale, VTH_SHIFT, VTH_MAX, "early threshold")
     vth_mean = _trigger_level(mean_threshold, scale, 0, STATE_MAX, "mean threshold")
     report = _layer_report(
@@ -529,13 +532,16 @@ def _conv_geometry(conv: nn.Conv2d, name: str, in_shape: tuple[int, int, int]):
 class _Builder:
     """Collects nodes, edges, scales and layer reports in graph order."""
 
-    def __init__(self, weight_percentile: float, weight_bits: int = WEIGHT_BITS):
+    def __init__(self, widths: Widths):
         self.nodes: dict = {}
         self.edges: list[tuple[str, str]] = []
         self.scales: dict[str, float] = {}
-        self.report = QuantReport(weight_bits=weight_bits, weight_percentile=weight_percentile)
-        self.weight_percentile = weight_percentile
-        self.weight_bits = weight_bits
+        self.report = QuantReport(weight_bits=widths.weight_bits,
+                                  weight_percentile=widths.weight_percentile, widths=widths)
+        self.widths = widths
+        self.weight_percentile = widths.weight_percentile
+        #: the LIF's and adLIF's largest ``vth`` (:mod:`eevact.quantize.widths`)
+        self.vth_max = VTH_MAX if widths.threshold_bits is None else (1 << widths.threshold_bits) - 1
         self.recurrent_edges: list[tuple[str, str]] = []
 
     def add(self, name: str, node, source: str | None) -> str:
@@ -584,7 +590,9 @@ class _Builder:
         """The layer's synapse weights and neuron node: a stock LIF (``<name>.lif``) for a
         PLIF, an ADLIF node (``<name>.adlif``) for an adLIF."""
         common = dict(synapse=synapse, shape=tuple(shape), max_input=max_input,
-                      weight_percentile=self.weight_percentile, weight_bits=self.weight_bits)
+                      weight_percentile=self.weight_percentile,
+                      weight_bits=self.widths.weight_bits_of(name),
+                      decay_bits=self.widths.decay_bits, vth_max=self.vth_max)
         if neuron_child == "adlif":
             unit = block.adlif
             alpha, beta, a, b = (p.detach().double().numpy().reshape(-1) for p in unit.clamped(3))
@@ -610,9 +618,11 @@ class _Builder:
         if module.linear.in_features != in_features:
             raise InputError(f"layer fusion.linear expects {module.linear.in_features} inputs, "
                              f"the streams give {in_features}")
-        w_lo, w_hi = weight_range(self.weight_bits)
+        w_lo, w_hi = weight_range(self.widths.weight_bits_of("fusion"))
         quantize = gated.quantize_egu if unit == "egu" else gated.quantize_egru
         fusion = quantize(module, self.weight_percentile, w_lo, w_hi)
+        fusion.unit.vth, vth_exp = threshold_mantissa(fusion.unit.vth, self.widths.threshold_bits)
+        fusion.details["vth_exponent"] = vth_exp
         self.add("fusion.dense", fusion.dense, source)
         name = self.add(f"fusion.{unit}", fusion.unit, "fusion.dense")
         self.scales[name] = fusion.event_scale
@@ -622,7 +632,7 @@ class _Builder:
         """The readout after graded events; fixes the unit's event_shift first."""
         if np.any(alpha <= 0) or np.any(alpha >= 1):
             raise InputError("layer readout.li: decays α outside (0, 1)")
-        w_lo, w_hi = weight_range(self.weight_bits)
+        w_lo, w_hi = weight_range(self.widths.weight_bits_of("readout"))
         w_int, clipped, ref = gated.readout_mantissas(weight, alpha, self.weight_percentile, w_lo, w_hi)
         es, recurrent = gated.finish(fusion, w_int)
         unit_name = f"fusion.{type(fusion.unit).__name__.lower()}"
@@ -632,7 +642,7 @@ class _Builder:
             self.recurrent_edges.append(("fusion.recurrent", unit_name))
             bounds["fusion.recurrent"] = gated.int32_margin(recurrent.weight, fusion.event_max, es)
         s_ro, k = gated.graded_readout_scale(fusion.event_scale, es, ref, w_hi)
-        dv = decay_of(alpha)
+        dv = decay_of(alpha, self.widths.decay_bits)
         li_node, bias_int, saturated = gated.readout_node(w_int, bias, alpha, s_ro, dv, early_threshold,
                                                           mean_threshold, _trigger_level)
         bits = gated.payload_bits(fusion.event_max, es)
@@ -673,7 +683,7 @@ class _Builder:
         self.scales[report.neuron] = report.scale
         if report.weights_clipped:
             self.report.warnings.append(f"{layer}: {report.weights_clipped} of {report.weights_total} "
-                                        f"weights clipped to {self.weight_bits} bits")
+                                        f"weights clipped to {self.widths.weight_bits_of(layer)} bits")
         if report.biases_saturated:
             self.report.warnings.append(f"{layer}: {report.biases_saturated} of {report.biases_total} "
                                         f"biases saturated")
@@ -689,7 +699,8 @@ class _Builder:
             self.report.warnings.append(f"{layer}: worst-case input {report.input_bound} reaches "
                                         f"2**23; a conv's 24-bit output could wrap")
         if report.scale_capped_by_threshold:
-            self.report.warnings.append(f"{layer}: scale capped so the threshold fits 17 bits "
+            self.report.warnings.append(f"{layer}: scale capped so the threshold fits "
+                                        f"{self.vth_max.bit_length()} bits "
                                         f"(largest weight mantissa {report.weight_mantissa_max})")
 
 
@@ -733,7 +744,8 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
                    provenance: dict, early_threshold: float | None = None,
                    mean_threshold: float | None = None,
                    weight_percentile: float = 100.0,
-                   weight_bits: int = WEIGHT_BITS) -> tuple[IntNetwork, QuantReport]:
+                   weight_bits: int = WEIGHT_BITS,
+                   widths: Widths | None = None) -> tuple[IntNetwork, QuantReport]:
     """A float :class:`~eevact.train.network.TwoStreamNet` → validated :class:`IntNetwork`.
 
     ``encoding`` is an :class:`~eevact.eventdata.events.Encoding` dict; its ``frame_shape`` must
@@ -745,12 +757,14 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     mantissa width of every synapse layer, readout included; ``weight_percentile`` (0, 100]
     picks the |weight| that maps to the largest mantissa ``2^(b−1) − 1`` (127 at 8 bits; see
     the module docstring). ``provenance`` goes into ``metadata``, with ``quantization``
-    (``weight_bits``, ``weight_percentile``, trigger levels) added.
+    (``weight_bits``, ``weight_percentile``, trigger levels) added. ``widths``
+    (:class:`~eevact.quantize.widths.Widths`): every width at once, decays, thresholds and
+    per-layer weight bits included; given, it replaces ``weight_bits`` and
+    ``weight_percentile``.
     """
-    weight_bits = check_weight_bits(weight_bits)
-    if not isinstance(weight_percentile, (int, float, np.number)) or isinstance(weight_percentile, bool) \
-            or not 0.0 < weight_percentile <= 100.0:
-        raise InputError(f"weight percentile must be in (0, 100], got {weight_percentile}")
+    if widths is None:
+        widths = Widths.of(weight_bits=weight_bits, weight_percentile=weight_percentile)
+    weight_bits, weight_percentile = widths.weight_bits, widths.weight_percentile
     for attr in ("common", "ventral", "dorsal", "fusion", "readout", "config"):
         if not hasattr(model, attr):
             raise InputError(f"model {type(model).__name__} has no {attr!r}: not a two-stream network")
@@ -773,7 +787,7 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     if len(class_names) != n_classes:
         raise InputError(f"{len(class_names)} class names for a readout of {n_classes} classes")
 
-    b = _Builder(weight_percentile, weight_bits)
+    b = _Builder(widths)
     src = b.add("input", Input(shape=in_shape, max_count=enc.max_count), None)
     common, shape = b.conv_layer(model.common, "common", src, in_shape, enc.max_count)
 
@@ -819,7 +833,8 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
         w_int, li_node, report = quantize_readout(
             linear.weight.detach().double().numpy(), bias, alpha, synapse="readout.dense",
             neuron="readout.li", early_threshold=early_threshold, mean_threshold=mean_threshold,
-            weight_percentile=weight_percentile, weight_bits=weight_bits)
+            weight_percentile=weight_percentile, weight_bits=widths.weight_bits_of("readout"),
+            decay_bits=widths.decay_bits)
         readout_dense = Dense(weight=w_int, weight_exp=0, num_message_bits=0)
     else:
         readout_dense, li_node, report = b.graded_readout(
@@ -828,10 +843,16 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     b.add("readout.dense", readout_dense, src)
     b._record("readout", report)
     b.add("readout.li", li_node, "readout.dense")
+    unknown = sorted(set(dict(widths.layer_weight_bits)) - set(b.report.layers))
+    if unknown:
+        raise InputError(f"no layer named {', '.join(unknown)} (this network's layers: "
+                         f"{', '.join(b.report.layers)})")
 
     metadata = _plain(dict(provenance))
     metadata["quantization"] = {"weight_bits": weight_bits, "weight_percentile": weight_percentile,
                                 "early_threshold": early_threshold, "mean_threshold": mean_threshold}
+    if widths != Widths.of(weight_bits=weight_bits, weight_percentile=weight_percentile):
+        metadata["quantization"]["widths"] = widths.to_dict()
     net = IntNetwork(nodes=b.nodes, edges=b.edges, dt_us=int(dt_us), class_names=[str(c) for c in class_names],
                      encoding=enc.to_dict(), scales=b.scales, metadata=metadata,
                      recurrent_edges=b.recurrent_edges)
@@ -851,13 +872,14 @@ def sha256_of(path: str | Path) -> str:
 
 def quantize_checkpoint(path: str | Path, *, early_threshold: float | None = None,
                         mean_threshold: float | None = None, weight_percentile: float = 100.0,
-                        weight_bits: int = WEIGHT_BITS,
+                        weight_bits: int = WEIGHT_BITS, widths: Widths | None = None,
                         provenance: dict | None = None) -> tuple[IntNetwork, QuantReport]:
     """``model.pt`` → ``(IntNetwork, QuantReport)``; provenance records the file's SHA-256,
     the eevact version and the checkpoint's config and metadata (``provenance`` adds to it).
     ``weight_bits`` / ``weight_percentile``: as in :func:`quantize_model`, checked before the
-    file is read."""
-    weight_bits = check_weight_bits(weight_bits)
+    file is read; ``widths`` as in :func:`quantize_model`."""
+    if widths is None:
+        widths = Widths.of(weight_bits=weight_bits, weight_percentile=weight_percentile)
     model, ckpt = load_checkpoint(path)
     try:
         encoding = Encoding.from_dict(ckpt["encoding"]).to_dict()
@@ -869,4 +891,4 @@ def quantize_checkpoint(path: str | Path, *, early_threshold: float | None = Non
     return quantize_model(model, class_names=list(ckpt["class_names"]), encoding=encoding,
                           dt_us=int(encoding["bin_us"]), provenance=record,
                           early_threshold=early_threshold, mean_threshold=mean_threshold,
-                          weight_percentile=weight_percentile, weight_bits=weight_bits)
+                          widths=widths)
