@@ -721,7 +721,8 @@ def _prepare_frames(frames, node: Input) -> torch.Tensor:
 
 def run_reference(net: IntNetwork, frames, *, record: bool = False,
                   batch_size: int | None = None, progress: bool = False,
-                  chunk_steps: int | None = None, count_synops: bool = True) -> ReferenceResult:
+                  chunk_steps: int | None = None, count_synops: bool = True,
+                  observe: Callable | None = None) -> ReferenceResult:
     """Runs the integer network on event-count frames, bit-exact with the Lava graph.
 
     ``frames``: integer tensor or array ``(T, B, *Input.shape)`` of non-negative counts;
@@ -735,7 +736,12 @@ def run_reference(net: IntNetwork, frames, *, record: bool = False,
     forward together (default: as many as keep one node's chunk near
     :data:`CHUNK_ELEMENTS` elements); neither changes the result. ``progress``: a tqdm bar
     over steps × recordings. ``count_synops``: also count effective synaptic operations
-    (``ReferenceResult.synops``; None when off).
+    (``ReferenceResult.synops``; None when off). ``observe``: called as ``observe(b0, t0,
+    name, node, ins, recorded)`` after every node's chunk, with the recordings' offset
+    ``b0`` in ``frames``, the chunk's first step ``t0``, the node's inputs and its recorded
+    ``TRACE`` variables (every node records while observed; nothing is kept for the
+    result unless ``record``): how :mod:`eevact.sim.observe` counts saturations without
+    holding a whole trace.
     """
     program = _Program(net)
     frames = _prepare_frames(frames, net.nodes[program.input])
@@ -752,12 +758,14 @@ def run_reference(net: IntNetwork, frames, *, record: bool = False,
         for b0 in range(0, B, bs):
             sub = frames[:, b0:b0 + bs]
             steps = program.chunk_steps(sub.shape[1], T) if chunk_steps is None else int(chunk_steps)
-            parts.append(_run_batch(program, sub, record, steps, bar, count_synops))
+            parts.append(_run_batch(program, sub, record, steps, bar, count_synops,
+                                    None if observe is None else
+                                    (lambda *args, b0=b0: observe(b0, *args))))
     return _concat_batches(parts)
 
 
 def _run_batch(program: _Program, frames: torch.Tensor, record: bool, steps: int,
-               bar, count_synops: bool = True) -> ReferenceResult:
+               bar, count_synops: bool = True, observe: Callable | None = None) -> ReferenceResult:
     net, T, B = program.net, frames.shape[0], frames.shape[1]
     max_count = int(net.nodes[program.input].max_count)
     carry: dict[str, object] = {}
@@ -775,7 +783,9 @@ def _run_batch(program: _Program, frames: torch.Tensor, record: bool, steps: int
             node = net.nodes[name]
             ins = [values[p] for p in program.preds[name]]
             out, recorded = _run_node(program, name, node, ins, frames[t0:t1], max_count,
-                                      carry, synops, record)
+                                      carry, synops, record or observe is not None)
+            if observe is not None:
+                observe(t0, name, node, ins, recorded)
             values[name] = out
             if record and trace_vars(type(node)):
                 slot = pieces.setdefault(name, {k: [] for k in trace_vars(type(node))})
