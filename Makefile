@@ -4,7 +4,7 @@ VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.stack-installed
 OUT     ?= out
 
-.PHONY: venv test demo bench bench-lava bench-variants bench-kernels bench-train clean
+.PHONY: venv browser test demo bench bench-lava bench-variants bench-kernels bench-train clean
 
 venv: $(STAMP)
 
@@ -16,8 +16,14 @@ $(STAMP): requirements/stack.txt requirements/lava.txt pyproject.toml setup.py
 	$(VPY) -m pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-test: venv
+test: venv browser
 	$(VPY) -m pytest -q
+
+# Debian's Chromium: the report's HTML is checked in a real headless browser
+browser:
+	@command -v chromium >/dev/null || { export DEBIAN_FRONTEND=noninteractive; \
+	  apt-get install -y -qq chromium >/dev/null 2>&1 || \
+	  { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }; }
 
 demo: venv
 	$(VPY) -m eevact.demo --out $(OUT)/demo

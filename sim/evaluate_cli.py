@@ -121,7 +121,7 @@ def open_test_split(net, data_dir: Path, data_format: str = "folder", source: st
 
 
 def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", progress: bool = True,
-                  info: dict | None = None, float_scores=None) -> dict:
+                  info: dict | None = None, float_scores=None, observe: bool = False) -> dict:
     """Early-recognition report of an :class:`~eevact.quantize.ir.IntNetwork` on ``dataset``.
 
     Runs the batched integer reference (:func:`eevact.sim.reference.run_reference`) over
@@ -134,8 +134,11 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
     ``info`` is added to the report's provenance. ``float_scores``: the float model's
     scores ``(T, N, n)`` on the same recordings (same readout); with them the report gets
     ``agreement`` (:func:`eevact.early.evaluate.prediction_agreement`, aligned by the
-    pipeline latency), else ``agreement`` is None. Writes nothing; the one scoring loop of
-    ``eevact evaluate --backend fixed`` and ``eevact report``.
+    pipeline latency), else ``agreement`` is None. ``observe``: also count what happened
+    inside (:class:`eevact.sim.observe.Observer`: saturations, wraps, event rates, SynOps per
+    node) as ``observed`` (else None); the integers are the same, the run several times
+    slower. Writes nothing; the one scoring loop of ``eevact evaluate --backend fixed`` and
+    ``eevact report``.
     """
     import torch
     from torch.utils.data import DataLoader
@@ -151,8 +154,13 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
         raise InputError(f"batch size must be positive, got {batch_size}")
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_padded)
     chunks, labels, lengths, macs, acs = [], [], [], 0.0, 0.0
+    observer = None
+    if observe:
+        from eevact.sim.observe import Observer
+        observer = Observer(net)
     for frames, y, n in tqdm(loader, desc="evaluate (fixed)", unit="batch", disable=not progress):
-        result = run_reference(net, frames)
+        result = run_reference(net, frames,
+                               observe=None if observer is None else observer.next_batch(n))
         chunks.append((scores_mean(result) if readout == "mean" else result.readout["v"]).double())
         labels.append(y)
         lengths.append(n)
@@ -170,6 +178,7 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
               "synops_note": "counted by the integer reference over each batch's padded length"})
     report["agreement"] = (None if float_scores is None else
                            prediction_agreement(float_scores, scores, torch.cat(lengths), latency))
+    report["observed"] = None if observer is None else observer.result()
     return report
 
 

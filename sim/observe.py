@@ -62,11 +62,13 @@ def _previous(chunk: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
 
 class Observer:
     """Counts (module docstring) for one network over recordings of ``lengths`` (int, ``(N,)``,
-    in the order the frames are given to ``run_reference``). Call :meth:`result` at the end."""
+    in the order the frames are given to ``run_reference``); for several runs (batches),
+    :meth:`next_batch` before each one adds them up. Call :meth:`result` at the end."""
 
-    def __init__(self, net, lengths: torch.Tensor):
+    def __init__(self, net, lengths: torch.Tensor | None = None):
         self.net = net
-        self.lengths = torch.as_tensor(lengths, dtype=torch.int64)
+        self.lengths = torch.as_tensor([] if lengths is None else lengths, dtype=torch.int64)
+        self.samples = int(self.lengths.numel())
         self.counts: dict[str, dict] = {}
         self._before: dict[tuple[int, str], object] = {}
         # fan-outs now: they take autograd, which the reference's inference mode has not
@@ -75,6 +77,13 @@ class Observer:
                                else dense_fanout(torch.as_tensor(node.weight)))
                         for name, node in net.nodes.items() if isinstance(node, (Conv, Dense))}
         self._consts: dict[str, object] = {}
+
+    def next_batch(self, lengths: torch.Tensor) -> "Observer":
+        """The next run's recordings (their counts add to the ones so far)."""
+        self.lengths = torch.as_tensor(lengths, dtype=torch.int64)
+        self.samples += int(self.lengths.numel())
+        self._before.clear()
+        return self
 
     # --- the callback ---------------------------------------------------------------------
     def __call__(self, b0: int, t0: int, name: str, node, ins, recorded) -> None:
@@ -101,7 +110,8 @@ class Observer:
 
     def result(self) -> dict:
         """``{node: {"type", counts…, "steps": valid steps × units, "rate"}}`` (plain ints and
-        floats, in the network's order)."""
+        floats, in the network's order); a synapse's ``synops_per_sample`` is its ``synops``
+        over the recordings observed."""
         out = {}
         for name in self.net.topological_order():
             if name not in self.counts:
@@ -109,6 +119,8 @@ class Observer:
             c = dict(self.counts[name])
             if "events" in c:
                 c["rate"] = c["events"] / c["steps"] if c["steps"] else 0.0
+            if "synops" in c:
+                c["synops_per_sample"] = c["synops"] / max(1, self.samples)
             out[name] = c
         return out
 

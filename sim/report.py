@@ -1,66 +1,133 @@
-"""Accuracy against quantization: the float model and its integer twins on one grid.
+"""Accuracy against quantization: what each width and each layer costs, measured.
 
-For a float ``model.pt`` and a grid of weight mantissa widths ``b`` (bits, 2..8) and weight
-percentiles ``P`` ((0, 100]), every grid point quantizes the model in memory
-(:func:`eevact.quantize.convert.quantize_checkpoint`): per synapse layer ``l``, readout
-included, the state scale is
+For a float ``model.pt`` the report evaluates the float model and the bit-exact integer
+reference of the model quantized at every point of a grid of widths
+(:class:`~eevact.quantize.widths.Widths`, quantized in memory exactly as ``export-lava`` does
+with the same flags) on the test split, every recording from its start. The grid is a set of
+*sweeps*, each varying one quantity with every other at its Loihi 2 value (the *baseline*:
+8-bit weights at percentile 100, 12-bit decays, 17-bit thresholds, 24-bit states)::
 
-    s_l = 64·(2^(b−1) − 1) / P(|W·(1 − α)|)     (state units per float unit; capped so vth fits 17 bits)
-    W_int = clip(rint(W·(1 − α)·s_l / 64), −2^(b−1), 2^(b−1) − 1)     (b-bit mantissa)
+    weights      B × P for B in --weight-bits, P in --percentiles
+    decays       every 12-bit decay rounded to its D leading bits, D in --decay-bits
+    thresholds   threshold mantissas of T bits, T in --threshold-bits
+    layers       one layer at a time at --layer-bits, every other at 8 bits
 
-and the bit-exact integer reference is scored on the test split, from each recording's start,
-by :func:`eevact.sim.evaluate_cli.score_network` — the loop ``eevact evaluate --backend
-fixed`` runs — while the float row is :func:`eevact.train.float_eval.evaluate_checkpoint`, the
-code of ``eevact evaluate --backend float``. So the row ``b = 8, P = 100`` is exactly what
-``eevact evaluate --backend fixed`` reports for the same model.
+A point two sweeps share (the baseline is in all of them) is evaluated once. Each row: Top-1,
+3 and 5 at the table times 0.3/0.6/1.0/1.5/2.0 s within the longest recording and at the
+end; ``top1_at_reference`` (at the last table time reached); the agreement with the float
+model over all (recording, step) pairs (:func:`eevact.early.evaluate.prediction_agreement`,
+aligned by the pipeline latency); SynOps; the quantizer's statistics (weights clipped,
+relative weight errors, scale-capped layers, warnings). The baseline row, and with
+``observe="all"`` every row, also carries ``observed``: per node, what the test split made
+happen inside (:mod:`eevact.sim.observe`: saturations and wraps counted exactly, event
+rates, SynOps next to the float model's per layer).
 
-A row's numbers: ``table`` (Top-1/3/5 at the table times 0.3/0.6/1.0/1.5/2.0 s that lie
-within the longest recording), ``final`` (at its last step), ``top1_at_reference`` (Top-1 at
-the last table time reached, or ``final`` when none is), ``topk`` curves over
-``observation_times_s``, ``params`` and ``synops`` (per-sample MACs and ACs; the float model
-counts each recording's own length, the reference each batch's padded length), and for the
-integer rows the quantization: ``weights_clipped`` of ``weights_total``,
-``weight_rel_error_max`` (the largest over layers of ``|W_int·64/s − W·(1−α)|`` over the
-layer's largest ``|W·(1−α)|``), ``weight_rel_error_mean`` (the mean over layers of each
-layer's mean of that error), ``scale_capped_layers`` (layers whose scale the threshold cap
-reduced, so their largest mantissa is below ``2^(b−1) − 1``), per-layer ``layers`` and the
-quantizer's ``warnings``.
+``narrowest`` gives, per sweep of widths, the narrowest width at which Top-1 at the
+reference time stays within 1 point of the float model's at that width and every wider one
+(the weights sweep takes each width's best percentile); ``None`` where even the widest one
+is more than a point away.
 
-Every input is checked (and every grid point quantized) before the first recording is run,
-and nothing is written before every row is computed; each output is written atomically.
+The grid's points run in order or over ``jobs`` processes; each finished point is kept in
+``OUT/.report-partial/`` so that an interrupted report resumes where it stopped (the folder
+is checked against the model's SHA-256, the dataset's files, the readout and the eevact
+version, and removed when the report is complete). Results do not depend on ``jobs``, on
+resuming, or on ``batch_size``: every number is an integer computation or a float model
+evaluated in the same order. The outputs (:mod:`eevact.sim.report_render`) are written only
+when every row is computed, each atomically, ``report.json`` last.
 """
 from __future__ import annotations
 
+import hashlib
 import json
-import math
+import os
+import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
-from eevact.atomic import atomic_path, write_text
 from eevact.errors import InputError
 from eevact.paths import check_output_dir
+from eevact.quantize.widths import Widths
 
-REPORT_JSON = "report.json"
-REPORT_MD = "report.md"
-VS_QUANT_PNG = "accuracy_vs_quantization.png"
-OVER_TIME_PNG = "accuracy_over_time.png"
-OUTPUTS = (REPORT_JSON, REPORT_MD, VS_QUANT_PNG, OVER_TIME_PNG)
-REPORT_FORMAT = "eevact-report/1"
+REPORT_FORMAT = "eevact-report/2"
+PARTIAL_DIR = ".report-partial"
+#: The sweeps of widths, in report order (``layers`` is the per-layer sensitivity).
+WIDTH_SWEEPS = ("weights", "decays", "thresholds")
+OBSERVE_CHOICES = ("baseline", "all", "none")
 #: What one integer row keeps of each layer's :class:`~eevact.quantize.convert.LayerReport`.
 LAYER_FIELDS = ("scale", "weight_mantissa_max", "weights_total", "weights_clipped",
                 "weight_rel_error_max", "weight_rel_error_mean", "threshold_rel_error",
                 "scale_capped_by_threshold")
+#: Top-1 within this many points of the float model counts as "kept" (``narrowest``).
+KEPT_POINTS = 1.0
 
 
-def grid_label(weight_bits: int | None, percentile: float | None) -> str:
-    """A row's name: ``"float"`` or ``"8 bits, P100"``, ``"4 bits, P99.9"``."""
-    if weight_bits is None:
-        return "float"
-    return f"{weight_bits} bits, P{percentile:g}"
+@dataclass(frozen=True)
+class Grid:
+    """The report's sweeps (module docstring); ``layer_bits = None`` skips the per-layer
+    sensitivity, an empty tuple a sweep of widths."""
+    weight_bits: tuple[int, ...] = (8, 7, 6, 5, 4, 3, 2)
+    percentiles: tuple[float, ...] = (100.0, 99.9)
+    decay_bits: tuple[int, ...] = (12, 10, 8, 6)
+    threshold_bits: tuple[int, ...] = (12, 10, 8, 6)
+    layer_bits: int | None = 4
+
+    def check(self) -> "Grid":
+        """Every value checked by :meth:`Widths.of` (InputError naming it), each axis without
+        repeats, at least one weight width and percentile."""
+        for axis in ("weight_bits", "percentiles", "decay_bits", "threshold_bits"):
+            values = getattr(self, axis)
+            if len(set(values)) != len(values):
+                raise InputError(f"the grid lists a value twice: {axis.replace('_', ' ')} "
+                                 f"{list(values)}")
+        if not self.weight_bits or not self.percentiles:
+            raise InputError("the quantization grid is empty: give at least one weight bit "
+                             "width and one percentile")
+        for b in self.weight_bits:
+            for p in self.percentiles:
+                Widths.of(weight_bits=b, weight_percentile=p)
+        for d in self.decay_bits:
+            Widths.of(decay_bits=d)
+        for t in self.threshold_bits:
+            Widths.of(threshold_bits=t)
+        if self.layer_bits is not None:
+            Widths.of(weight_bits=self.layer_bits)
+        return self
+
+    def to_dict(self) -> dict:
+        return {"weight_bits": list(self.weight_bits), "percentiles": list(self.percentiles),
+                "decay_bits": list(self.decay_bits), "threshold_bits": list(self.threshold_bits),
+                "layer_bits": self.layer_bits}
+
+
+def grid_points(grid: Grid, layers: list[str]) -> list[tuple[Widths, list[str]]]:
+    """``[(widths, sweeps it belongs to)]``: the baseline first, then each sweep's points in
+    the order given, every distinct point once."""
+    points: dict[Widths, list[str]] = {}
+
+    def add(widths: Widths, sweep: str) -> None:
+        sweeps = points.setdefault(widths, [])
+        if sweep not in sweeps:
+            sweeps.append(sweep)
+
+    add(Widths(), "baseline")
+    for sweep in (*WIDTH_SWEEPS, "layers"):  # the baseline is the widest point of every sweep
+        add(Widths(), sweep)
+    for b in grid.weight_bits:
+        for p in grid.percentiles:
+            add(Widths.of(weight_bits=b, weight_percentile=p), "weights")
+    for d in grid.decay_bits:
+        add(Widths.of(decay_bits=d), "decays")
+    for t in grid.threshold_bits:
+        add(Widths.of(threshold_bits=t), "thresholds")
+    if grid.layer_bits is not None:
+        for layer in layers:
+            add(Widths.of(layer_weight_bits={layer: grid.layer_bits}), "layers")
+    return list(points.items())
 
 
 def quantization_summary(qreport) -> dict:
     """The quantization columns of an integer row from a
-    :class:`~eevact.quantize.convert.QuantReport` (module docstring)."""
+    :class:`~eevact.quantize.convert.QuantReport`."""
     layers = qreport.layers
     return {
         "weights_clipped": int(qreport.weights_clipped),
@@ -81,17 +148,17 @@ def reference_key(evaluation: dict) -> str | None:
     return keys[-1] if keys else None
 
 
-def make_row(evaluation: dict, *, weight_bits: int | None = None, percentile: float | None = None,
-             quantization: dict | None = None) -> dict:
-    """One row of the report from an early-recognition report
-    (:func:`eevact.early.evaluate.early_recognition_report`) and, for an integer row, its
-    :func:`quantization_summary`."""
+def make_row(evaluation: dict, widths: Widths | None = None, sweeps=(), quantization: dict | None = None,
+             label: str | None = None) -> dict:
+    """One row from an early-recognition report (the float model's for ``widths = None``)."""
     key = reference_key(evaluation)
     row = {
-        "label": grid_label(weight_bits, percentile),
+        "label": label or ("float" if widths is None else widths.label()),
         "backend": evaluation["backend"],
-        "weight_bits": weight_bits,
-        "percentile": percentile,
+        "sweeps": list(sweeps),
+        "widths": None if widths is None else widths.to_dict(),
+        "weight_bits": None if widths is None else widths.weight_bits,
+        "percentile": None if widths is None else widths.weight_percentile,
         "table": evaluation["table"],
         "final": evaluation["final"],
         "top1_at_reference": evaluation["table"][key]["1"] if key is not None else evaluation["final"]["1"],
@@ -100,7 +167,10 @@ def make_row(evaluation: dict, *, weight_bits: int | None = None, percentile: fl
         "pipeline_latency_steps": evaluation["info"].get("pipeline_latency_steps", 0),
         "agreement": (evaluation.get("agreement") or {}).get("agreement"),
         "topk": evaluation["topk"],
+        "observed": evaluation.get("observed"),
     }
+    if widths is None:
+        row["float_synops_layers"] = (evaluation.get("synops") or {}).get("layers")
     empty = {"weights_clipped": None, "weights_total": None, "biases_saturated": None,
              "weight_rel_error_max": None, "weight_rel_error_mean": None,
              "scale_capped_layers": [], "layers": {}, "warnings": []}
@@ -108,50 +178,141 @@ def make_row(evaluation: dict, *, weight_bits: int | None = None, percentile: fl
     return row
 
 
-def check_grid(weight_bits, percentiles) -> tuple[tuple[int, ...], tuple[float, ...]]:
-    """The grid's axes as tuples, each value once; InputError for a bit width outside 2..8
-    or a percentile outside (0, 100]."""
-    from eevact.quantize.convert import check_weight_bits
+def narrowest(rows: list[dict], float_top1: float, sweep: str, axis: str) -> int | None:
+    """The narrowest ``axis`` width of ``sweep`` whose Top-1 at the reference time, and that of
+    every wider width, is within :data:`KEPT_POINTS` of ``float_top1`` (module docstring)."""
+    best: dict[int, float] = {}
+    for r in rows:
+        if sweep in r["sweeps"] and r["widths"] is not None:
+            width = r["widths"][axis]
+            width = 17 if width is None else width  # thresholds: None is the 17-bit vth
+            best[width] = max(best.get(width, -1.0), r["top1_at_reference"])
+    kept = None
+    for width in sorted(best, reverse=True):
+        if 100 * (float_top1 - best[width]) > KEPT_POINTS:
+            break
+        kept = width
+    return kept
 
-    bits = tuple(check_weight_bits(b) for b in weight_bits)
-    pcts = []
-    for p in percentiles:
-        if isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p) \
-                or not 0.0 < p <= 100.0:
-            raise InputError(f"weight percentile must be in (0, 100], got {p!r}")
-        pcts.append(float(p))
-    if not bits or not pcts:
-        raise InputError("the quantization grid is empty: give at least one weight bit width "
-                         "and one percentile")
-    if len(set(bits)) != len(bits) or len(set(pcts)) != len(pcts):
-        raise InputError(f"the grid lists a value twice: bits {list(bits)}, percentiles {pcts}")
-    return bits, tuple(pcts)
 
+# --- evaluation of grid points (in this process or in workers) -----------------------------
+
+_CONTEXT: dict = {}
+
+
+def _set_context(model: str, data_dir: str, data_format: str, readout: str, batch_size: int,
+                 float_scores, threads: int | None) -> None:
+    """The state every grid point needs (a worker's initializer; the main process calls it
+    too, so both evaluate a point with the same code)."""
+    if threads is not None:
+        import numba
+        import torch
+
+        torch.set_num_threads(threads)
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    _CONTEXT.update(model=model, data_dir=data_dir, data_format=data_format, readout=readout,
+                    batch_size=batch_size, float_scores=float_scores, dataset=None)
+
+
+def _evaluate_point(widths_dict: dict, sweeps: list[str], observe: bool) -> dict:
+    """One integer row: quantize at the widths, score on the test split (module docstring)."""
+    from eevact import __version__
+    from eevact.quantize.convert import quantize_checkpoint
+    from eevact.sim.evaluate_cli import open_test_split, score_network
+
+    c = _CONTEXT
+    widths = Widths.from_dict(widths_dict)
+    net, qreport = quantize_checkpoint(c["model"], widths=widths,
+                                       provenance={"created_by": f"eevact {__version__} report"})
+    if c["dataset"] is None:
+        c["dataset"] = open_test_split(net, Path(c["data_dir"]), c["data_format"], source=c["model"])
+    evaluation = score_network(net, c["dataset"], c["batch_size"], readout=c["readout"],
+                               progress=False, float_scores=c["float_scores"], observe=observe,
+                               info={"model": c["model"], "data": c["data_dir"],
+                                     "widths": widths.to_dict()})
+    return make_row(evaluation, widths, sweeps, quantization_summary(qreport))
+
+
+# --- resuming ------------------------------------------------------------------------------
+
+def data_fingerprint(data_dir: Path) -> str:
+    """SHA-256 over the relative path, size and modification time of every file below
+    ``data_dir``: a changed dataset does not reuse another one's finished points."""
+    digest = hashlib.sha256()
+    for root, dirs, files in os.walk(data_dir):
+        dirs.sort()
+        for name in sorted(files):
+            path = Path(root) / name
+            st = path.stat()
+            digest.update(f"{path.relative_to(data_dir)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return digest.hexdigest()
+
+
+class _Partial:
+    """``OUT/.report-partial``: one JSON file per finished point, under a manifest that names
+    what they were computed from; a different manifest (another model, dataset, readout or
+    version) empties the folder first."""
+
+    def __init__(self, out_dir: Path, manifest: dict, fresh: bool):
+        self.dir = out_dir / PARTIAL_DIR
+        old = self.dir / "manifest.json"
+        if self.dir.exists() and (fresh or not old.is_file()
+                                  or json.loads(old.read_text()) != manifest):
+            shutil.rmtree(self.dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        from eevact.atomic import write_text
+        write_text(old, json.dumps(manifest, indent=1))
+
+    def _path(self, key: dict) -> Path:
+        name = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+        return self.dir / f"{name}.json"
+
+    def get(self, key: dict) -> dict | None:
+        path = self._path(key)
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    def put(self, key: dict, value: dict) -> None:
+        from eevact.atomic import write_text
+        write_text(self._path(key), json.dumps(value))
+
+    def remove(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+# --- the whole report ----------------------------------------------------------------------
 
 def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
-               weight_bits=(8, 6, 4), percentiles=(100.0, 99.9), readout: str = "mean",
-               batch_size: int = 8, data_format: str = "folder", progress: bool = True) -> dict:
-    """The whole report: evaluates, then writes :data:`OUTPUTS` into ``out_dir``; returns
-    the ``report.json`` dict (module docstring).
+               grid: Grid = Grid(), readout: str = "mean", batch_size: int = 16,
+               data_format: str = "folder", observe: str = "baseline", jobs: int = 1,
+               fresh: bool = False, progress: bool = True) -> dict:
+    """The whole report (module docstring): evaluates, then writes
+    :data:`eevact.sim.report_render.OUTPUTS` into ``out_dir``; returns the ``report.json`` dict.
 
-    Rows: the float model first, then ``(b, P)`` for ``b`` in ``weight_bits``, ``P`` in
-    ``percentiles`` (outer loop over bits), in the given orders.
+    Rows: the float model first, then :func:`grid_points`. ``observe``: ``"baseline"``
+    (default), ``"all"`` or ``"none"``: which integer rows also count what happened inside.
+    ``jobs``: processes evaluating grid points (1: this one). ``fresh``: ignore finished
+    points of an interrupted run.
     """
+    import torch
     from tqdm import tqdm
 
     from eevact import __version__
-    from eevact.quantize.convert import quantize_checkpoint, sha256_of
-    from eevact.sim.evaluate_cli import (ARTIFACT_SUFFIXES, READOUT_CHOICES, open_test_split,
-                                         score_network)
     from eevact.early.evaluate import TABLE_TIMES_S
+    from eevact.quantize.convert import quantize_checkpoint, sha256_of
+    from eevact.sim.evaluate_cli import ARTIFACT_SUFFIXES, READOUT_CHOICES, open_test_split
+    from eevact.sim.report_render import OUTPUTS, write_outputs
     from eevact.train.float_eval import evaluate_checkpoint
 
     model, data_dir, out_dir = Path(model), Path(data_dir), Path(out_dir)
     if readout not in READOUT_CHOICES:
         raise InputError(f"unknown readout {readout!r} (choose from {', '.join(READOUT_CHOICES)})")
+    if observe not in OBSERVE_CHOICES:
+        raise InputError(f"unknown observe choice {observe!r} (choose from {', '.join(OBSERVE_CHOICES)})")
     if batch_size < 1:
         raise InputError(f"batch size must be positive, got {batch_size}")
-    bits, pcts = check_grid(weight_bits, percentiles)
+    if jobs < 1:
+        raise InputError(f"jobs must be positive, got {jobs}")
+    grid = grid.check()
     if model.suffix in ARTIFACT_SUFFIXES:
         raise InputError(f"{model} is an exported integer network: the report quantizes the "
                          "float model.pt itself")
@@ -159,164 +320,94 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
         raise InputError(f"model file not found: {model}")
     check_output_dir(out_dir, "--out", files=OUTPUTS)
 
-    # every grid point quantized first: an unquantizable model fails before any evaluation
-    provenance = {"created_by": f"eevact {__version__} report"}
-    grid = [(b, p, *quantize_checkpoint(model, weight_bits=b, weight_percentile=p, provenance=provenance))
-            for b in bits for p in pcts]
-    dataset = open_test_split(grid[0][2], data_dir, data_format, source=model)
-    info = {"model": str(model), "data": str(data_dir), "format": data_format, "split": "test"}
+    # the model quantizes and the dataset fits it before anything runs
+    base_net, base_report = quantize_checkpoint(model)
+    open_test_split(base_net, data_dir, data_format, source=model)
+    points = grid_points(grid, list(base_report.layers))
+    for widths, _ in points:  # every point quantizes: a bad one fails before any evaluation
+        quantize_checkpoint(model, widths=widths)
 
-    bar = tqdm(total=1 + len(grid), desc="report", unit="model", disable=not progress)
+    model_sha = sha256_of(model)
+    partial = _Partial(out_dir, {"model_sha256": model_sha, "data": data_fingerprint(data_dir),
+                                 "format": data_format, "readout": readout,
+                                 "eevact": __version__}, fresh)
+    bar = tqdm(total=1 + len(points), desc="report", unit="point", disable=not progress)
     try:
         bar.set_postfix_str("float")
-        float_scores: dict = {}
-        float_eval = evaluate_checkpoint(model, data_dir, readouts=(readout,), batch_size=batch_size,
-                                         progress=False, data_format=data_format,
-                                         scores_out=float_scores)[readout]
+        float_row = partial.get({"float": True})
+        scores_path = partial.dir / "float_scores.pt"
+        if float_row is None or not scores_path.is_file():
+            scores: dict = {}
+            float_eval = evaluate_checkpoint(model, data_dir, readouts=(readout,),
+                                             batch_size=batch_size, progress=False,
+                                             data_format=data_format, scores_out=scores)[readout]
+            float_scores = scores[readout]
+            from eevact.atomic import atomic_path
+            with atomic_path(scores_path) as tmp:
+                torch.save(float_scores, tmp)
+            float_row = make_row(float_eval)
+            partial.put({"float": True}, float_row)
+        else:
+            float_scores = torch.load(scores_path, weights_only=True)
         bar.update()
-        evaluations = {"float": float_eval}
-        rows = [make_row(float_eval)]
-        for b, p, net, qreport in grid:
-            label = grid_label(b, p)
-            bar.set_postfix_str(label)
-            evaluation = score_network(net, dataset, batch_size, readout=readout, progress=False,
-                                       info={**info, "weight_bits": b, "weight_percentile": p},
-                                       float_scores=float_scores[readout])
-            evaluations[label] = evaluation
-            rows.append(make_row(evaluation, weight_bits=b, percentile=p,
-                                 quantization=quantization_summary(qreport)))
+
+        keys = [{"widths": w.to_dict(), "observe": observe == "all" or s[0] == "baseline"}
+                for w, s in points]
+        rows = [partial.get(k) for k in keys]
+        bar.update(sum(r is not None for r in rows))
+        todo = [i for i, r in enumerate(rows) if r is None]
+        args = (str(model), str(data_dir), data_format, readout, batch_size, float_scores)
+
+        def finished(i: int, row: dict) -> None:
+            rows[i] = row
+            partial.put(keys[i], row)
+            bar.set_postfix_str(row["label"])
             bar.update()
+
+        if jobs == 1 or len(todo) <= 1:
+            _set_context(*args, threads=None)
+            for i in todo:
+                bar.set_postfix_str(points[i][0].label())
+                finished(i, _evaluate_point(keys[i]["widths"], points[i][1], keys[i]["observe"]))
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            threads = max(1, (os.cpu_count() or 1) // jobs)
+            with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_set_context, initargs=(*args, threads)) as pool:
+                futures = {pool.submit(_evaluate_point, keys[i]["widths"], points[i][1],
+                                       keys[i]["observe"]): i for i in todo}
+                for future in as_completed(futures):
+                    finished(futures[future], future.result())
     finally:
         bar.close()
 
-    key = reference_key(float_eval)
+    float_top1 = float_row["top1_at_reference"]
+    key = reference_key(float_row)
+    axes = {"weights": "weight_bits", "decays": "decay_bits", "thresholds": "threshold_bits"}
     result = {
         "format": REPORT_FORMAT,
         "created_by": f"eevact {__version__} report",
         "model": str(model),
-        "model_sha256": sha256_of(model),
+        "model_sha256": model_sha,
         "data": str(data_dir),
         "data_format": data_format,
         "split": "test",
         "readout": readout,
-        "n_samples": float_eval["n_samples"],
-        "dt_s": float_eval["dt_s"],
+        "n_samples": len(open_test_split(base_net, data_dir, data_format, source=model)),
+        "dt_s": base_net.dt_us * 1e-6,
         "table_times_s": [float(t) for t in TABLE_TIMES_S],
         "reference_time_s": float(key) if key is not None else None,
-        "grid": {"weight_bits": list(bits), "percentiles": list(pcts)},
-        "class_names": float_eval.get("class_names"),
-        "observation_times_s": float_eval["observation_times_s"],
-        "rows": rows,
+        "grid": grid.to_dict(),
+        "layers": list(base_report.layers),
+        "observe": observe,
+        "class_names": list(base_net.class_names),
+        "observation_times_s": [(t + 1) * (base_net.dt_us * 1e-6)
+                                for t in range(len(float_row["topk"]["1"]))],
+        "narrowest": {sweep: narrowest(rows, float_top1, sweep, axes[sweep]) for sweep in WIDTH_SWEEPS},
+        "rows": [float_row, *rows],
     }
-    write_outputs(result, evaluations, out_dir)
+    write_outputs(result, out_dir)
+    partial.remove()
     return result
-
-
-def write_outputs(result: dict, evaluations: dict, out_dir: Path) -> None:
-    """The plots, then ``report.md``, then ``report.json`` (last: its presence means the
-    report is complete), each atomically."""
-    from eevact.early.evaluate import plot_comparison
-
-    out_dir = Path(out_dir)
-    plot_accuracy_vs_quantization(result, out_dir / VS_QUANT_PNG)
-    plot_comparison(evaluations, out_dir / OVER_TIME_PNG, k=1, x="time",
-                    title=f"Top-1 over observation time ({result['readout']} membrane)")
-    write_text(out_dir / REPORT_MD, render_markdown(result))
-    write_text(out_dir / REPORT_JSON, json.dumps(result, indent=2) + "\n")
-
-
-def plot_accuracy_vs_quantization(result: dict, path: str | Path) -> Path:
-    """Top-1 (%) at the reference time against weight bits, one line per percentile, the
-    float model as a horizontal line; PNG (matplotlib's Agg canvas, written atomically)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(6.4, 4.2), dpi=120, layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    rows = result["rows"]
-    fixed = [r for r in rows if r["weight_bits"] is not None]
-    for pct in result["grid"]["percentiles"]:
-        points = sorted((r["weight_bits"], r["top1_at_reference"]) for r in fixed if r["percentile"] == pct)
-        ax.plot([b for b, _ in points], [100 * a for _, a in points], "o-", label=f"P{pct:g}")
-    float_row = next(r for r in rows if r["weight_bits"] is None)
-    ax.axhline(100 * float_row["top1_at_reference"], color="k", linestyle="--", linewidth=1.0,
-               label="float")
-    bits = sorted(result["grid"]["weight_bits"])
-    ax.set_xticks(bits)
-    ax.set_xlim(bits[0] - 0.5, bits[-1] + 0.5)
-    ax.set_xlabel("weight mantissa (bits)")
-    at = result["reference_time_s"]
-    ax.set_ylabel(f"Top-1 accuracy at {at:g} s (%)" if at is not None else "final Top-1 accuracy (%)")
-    ax.set_ylim(0, 100)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize="small", title="weight percentile")
-    ax.set_title(f"accuracy vs quantization ({result['readout']} membrane, "
-                 f"{result['n_samples']} recordings)")
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    return path
-
-
-def _pct(accs: dict | None) -> str:
-    if accs is None:
-        return "–"
-    return " / ".join(f"{100 * accs[k]:.1f}" for k in sorted(accs, key=int))
-
-
-def _num(value, fmt: str) -> str:
-    return "–" if value is None else format(value, fmt)
-
-
-def render_markdown(result: dict) -> str:
-    """``report.md``: provenance, one table row per grid point (Top-1/3/5 in % at each table
-    time and at the end, quantization columns, SynOps), then the warnings of each row."""
-    times = [str(float(t)) for t in result["table_times_s"]]
-    times = [t for t in times if any(t in r["table"] for r in result["rows"])]
-    at = result["reference_time_s"]
-    lines = [
-        "# Accuracy vs quantization",
-        "",
-        f"Model `{result['model']}` (SHA-256 `{result['model_sha256'][:12]}…`), data `{result['data']}` "
-        f"({result['data_format']}, {result['split']} split, {result['n_samples']} recordings, "
-        f"dt {1000 * result['dt_s']:g} ms), {result['readout']}-membrane readout, every recording "
-        f"from its start.",
-        "",
-        "Accuracy cells are Top-1 / Top-3 / Top-5 in %. `bits`: signed weight mantissa width of "
-        "every synapse layer (readout included); `P`: the |weight| percentile mapped to the "
-        "largest mantissa 2^(bits−1)−1. Weight error: |dequantized − float| over the layer's "
-        "largest |weight|, the largest over layers and the mean of the layers' means. Agreement: "
-        "the fraction of (recording, step) pairs where the integer network predicts the float "
-        "model's class, aligned by its pipeline latency. SynOps: "
-        "per-sample MACs and ACs (millions).",
-        "",
-    ]
-    head = (["model", "bits", "P"] + [f"{t} s" for t in times]
-            + ["final", "agreement", "clipped", "err. max", "err. mean", "MACs (M)", "ACs (M)",
-               "warnings"])
-    lines.append("| " + " | ".join(head) + " |")
-    lines.append("|" + "---|" * len(head))
-    for r in result["rows"]:
-        cells = ["float" if r["weight_bits"] is None else "integer",
-                 _num(r["weight_bits"], "d"), _num(r["percentile"], "g")]
-        cells += [_pct(r["table"].get(t)) for t in times]
-        cells.append(_pct(r["final"]))
-        cells.append("–" if r.get("agreement") is None else f"{100 * r['agreement']:.2f} %")
-        clipped = (None if r["weights_clipped"] is None
-                   else f"{r['weights_clipped']} / {r['weights_total']}")
-        cells += [clipped or "–", _num(r["weight_rel_error_max"], ".4f"),
-                  _num(r["weight_rel_error_mean"], ".4f"),
-                  f"{r['synops']['macs'] / 1e6:.3f}", f"{r['synops']['acs'] / 1e6:.3f}",
-                  str(len(r["warnings"])) if r["weight_bits"] is not None else "–"]
-        lines.append("| " + " | ".join(cells) + " |")
-    ref = f"{at:g} s" if at is not None else "the end of the longest recording"
-    lines += ["", f"Top-1 at {ref} (`accuracy_vs_quantization.png`): "
-              + ", ".join(f"{r['label']} {100 * r['top1_at_reference']:.1f} %" for r in result["rows"]) + ".",
-              "", "## Warnings", ""]
-    warned = [r for r in result["rows"] if r["warnings"] or r["scale_capped_layers"]]
-    if not warned:
-        lines.append("None: no weight clipped, no bias saturated, no scale capped.")
-    for r in warned:
-        lines.append(f"- **{r['label']}**: " + "; ".join(r["warnings"]))
-    return "\n".join(lines) + "\n"

@@ -18,23 +18,33 @@ from eevact.sim.evaluate_cli import READOUT_CHOICES
 from eevact.eventdata.cli import FORMAT_CHOICES, FORMAT_HELP
 
 #: The grid ``eevact report`` sweeps when no flag says otherwise.
-DEFAULT_WEIGHT_BITS = "8,6,4"
+DEFAULT_WEIGHT_BITS = "8,7,6,5,4,3,2"
 DEFAULT_PERCENTILES = "100,99.9"
-#: eevact.quantize.convert.WEIGHT_BITS_MIN and WEIGHT_BITS, spelled out so that the parser
-#: imports no torch (tests/test_report.py checks that they agree).
+DEFAULT_DECAY_BITS = "12,10,8,6"
+DEFAULT_THRESHOLD_BITS = "12,10,8,6"
+DEFAULT_LAYER_BITS = "4"
+#: The ranges of eevact.quantize.widths, spelled out so that the parser imports no numpy or
+#: torch (tests/test_report.py checks that they agree).
 WEIGHT_BITS_RANGE = (2, 8)
+DECAY_BITS_RANGE = (2, 12)
+THRESHOLD_BITS_RANGE = (2, 17)
+OBSERVE_CHOICES = ("baseline", "all", "none")
 
 DESCRIPTION = (
-    "Accuracy against quantization. Evaluates the float model (MODEL, a model.pt) and, for "
-    "every pair (B, P) of --weight-bits x --percentiles, quantizes it in memory with B-bit "
-    "weight mantissas (the P-th percentile |weight| of each layer mapped to 2^(B-1)-1, "
-    "clipped to [-2^(B-1), 2^(B-1)-1], every synapse layer including the readout) and "
-    "evaluates the bit-exact integer reference on the test split, from each recording's "
-    "start, exactly as 'eevact evaluate --backend fixed' does. Writes OUT/report.json "
-    "(every row: Top-1/3/5 at 0.3/0.6/1.0/1.5/2.0 s, final accuracy, weights clipped, "
-    "relative weight error, warnings, SynOps), OUT/report.md (the same as a table), "
-    "OUT/accuracy_vs_quantization.png and OUT/accuracy_over_time.png. Nothing is written "
-    "before every row has been computed.")
+    "Accuracy against quantization: what each integer width and each layer costs. Evaluates "
+    "the float model (MODEL, a model.pt) and, at every point of the grid, the bit-exact "
+    "integer reference of the model quantized in memory at that point's widths (exactly as "
+    "export-lava with the same flags), on the test split, every recording from its start. "
+    "The grid is four sweeps around Loihi 2's widths (8-bit weights at percentile 100, "
+    "12-bit decays, 17-bit thresholds, 24-bit states), each varying one thing: weight bits x "
+    "percentiles, decay bits, threshold mantissa bits, and one layer at a time at "
+    "--layer-bits. Writes OUT/report.json (every row: Top-1/3/5 at 0.3/0.6/1.0/1.5/2.0 s and "
+    "at the end, agreement with the float model over all (recording, step) pairs, weights "
+    "clipped, weight errors, warnings, SynOps; what was observed inside the network: "
+    "saturations, wraps, spike rates, SynOps per layer float vs integer), OUT/report.md and a "
+    "self-contained OUT/report.html (the tables and the plots), and the PNG plots. Finished "
+    "grid points are kept in OUT/.report-partial: an interrupted report resumes where it "
+    "stopped. Nothing else is written before every row has been computed.")
 
 
 def register(subparsers) -> None:
@@ -58,11 +68,32 @@ def register(subparsers) -> None:
                    help=f"comma-separated weight percentiles in (0, 100]: the P-th percentile "
                         f"|weight| of a layer maps to the largest mantissa, larger ones are "
                         f"clipped (default {DEFAULT_PERCENTILES}; 100 clips nothing)")
+    p.add_argument("--decay-bits", default=DEFAULT_DECAY_BITS, metavar="D[,D...]",
+                   help=f"decay sweep: each 12-bit decay (LIF/adLIF dv, adLIF dw, readout dv) "
+                        f"rounded to its D leading bits, each D {DECAY_BITS_RANGE[0]}.."
+                        f"{DECAY_BITS_RANGE[1]} (default {DEFAULT_DECAY_BITS}; 'none' skips it)")
+    p.add_argument("--threshold-bits", default=DEFAULT_THRESHOLD_BITS, metavar="T[,T...]",
+                   help=f"threshold sweep: LIF/adLIF vth in T unsigned bits (the scale capped "
+                        f"so it fits), EGU/EGRU thresholds as T-bit mantissas with a shared "
+                        f"exponent, each T {THRESHOLD_BITS_RANGE[0]}..{THRESHOLD_BITS_RANGE[1]} "
+                        f"(default {DEFAULT_THRESHOLD_BITS}; 'none' skips it)")
+    p.add_argument("--layer-bits", default=DEFAULT_LAYER_BITS, metavar="B",
+                   help=f"per-layer sensitivity: each layer alone at B-bit weights, the rest "
+                        f"at 8 (default {DEFAULT_LAYER_BITS}; 'none' skips it)")
+    p.add_argument("--observe", default="baseline", metavar="{" + ",".join(OBSERVE_CHOICES) + "}",
+                   help="which integer rows also count saturations, wraps, spike rates and "
+                        "SynOps per layer on the test split (a few times slower per row): "
+                        "baseline (the 8-bit row, default), all, none")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="processes evaluating grid points (default 1); results are identical "
+                        "for every N")
+    p.add_argument("--fresh", action="store_true",
+                   help="recompute every grid point, ignoring those an interrupted run kept")
     p.add_argument("--readout", default="mean", metavar="{" + ",".join(READOUT_CHOICES) + "}",
                    help="mean: the running mean of the readout membrane (default); last: its "
                         "value at each step")
-    p.add_argument("--batch-size", type=int, default=8, metavar="N",
-                   help="recordings evaluated together (default 8); does not change any number")
+    p.add_argument("--batch-size", type=int, default=16, metavar="N",
+                   help="recordings evaluated together (default 16); does not change any number")
     p.set_defaults(func=report)
 
 
@@ -99,8 +130,16 @@ def parse_percentiles(text: str) -> tuple[float, ...]:
                       lambda p: math.isfinite(p) and 0.0 < p <= 100.0, "(0, 100]")
 
 
+def parse_bits(text: str, flag: str, bounds: tuple[int, int]) -> tuple[int, ...]:
+    """``"12,10,8"`` → ``(12, 10, 8)`` within ``bounds``; ``"none"`` → ``()``."""
+    if str(text).strip().lower() == "none":
+        return ()
+    lo, hi = bounds
+    return parse_list(text, flag, int, "an integer", lambda b: lo <= b <= hi, f"{lo}..{hi}")
+
+
 def report(args: argparse.Namespace) -> int:
-    from eevact.sim.report import OUTPUTS
+    from eevact.sim.report_render import OUTPUTS
 
     check_output_dir(args.out, "--out", files=OUTPUTS)
     if args.format not in FORMAT_CHOICES:
@@ -110,15 +149,30 @@ def report(args: argparse.Namespace) -> int:
         raise InputError(f"unknown readout {args.readout!r} (choose from {', '.join(READOUT_CHOICES)})")
     if args.batch_size < 1:
         raise InputError(f"--batch-size must be positive, got {args.batch_size}")
-    bits = parse_weight_bits(args.weight_bits)
-    percentiles = parse_percentiles(args.percentiles)
-    from eevact.sim.report import REPORT_MD, run_report
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be positive, got {args.jobs}")
+    if args.observe not in OBSERVE_CHOICES:
+        raise InputError(f"unknown --observe {args.observe!r} (choose from {', '.join(OBSERVE_CHOICES)})")
+    layer_bits = parse_bits(args.layer_bits, "--layer-bits", WEIGHT_BITS_RANGE)
+    if len(layer_bits) > 1:
+        raise InputError(f"--layer-bits takes one width, got {args.layer_bits!r}")
+    from eevact.sim.report import Grid, run_report
+    from eevact.sim.report_render import REPORT_HTML
 
-    result = run_report(args.model, args.data, args.out, weight_bits=bits, percentiles=percentiles,
-                        readout=args.readout, batch_size=args.batch_size, data_format=args.format)
+    grid = Grid(weight_bits=parse_weight_bits(args.weight_bits),
+                percentiles=parse_percentiles(args.percentiles),
+                decay_bits=parse_bits(args.decay_bits, "--decay-bits", DECAY_BITS_RANGE),
+                threshold_bits=parse_bits(args.threshold_bits, "--threshold-bits",
+                                          THRESHOLD_BITS_RANGE),
+                layer_bits=layer_bits[0] if layer_bits else None)
+    result = run_report(args.model, args.data, args.out, grid=grid, readout=args.readout,
+                        batch_size=args.batch_size, data_format=args.format,
+                        observe=args.observe, jobs=args.jobs, fresh=args.fresh)
     at = result["reference_time_s"]
     where = f"at {at:g} s" if at is not None else "at the end"
     cells = [f"{row['label']} {row['top1_at_reference']:.3f}" for row in result["rows"]]
-    print(f"report: Top-1 {where}: {'; '.join(cells)} over {result['n_samples']} recordings "
-          f"-> {args.out / REPORT_MD}")
+    print(f"report: {len(result['rows'])} rows over {result['n_samples']} recordings, Top-1 "
+          f"{where}: {cells[0]}; {cells[1]}; narrowest within 1 point of float: "
+          + ", ".join(f"{k} {v if v is not None else '-'}" for k, v in result["narrowest"].items())
+          + f" -> {args.out / REPORT_HTML}")
     return 0

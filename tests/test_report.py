@@ -1,5 +1,6 @@
 """`eevact report` and the quantizer's weight_bits knob: hand-worked b-bit mantissas, the
-report's rows against `eevact evaluate`, mantissa ranges, Lava bit-exactness at 4 bits, and
+report's rows against `eevact evaluate`, mantissa ranges, Lava bit-exactness at 4 bits, the
+sweeps and the per-layer sensitivity, resuming, `--jobs`, the HTML in a real browser, and
 bad-input exits."""
 import json
 import subprocess
@@ -16,7 +17,7 @@ from eevact.quantize.convert import (WEIGHT_BITS_MIN, check_weight_bits, quantiz
                                      quantize_plif_layer, quantize_readout, quantize_weights,
                                      weight_range, weight_scale)
 from eevact.quantize.ir import LIF, SYNAPSES, WEIGHT_BITS
-from eevact.sim.report import OUTPUTS
+from eevact.sim.report_render import OUTPUTS
 from eevact.eventdata.dataset import read_meta
 from eevact.eventdata.events import Encoding
 from eevact.train.network import TwoStreamNet, preset_config, save_checkpoint
@@ -66,8 +67,13 @@ def test_weight_bits_outside_2_to_8_is_input_error(bits):
 
 
 def test_cli_constants_agree_with_the_quantizer():
-    from eevact.sim.report_cli import WEIGHT_BITS_RANGE
-    assert WEIGHT_BITS_RANGE == (WEIGHT_BITS_MIN, WEIGHT_BITS) == (2, 8)
+    from eevact.quantize import widths
+    from eevact.quantize.ir import DECAY_BITS, VTH_BITS
+    from eevact.sim import report, report_cli
+    assert report_cli.WEIGHT_BITS_RANGE == (WEIGHT_BITS_MIN, WEIGHT_BITS) == (2, 8)
+    assert report_cli.DECAY_BITS_RANGE == (widths.DECAY_BITS_MIN, DECAY_BITS)
+    assert report_cli.THRESHOLD_BITS_RANGE == (widths.THRESHOLD_BITS_MIN, VTH_BITS)
+    assert report_cli.OBSERVE_CHOICES == report.OBSERVE_CHOICES
 
 
 def test_report_help_explains_every_flag_and_imports_no_torch():
@@ -79,8 +85,15 @@ def test_report_help_explains_every_flag_and_imports_no_torch():
                          text=True, timeout=60)
     assert run.returncode == 0
     for flag in ("MODEL", "--data", "--out", "--format", "--weight-bits", "--percentiles",
-                 "--readout", "--batch-size"):
+                 "--decay-bits", "--threshold-bits", "--layer-bits", "--observe", "--jobs",
+                 "--fresh", "--readout", "--batch-size"):
         assert flag in run.stdout, flag
+
+
+GRID = ["--weight-bits", "8,4", "--percentiles", "100,99", "--decay-bits", "6",
+        "--threshold-bits", "6", "--layer-bits", "2"]
+LAYERS = ["common", "ventral.0", "ventral.1", "ventral.2", "ventral.3", "dorsal.0", "dorsal.1",
+          "dorsal.2", "dorsal.3", "fusion", "readout"]
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +101,7 @@ def setup(active_tiny_model):
     """A small synthetic dataset, an untrained tiny model on it, and one report."""
     root, data, model_path, _, _ = active_tiny_model
     assert main(["report", str(model_path), "--data", str(data), "--out", str(root / "rep"),
-                 "--weight-bits", "8,4", "--percentiles", "100,99", "--batch-size", "4"]) == 0
+                 *GRID, "--batch-size", "4"]) == 0
     report = json.loads((root / "rep" / "report.json").read_text())
     return root, data, model_path, report
 
@@ -97,16 +110,29 @@ def test_report_writes_every_output(setup):
     root, _, _, report = setup
     for name in OUTPUTS:
         assert (root / "rep" / name).stat().st_size > 0, name
-    assert [r["label"] for r in report["rows"]] == ["float", "8 bits, P100", "8 bits, P99",
-                                                    "4 bits, P100", "4 bits, P99"]
-    assert report["grid"] == {"weight_bits": [8, 4], "percentiles": [100.0, 99.0]}
+    labels = [r["label"] for r in report["rows"]]
+    assert labels == ["float", "8 bits, P100", "8 bits, P99", "4 bits, P100", "4 bits, P99",
+                      "8 bits, P100, decays 6", "8 bits, P100, thresholds 6",
+                      *[f"8 bits, P100, {layer} 2" for layer in LAYERS]]
+    assert report["rows"][1]["sweeps"] == ["baseline", "weights", "decays", "thresholds", "layers"]
+    assert report["grid"] == {"weight_bits": [8, 4], "percentiles": [100.0, 99.0],
+                              "decay_bits": [6], "threshold_bits": [6], "layer_bits": 2}
+    assert report["layers"] == LAYERS
     assert list(root.joinpath("rep").glob(".*.tmp")) == []
+    assert not (root / "rep" / ".report-partial").exists()      # removed once complete
     md = (root / "rep" / "report.md").read_text()
-    table = [line for line in md.splitlines() if line.startswith("| ")]
-    assert len(table) == 1 + 5                                     # header + one line per row
+    tables = [line for line in md.splitlines() if line.startswith("| ")]
+    # three sweeps (header, float, baseline, each other row), the layer table, the observed one
+    assert len([t for t in tables if t.startswith("| row |")]) == 3
     row = next(r for r in report["rows"] if r["label"] == "4 bits, P99")
-    cell = " / ".join(f"{100 * row['table']['0.3'][k]:.1f}" for k in ("1", "3", "5"))
-    assert table[-1].startswith("| integer | 4 | 99 | " + cell + " |")
+    cell = " / ".join(f"{100 * row['table']['0.3'][k]:.1f}" for k in ("1", "5"))
+    assert f"| 4 bits, P99 | {cell} |" in md
+    for layer in LAYERS:
+        assert f"| `{layer}` |" in md
+    # the narrowed integers are in the rows: the decay row differs from the baseline somewhere
+    rows = {r["label"]: r for r in report["rows"]}
+    assert rows["8 bits, P100, decays 6"]["widths"]["decay_bits"] == 6
+    assert rows["8 bits, P100, readout 2"]["widths"]["layer_weight_bits"] == {"readout": 2}
     # the 0.4–0.5 s recordings reach the 0.3 s table time only: that is the plots' reference
     assert report["reference_time_s"] == 0.3
     for r in report["rows"]:
@@ -123,6 +149,7 @@ def test_rows_equal_what_evaluate_reports(setup):
     rows = {r["label"]: r for r in report["rows"]}
     for row, evaluation in ((rows["float"], float_eval), (rows["8 bits, P100"], fixed_eval)):
         assert row["table"] == evaluation["table"]
+        assert row["agreement"] == (evaluation.get("agreement") or {}).get("agreement")
         assert row["final"] == evaluation["final"] and row["topk"] == evaluation["topk"]
         assert row["synops"] == {k: evaluation["synops"][k] for k in ("macs", "acs")}
         assert row["params"] == evaluation["params"]
@@ -152,6 +179,8 @@ def test_mantissas_lie_in_range_and_reach_the_top(setup):
                 assert r.weight_mantissa_max == hi, (bits, layer)
             assert r.weights_clipped == 0                          # percentile 100 clips nothing
     for row in report["rows"][1:]:
+        if row["widths"]["layer_weight_bits"] or row["widths"]["threshold_bits"]:
+            continue  # one layer narrower, or scales capped by a narrower threshold
         hi = 2 ** (row["weight_bits"] - 1) - 1
         for layer, r in row["layers"].items():
             assert r["weight_mantissa_max"] <= hi + 1          # −2^(b−1) is a mantissa too
@@ -227,6 +256,14 @@ def test_bad_inputs_exit_2_without_output(setup, tmp_path, capsys):
         ([model, "--percentiles", "100,100.5"], "--percentiles"),
         ([model, "--percentiles", "nan"], "--percentiles"),
         ([model, "--readout", "max"], "readout"),
+        ([model, "--decay-bits", "13"], "--decay-bits"),
+        ([model, "--decay-bits", "12,12"], "--decay-bits"),
+        ([model, "--threshold-bits", "1"], "--threshold-bits"),
+        ([model, "--threshold-bits", "18"], "--threshold-bits"),
+        ([model, "--layer-bits", "4,5"], "--layer-bits"),
+        ([model, "--layer-bits", "9"], "--layer-bits"),
+        ([model, "--jobs", "0"], "--jobs"),
+        ([model, "--observe", "some"], "--observe"),
         ([model, "--batch-size", "0"], "--batch-size"),
         ([model, "--data", str(tmp_path / "nowhere")], "nowhere"),
     ]
@@ -241,3 +278,115 @@ def test_bad_inputs_exit_2_without_output(setup, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("export-lava: error: ") and err.count("\n") == 1 and "weight bits" in err
     assert not (tmp_path / "never.h5").exists()
+
+
+def test_observed_counts_agree_with_a_recorded_run(setup):
+    """The baseline row's observed spikes and SynOps against an independent count from a fully
+    recorded reference run (the trace's non-zero spikes over valid steps, fan-outs from the
+    weights), and every layer active."""
+    from torch.utils.data import DataLoader
+
+    from eevact.early.synops import conv_fanout
+    from eevact.eventdata.dataset import collate_padded
+    from eevact.quantize.ir import Conv
+    from eevact.sim.evaluate_cli import open_test_split
+    from eevact.sim.reference import run_reference
+
+    _, data, model_path, report = setup
+    observed = report["rows"][1]["observed"]
+    assert [r["observed"] is not None for r in report["rows"]].count(True) == 1  # baseline only
+    net, _ = quantize_checkpoint(model_path)
+    frames, _, lengths = next(iter(DataLoader(open_test_split(net, data), batch_size=64,
+                                              collate_fn=collate_padded)))
+    trace = run_reference(net, frames, record=True).trace
+    valid = torch.arange(frames.shape[0])[:, None] < lengths[None, :]
+
+    def masked(x):
+        return (x != 0) & valid.reshape(*valid.shape, *([1] * (x.dim() - 2)))
+
+    for name, node in net.nodes.items():
+        if isinstance(node, LIF):
+            assert observed[name]["events"] == int(masked(trace[name]["s"]).sum()) > 0, name
+            assert observed[name]["v_saturations"] == 0 and observed[name]["u_wraps"] == 0
+        if isinstance(node, Conv):  # every conv reads the input or a LIF directly
+            x = trace[net.predecessors(name)[0]]["s"]
+            fan = conv_fanout(torch.as_tensor(node.weight), tuple(node.in_shape), node.stride,
+                              node.padding)
+            assert observed[name]["synops"] == int(masked(x).mul(fan).sum()) > 0, name
+    assert "readout.li" in observed and observed["readout.li"]["v_saturations"] == 0
+
+
+def _rows(report):
+    return report["rows"]
+
+
+def test_interrupted_report_resumes_and_jobs_give_identical_rows(setup, tmp_path, monkeypatch):
+    from eevact.sim import report as report_module
+
+    root, data, model_path, full = setup
+    grid = report_module.Grid(weight_bits=(8, 4), percentiles=(100.0, 99.0), decay_bits=(6,),
+                              threshold_bits=(6,), layer_bits=2)
+    calls = []
+    real = report_module._evaluate_point
+
+    def interrupted(widths, sweeps, observe):
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        calls.append(widths)
+        return real(widths, sweeps, observe)
+
+    monkeypatch.setattr(report_module, "_evaluate_point", interrupted)
+    out = tmp_path / "rep"
+    with pytest.raises(KeyboardInterrupt):
+        report_module.run_report(model_path, data, out, grid=grid, batch_size=4, progress=False)
+    assert not (out / "report.json").exists()                  # nothing written but the partial
+    assert len(list((out / ".report-partial").glob("*.json"))) == 1 + 1 + 3   # manifest, float, 3
+    monkeypatch.setattr(report_module, "_evaluate_point", real)
+    counted = []
+    monkeypatch.setattr(report_module, "_evaluate_point",
+                        lambda *a: counted.append(a) or real(*a))
+    resumed = report_module.run_report(model_path, data, out, grid=grid, batch_size=4,
+                                       progress=False)
+    assert len(counted) == len(full["rows"]) - 1 - 3           # only the points not yet done
+    assert _rows(resumed) == _rows(full)
+    monkeypatch.setattr(report_module, "_evaluate_point", real)
+    # two processes: the same rows (the resumed and the one-process report are one baseline)
+    both = report_module.run_report(model_path, data, tmp_path / "jobs", grid=grid, batch_size=4,
+                                    jobs=2, progress=False)
+    assert _rows(both) == _rows(full)
+
+
+def test_html_opens_in_a_real_browser_with_every_plot_and_table(setup, tmp_path):
+    """Headless Chromium loads report.html (a copy with a script appended that records each
+    image's decoded size): every plot decodes from its inline PNG, every table is there, and
+    the page asks for nothing outside itself."""
+    import re
+    import shutil
+
+    root, _, _, report = setup
+    chromium = shutil.which("chromium")
+    assert chromium is not None, "make test installs Debian's chromium (Makefile: browser)"
+    page = (root / "rep" / "report.html").read_text()
+    assert not re.search(r'(src|href)="(?!data:)', page)        # self-contained
+    probe = tmp_path / "probe.html"
+    probe.write_text(page + '<script>window.addEventListener("load",()=>{for(const i of '
+                     'document.images){i.setAttribute("data-natural",i.naturalWidth+"x"+'
+                     'i.naturalHeight)};document.body.setAttribute("data-loaded","1")})</script>')
+    run = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                          "--no-first-run", "--disable-background-networking",
+                          "--disable-component-update", "--disable-sync",
+                          f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000",
+                          "--dump-dom", probe.as_uri()], capture_output=True, text=True, timeout=120)
+    dom = run.stdout
+    assert 'data-loaded="1"' in dom, run.stderr[-2000:]
+    images = re.findall(r'<img [^>]*>', dom)
+    files = sorted(re.search(r'data-file="([^"]+)"', i).group(1) for i in images)
+    assert files == sorted(OUTPUTS[3:])                          # every plot, once
+    for img in images:
+        w, h = map(int, re.search(r'data-natural="(\d+)x(\d+)"', img).groups())
+        assert w > 300 and h > 200, img[:200]
+    # the three sweeps, the layer table, the observed table (and none lost in rendering)
+    assert dom.count("<table") == 5
+    assert dom.count("<tr>") == (page.count("<tr>"))
+    for layer in LAYERS:
+        assert f"<td><code>{layer}</code></td>" in dom

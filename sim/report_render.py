@@ -1,0 +1,394 @@
+"""The accuracy-vs-quantization report as people read it: ``report.md``, a self-contained
+``report.html`` and the PNG plots, from the ``report.json`` dict of :mod:`eevact.sim.report`.
+
+Both documents are rendered from one list of blocks (headings, paragraphs, tables, figures),
+so they say the same thing; the HTML carries its plots inline as base64 PNG and needs
+nothing else to open. Plots use matplotlib's Agg canvas; every file is written atomically,
+``report.json`` last (its presence means the report is complete).
+"""
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import re
+from pathlib import Path
+
+from eevact.atomic import atomic_path, write_text
+
+REPORT_JSON = "report.json"
+REPORT_MD = "report.md"
+REPORT_HTML = "report.html"
+VS_QUANT_PNG = "accuracy_vs_quantization.png"
+LAYERS_PNG = "layer_sensitivity.png"
+OVER_TIME_PNG = "accuracy_over_time.png"
+SYNOPS_PNG = "synops_per_layer.png"
+PLOTS = (VS_QUANT_PNG, LAYERS_PNG, OVER_TIME_PNG, SYNOPS_PNG)
+OUTPUTS = (REPORT_JSON, REPORT_MD, REPORT_HTML, *PLOTS)
+
+SWEEP_TITLES = {"weights": "Weight mantissa bits", "decays": "Decay bits",
+                "thresholds": "Threshold mantissa bits"}
+AXIS_OF = {"weights": "weight_bits", "decays": "decay_bits", "thresholds": "threshold_bits"}
+#: A threshold width of None is each unit's own: 17 bits for the LIF's and adLIF's vth.
+UNIT_THRESHOLD_BITS = 17
+
+
+# --- numbers and cells --------------------------------------------------------------------
+
+def _pct(accs: dict | None, ks=("1", "5")) -> str:
+    return "–" if accs is None else " / ".join(f"{100 * accs[k]:.1f}" for k in ks if k in accs)
+
+
+def _num(value, fmt: str) -> str:
+    return "–" if value is None else format(value, fmt)
+
+
+def _width(row: dict, sweep: str):
+    value = row["widths"][AXIS_OF[sweep]]
+    return UNIT_THRESHOLD_BITS if sweep == "thresholds" and value is None else value
+
+
+def _times(result: dict) -> list[str]:
+    times = [str(float(t)) for t in result["table_times_s"]]
+    return [t for t in times if any(t in r["table"] for r in result["rows"])]
+
+
+def _float_row(result: dict) -> dict:
+    return next(r for r in result["rows"] if r["widths"] is None)
+
+
+def _baseline(result: dict) -> dict:
+    return next(r for r in result["rows"] if "baseline" in r["sweeps"])
+
+
+def _sweep_rows(result: dict, sweep: str) -> list[dict]:
+    rows = [r for r in result["rows"] if sweep in r["sweeps"]]
+    if sweep == "weights":
+        return sorted(rows, key=lambda r: (-r["widths"]["weight_bits"], -r["widths"]["weight_percentile"]))
+    if sweep == "layers":
+        return rows
+    return sorted(rows, key=lambda r: -_width(r, sweep))
+
+
+def _layer_of(row: dict) -> str | None:
+    layers = row["widths"]["layer_weight_bits"] if row["widths"] else {}
+    return next(iter(layers), None)
+
+
+# --- blocks --------------------------------------------------------------------------------
+
+def blocks(result: dict) -> list[tuple]:
+    """The report's content: ``("h1"|"h2"|"p", text)``, ``("table", head, rows)``,
+    ``("img", file name, alt text)``. Text may hold ``code`` in backticks."""
+    times = _times(result)
+    at = result["reference_time_s"]
+    ref = f"{at:g} s" if at is not None else "the end"
+    flt, base = _float_row(result), _baseline(result)
+    out: list[tuple] = [
+        ("h1", "Accuracy vs quantization"),
+        ("p", f"Model `{result['model']}` (SHA-256 `{result['model_sha256'][:12]}…`), data "
+              f"`{result['data']}` ({result['data_format']}, {result['split']} split, "
+              f"{result['n_samples']} recordings, dt {1000 * result['dt_s']:g} ms), "
+              f"{result['readout']}-membrane readout, every recording from its start. Every "
+              f"integer row is the bit-exact integer reference of the model quantized at that "
+              f"row's widths, exactly as `export-lava` with the same flags quantizes it."),
+        ("h2", "Summary"),
+    ]
+    drop = 100 * (flt["top1_at_reference"] - base["top1_at_reference"])
+    summary = [f"At Loihi 2's widths (8-bit weights, 12-bit decays, 17-bit thresholds, 24-bit "
+               f"states) the integer network's Top-1 at {ref} is "
+               f"{100 * base['top1_at_reference']:.1f} % against the float model's "
+               f"{100 * flt['top1_at_reference']:.1f} % ({drop:+.1f} points lost), and it "
+               f"predicts the float model's class at "
+               f"{_num(None if base['agreement'] is None else 100 * base['agreement'], '.2f')} % "
+               f"of all (recording, step) pairs."]
+    for sweep, width in result["narrowest"].items():
+        if not any(sweep in r["sweeps"] for r in result["rows"]):
+            continue
+        name = SWEEP_TITLES[sweep].lower()
+        summary.append(f"Narrowest {name} within 1 point of float at {ref}: "
+                       + ("none in the grid" if width is None else f"{width}") + ".")
+    out.append(("p", " ".join(summary)))
+    head = ["row", *[f"{t} s" for t in times], "final", "agreement", "clipped", "err. mean",
+            "warnings"]
+    out.append(("p", "Accuracy cells: Top-1 / Top-5 in % at each table time. Agreement: the "
+                     "fraction of (recording, step) pairs where the integer network predicts "
+                     "the float model's class, aligned by its pipeline latency. Clipped: weights "
+                     "clipped to their mantissa; err. mean: the mean over layers of each "
+                     "layer's mean |dequantized − float| weight over its largest |weight|."))
+    for sweep in ("weights", "decays", "thresholds"):
+        rows = _sweep_rows(result, sweep)
+        if len(rows) <= 1:
+            continue
+        out.append(("h2", SWEEP_TITLES[sweep]))
+        out.append(("table", head, [_row_cells(flt, times)] + [_row_cells(r, times) for r in rows]))
+    out.append(("img", VS_QUANT_PNG, f"Top-1 at {ref} against each width"))
+    layer_rows = [r for r in _sweep_rows(result, "layers") if _layer_of(r) is not None]
+    if layer_rows:
+        bits = result["grid"]["layer_bits"]
+        out.append(("h2", f"Per-layer sensitivity: one layer at {bits} bits, the rest at 8"))
+        lhead = ["layer", f"Top-1 at {ref} (%)", "lost vs 8 bits (points)", "lost vs float (points)",
+                 "agreement"]
+        cells = []
+        for r in sorted(layer_rows, key=lambda r: (r["agreement"] or 0.0, r["top1_at_reference"])):
+            cells.append([f"`{_layer_of(r)}`", f"{100 * r['top1_at_reference']:.1f}",
+                          f"{100 * (base['top1_at_reference'] - r['top1_at_reference']):+.1f}",
+                          f"{100 * (flt['top1_at_reference'] - r['top1_at_reference']):+.1f}",
+                          _num(None if r["agreement"] is None else 100 * r["agreement"], ".2f")])
+        out.append(("table", lhead, cells))
+        out.append(("p", f"Sorted by agreement, which counts every (recording, step) pair: on "
+                         f"{result['n_samples']} recordings one recording is "
+                         f"{100 / result['n_samples']:.1f} points of Top-1."))
+        out.append(("img", LAYERS_PNG, "Top-1 lost per layer"))
+    out.append(("h2", "Accuracy over observation time"))
+    out.append(("img", OVER_TIME_PNG, "Top-1 over observation time"))
+    observed = [r for r in result["rows"] if r.get("observed")]
+    if observed:
+        out.append(("h2", "Observed on the test split"))
+        out.append(("p", "Counted over every recording's valid steps in the integer reference "
+                         "(`eevact/sim/observe.py`): saturations and wraps are exact counts of "
+                         "(step, unit) pairs where a state met its clip or Lava's wrap rule "
+                         "(0 means it never happened on this data, not that it cannot); rate: "
+                         "non-zero outputs per unit and step; SynOps per sample, the float "
+                         "model's counted on its own spikes."))
+        out.append(("table", *_observed_table(base, flt)))
+        out.append(("img", SYNOPS_PNG, "SynOps per layer, float vs integer"))
+        if len(observed) > 1:
+            out.append(("p", "Saturations and wraps of every observed row, summed over nodes:"))
+            out.append(("table", ["row", "saturations", "wraps"],
+                        [[r["label"], *_totals(r["observed"])] for r in observed]))
+    out.append(("h2", "Warnings"))
+    warned = [r for r in result["rows"] if r["warnings"]]
+    if not warned:
+        out.append(("p", "None: no weight clipped, no bias saturated, no scale capped."))
+    for r in warned:
+        out.append(("p", f"**{r['label']}**: " + "; ".join(r["warnings"])))
+    return out
+
+
+def _row_cells(r: dict, times: list[str]) -> list[str]:
+    cells = [r["label"], *[_pct(r["table"].get(t)) for t in times], _pct(r["final"]),
+             "–" if r.get("agreement") is None else f"{100 * r['agreement']:.2f} %"]
+    if r["widths"] is None:
+        return cells + ["–", "–", "–"]
+    return cells + [f"{r['weights_clipped']} / {r['weights_total']}",
+                    _num(r["weight_rel_error_mean"], ".4f"), str(len(r["warnings"]))]
+
+
+FLOAT_SYNAPSE = {"fusion.dense": "fusion.linear", "readout.dense": "readout.linear"}
+
+
+def _observed_table(base: dict, flt: dict) -> tuple[list[str], list[list[str]]]:
+    head = ["node", "type", "saturations", "wraps", "rate", "SynOps integer (M)", "SynOps float (M)"]
+    float_layers = flt.get("float_synops_layers") or {}
+    rows = []
+    for name, c in base["observed"].items():
+        if c["type"] in ("Flatten", "Concat", "Input"):
+            continue
+        sats = sum(v for k, v in c.items() if k.endswith("_saturations"))
+        wraps = c.get("u_wraps", c.get("wraps"))
+        fl = float_layers.get(FLOAT_SYNAPSE.get(name, name))
+        rows.append([f"`{name}`", c["type"],
+                     str(sats) if any(k.endswith("_saturations") for k in c) else "–",
+                     "–" if wraps is None else str(wraps),
+                     f"{100 * c['rate']:.2f} %" if "rate" in c else "–",
+                     f"{c['synops_per_sample'] / 1e6:.3f}" if "synops" in c else "–",
+                     "–" if fl is None else f"{(fl['macs'] + fl['acs']) / 1e6:.3f}"])
+    return head, rows
+
+
+def _totals(observed: dict) -> list[str]:
+    sats = sum(v for c in observed.values() for k, v in c.items() if k.endswith("_saturations"))
+    wraps = sum(c.get("u_wraps", 0) + (c.get("wraps") or 0) for c in observed.values())
+    return [str(sats), str(wraps)]
+
+
+# --- markdown and HTML ---------------------------------------------------------------------
+
+def render_markdown(result: dict) -> str:
+    lines: list[str] = []
+    for block in blocks(result):
+        kind = block[0]
+        if kind in ("h1", "h2"):
+            lines += [("# " if kind == "h1" else "## ") + block[1], ""]
+        elif kind == "p":
+            lines += [block[1], ""]
+        elif kind == "table":
+            _, head, rows = block
+            lines.append("| " + " | ".join(head) + " |")
+            lines.append("|" + "---|" * len(head))
+            lines += ["| " + " | ".join(row) + " |" for row in rows]
+            lines.append("")
+        elif kind == "img":
+            lines += [f"![{block[2]}]({block[1]})", ""]
+    return "\n".join(lines)
+
+
+def _inline(text: str) -> str:
+    """Escaped text with ``code`` and **bold** as HTML."""
+    out = html.escape(text)
+    out = re.sub(r"`([^`]*)`", r"<code>\1</code>", out)
+    return re.sub(r"\*\*([^*]*)\*\*", r"<strong>\1</strong>", out)
+
+
+STYLE = """body{font-family:system-ui,sans-serif;max-width:72rem;margin:2rem auto;padding:0 1rem;
+color:#222}table{border-collapse:collapse;margin:1rem 0;font-size:.9rem}th,td{border:1px solid
+#ccc;padding:.25rem .5rem;text-align:right}th{background:#f3f3f3}td:first-child,th:first-child{
+text-align:left}img{max-width:100%;display:block;margin:1rem 0}code{background:#f5f5f5;
+padding:0 .2rem}"""
+
+
+def render_html(result: dict, plots: dict[str, bytes]) -> str:
+    """One HTML page with every plot inline (``plots``: file name → PNG bytes)."""
+    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+             f"<title>{html.escape('Accuracy vs quantization: ' + result['model'])}</title>",
+             f"<style>{STYLE}</style></head><body>"]
+    for block in blocks(result):
+        kind = block[0]
+        if kind in ("h1", "h2", "p"):
+            parts.append(f"<{kind}>{_inline(block[1])}</{kind}>")
+        elif kind == "table":
+            _, head, rows = block
+            parts.append("<table><thead><tr>" + "".join(f"<th>{_inline(h)}</th>" for h in head)
+                         + "</tr></thead><tbody>")
+            parts += ["<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in row) + "</tr>" for row in rows]
+            parts.append("</tbody></table>")
+        elif kind == "img":
+            data = base64.b64encode(plots[block[1]]).decode("ascii")
+            parts.append(f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(block[2])}" '
+                         f'data-file="{block[1]}"><figcaption>{html.escape(block[2])}</figcaption></figure>')
+    parts.append("</body></html>")
+    return "\n".join(parts) + "\n"
+
+
+# --- plots ---------------------------------------------------------------------------------
+
+def _figure(width: float, height: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def plot_accuracy_vs_quantization(result: dict) -> bytes:
+    """Top-1 at the reference time against each sweep's width (one panel per sweep; the
+    weights panel has a line per percentile), the float model dashed."""
+    sweeps = [s for s in ("weights", "decays", "thresholds") if len(_sweep_rows(result, s)) > 1]
+    fig = _figure(4.0 * max(1, len(sweeps)), 3.6)
+    axes = fig.subplots(1, max(1, len(sweeps)), squeeze=False)[0]
+    flt = 100 * _float_row(result)["top1_at_reference"]
+    at = result["reference_time_s"]
+    for ax, sweep in zip(axes, sweeps):
+        rows = _sweep_rows(result, sweep)
+        if sweep == "weights":
+            for pct in result["grid"]["percentiles"]:
+                pts = sorted((r["widths"]["weight_bits"], 100 * r["top1_at_reference"])
+                             for r in rows if r["widths"]["weight_percentile"] == pct)
+                ax.plot([b for b, _ in pts], [a for _, a in pts], "o-", label=f"P{pct:g}")
+        else:
+            pts = sorted((_width(r, sweep), 100 * r["top1_at_reference"]) for r in rows)
+            ax.plot([b for b, _ in pts], [a for _, a in pts], "o-", label="integer")
+        ax.axhline(flt, color="k", linestyle="--", linewidth=1.0, label="float")
+        ax.set_xlabel(SWEEP_TITLES[sweep].lower())
+        ax.set_ylim(0, 100)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right", fontsize="small")
+    axes[0].set_ylabel(f"Top-1 at {at:g} s (%)" if at is not None else "final Top-1 (%)")
+    fig.suptitle(f"accuracy vs quantization ({result['n_samples']} recordings)")
+    return _png(fig)
+
+
+def plot_layer_sensitivity(result: dict) -> bytes:
+    """Per layer at the low width (the rest at 8 bits): Top-1 points and agreement points lost
+    against the 8-bit baseline. Agreement counts every (recording, step) pair, so it resolves
+    what a small test split's Top-1 (one recording = 100/N points) cannot."""
+    base = _baseline(result)
+    rows = [r for r in _sweep_rows(result, "layers") if _layer_of(r) is not None]
+    rows = sorted(rows, key=lambda r: (r["agreement"] or 0.0, r["top1_at_reference"]), reverse=True)
+    fig = _figure(9.0, 0.3 * max(4, len(rows)) + 1.4)
+    left, right = fig.subplots(1, 2, sharey=True)
+    names = [_layer_of(r) for r in rows]
+    left.barh(names, [100 * (base["top1_at_reference"] - r["top1_at_reference"]) for r in rows],
+              color="tab:red")
+    left.set_xlabel(f"Top-1 lost at {result['reference_time_s']:g} s (points)"
+                    if result["reference_time_s"] is not None else "final Top-1 lost (points)")
+    right.barh(names, [100 * ((base["agreement"] or 0.0) - (r["agreement"] or 0.0)) for r in rows],
+               color="tab:purple")
+    right.set_xlabel("agreement with float lost (points)")
+    for ax in (left, right):
+        ax.axvline(0, color="k", linewidth=0.8)
+        ax.grid(True, axis="x", alpha=0.3)
+    fig.suptitle(f"one layer at {result['grid']['layer_bits']} bits, the rest at 8")
+    return _png(fig)
+
+
+def plot_synops(result: dict) -> bytes:
+    """SynOps per sample of every synapse layer, float model vs integer baseline."""
+    base, flt = _baseline(result), _float_row(result)
+    float_layers = flt.get("float_synops_layers") or {}
+    names = [n for n, c in (base.get("observed") or {}).items() if "synops" in c]
+    fig = _figure(7.2, 3.8)
+    ax = fig.add_subplot()
+    xs = range(len(names))
+    ax.bar([x - 0.2 for x in xs], [base["observed"][n]["synops_per_sample"] / 1e6 for n in names],
+           0.4, label="integer (8 bits)")
+    fl = [float_layers.get(FLOAT_SYNAPSE.get(n, n)) for n in names]
+    ax.bar([x + 0.2 for x in xs], [0 if f is None else (f["macs"] + f["acs"]) / 1e6 for f in fl],
+           0.4, label="float")
+    ax.set_xticks(list(xs), names, rotation=45, ha="right", fontsize="small")
+    ax.set_ylabel("SynOps per sample (M)")
+    ax.legend(fontsize="small")
+    ax.grid(True, axis="y", alpha=0.3)
+    return _png(fig)
+
+
+def plot_over_time(result: dict) -> bytes:
+    """Top-1 over observation time: float, the baseline and each weight width at P100."""
+    times = result["observation_times_s"]
+    fig = _figure(7.2, 4.2)
+    ax = fig.add_subplot()
+    shown = [_float_row(result), _baseline(result)] + [
+        r for r in _sweep_rows(result, "weights")
+        if r["widths"]["weight_percentile"] == 100.0 and r["widths"]["weight_bits"] in (6, 4, 2)]
+    for r in shown:
+        curve = r["topk"]["1"]
+        ax.plot(times[:len(curve)], [100 * a for a in curve], linewidth=1.2,
+                label="float" if r["widths"] is None else r["label"])
+    for seconds in result["table_times_s"]:
+        if times and seconds <= times[-1]:
+            ax.axvline(seconds, color="0.85", linewidth=0.8, zorder=0)
+    ax.set_xlabel("observation time (s)")
+    ax.set_ylabel("Top-1 accuracy (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small")
+    return _png(fig)
+
+
+def write_outputs(result: dict, out_dir: str | Path) -> None:
+    """The plots, ``report.md``, ``report.html``, then ``report.json``, each atomically."""
+    out_dir = Path(out_dir)
+    plots = {VS_QUANT_PNG: plot_accuracy_vs_quantization(result),
+             OVER_TIME_PNG: plot_over_time(result)}
+    if any(_layer_of(r) for r in result["rows"] if r["widths"]):
+        plots[LAYERS_PNG] = plot_layer_sensitivity(result)
+    if _baseline(result).get("observed"):
+        plots[SYNOPS_PNG] = plot_synops(result)
+    for name, png in plots.items():
+        with atomic_path(out_dir / name) as tmp:
+            tmp.write_bytes(png)
+    for name in PLOTS:  # a plot this report has none of must not survive from an older one
+        if name not in plots:
+            (out_dir / name).unlink(missing_ok=True)
+    write_text(out_dir / REPORT_MD, render_markdown(result))
+    write_text(out_dir / REPORT_HTML, render_html(result, plots))
+    write_text(out_dir / REPORT_JSON, json.dumps(result, indent=1) + "\n")
