@@ -20,26 +20,58 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mean-threshold", type=float, default=None, metavar="Y",
                         help="trigger level on the running mean of the readout membrane, in float "
                              "membrane units (default: off)")
-    parser.add_argument("--weight-bits", type=int, default=8, metavar="B",
+    add_width_arguments(parser, from_checkpoint=True)
+    parser.add_argument("--report-json", default=None, metavar="PATH",
+                        help="also write the per-layer quantization report as JSON")
+    parser.set_defaults(func=export_lava)
+
+
+WIDTH_FLAGS = (("--weight-bits", "weight_bits"), ("--weight-percentile", "weight_percentile"),
+               ("--decay-bits", "decay_bits"), ("--threshold-bits", "threshold_bits"),
+               ("--layer-bits", "layer_bits"))
+
+
+def add_width_arguments(parser: argparse.ArgumentParser, from_checkpoint: bool = False) -> None:
+    """The integer widths (``eevact.quantize.widths``) as flags, each ``None`` when not given.
+    ``from_checkpoint``: a fine-tuned model's own widths are the defaults."""
+    own = (" (default: a fine-tuned model's own widths, else %s)" if from_checkpoint
+           else " (default %s)")
+    parser.add_argument("--weight-bits", type=int, default=None, metavar="B",
                         help="signed weight mantissa width of every synapse layer, readout "
-                             "included, 2..8 (default 8: Loihi 2's full mantissa, [-128, 127]); "
-                             "B maps the largest |weight| to 2^(B-1)-1 and clips to "
-                             "[-2^(B-1), 2^(B-1)-1]")
-    parser.add_argument("--decay-bits", type=int, default=12, metavar="D",
+                             "included, 2..8; B maps the P-th percentile |weight| of a layer to "
+                             "2^(B-1)-1 and clips to [-2^(B-1), 2^(B-1)-1]"
+                             + own % "8: Loihi 2's full mantissa")
+    parser.add_argument("--weight-percentile", type=float, default=None, metavar="P",
+                        help="the |weight| percentile mapped to the largest mantissa, in (0, 100]"
+                             + own % "100: no weight clips")
+    parser.add_argument("--decay-bits", type=int, default=None, metavar="D",
                         help="leading bits kept of every 12-bit decay (LIF/adLIF dv, adLIF dw, "
-                             "readout dv), 2..12 (default 12: all of them)")
+                             "readout dv), 2..12" + own % "12: all of them")
     parser.add_argument("--threshold-bits", type=int, default=None, metavar="T",
                         help="unsigned threshold mantissa width, 2..17: LIF/adLIF vth fits T bits "
                              "(the layer's scale is capped so it does), EGU/EGRU thresholds become "
-                             "a T-bit mantissa times a power of two (default: each unit's own "
-                             "width, 17 bits for vth)")
+                             "a T-bit mantissa times a power of two"
+                             + own % "each unit's own width, 17 bits for vth")
     parser.add_argument("--layer-bits", default=None, metavar="LAYER=B[,...]",
                         help="weight mantissa widths of single layers, overriding --weight-bits "
                              "for them, e.g. 'fusion=4,readout=6' (layers: common, ventral.0, ..., "
                              "dorsal.0, ..., fusion, readout)")
-    parser.add_argument("--report-json", default=None, metavar="PATH",
-                        help="also write the per-layer quantization report as JSON")
-    parser.set_defaults(func=export_lava)
+
+
+def widths_from_args(args: argparse.Namespace, base=None):
+    """The :class:`~eevact.quantize.widths.Widths` the flags ask for: each flag given replaces
+    that field of ``base`` (default: Loihi 2's widths); ``--layer-bits`` replaces all of
+    ``base``'s per-layer widths."""
+    from eevact.quantize.widths import Widths, parse_layer_bits
+
+    fields = (base or Widths()).to_dict()
+    for flag, key in WIDTH_FLAGS:
+        value = getattr(args, key)
+        if value is None:
+            continue
+        fields["layer_weight_bits" if key == "layer_bits" else key] = (
+            parse_layer_bits(value, flag) if key == "layer_bits" else value)
+    return Widths.of(**fields)
 
 
 def register(subparsers) -> None:
@@ -61,12 +93,9 @@ def _command(args: argparse.Namespace) -> str:
                         ("--mean-threshold", args.mean_threshold), ("--report-json", args.report_json)):
         if value is not None:
             argv += [flag, str(value)]
-    for flag, value, default in (("--weight-bits", args.weight_bits, 8),
-                                 ("--decay-bits", args.decay_bits, 12),
-                                 ("--threshold-bits", args.threshold_bits, None),
-                                 ("--layer-bits", args.layer_bits, None)):
-        if value != default:
-            argv += [flag, str(value)]
+    for flag, key in WIDTH_FLAGS:
+        if getattr(args, key) is not None:
+            argv += [flag, str(getattr(args, key))]
     return shlex.join(argv)
 
 
@@ -97,7 +126,8 @@ def export_lava(args: argparse.Namespace) -> int:
     from eevact.deploy.artifact import write_artifact
     from eevact.paths import check_output_file
     from eevact.quantize.convert import quantize_checkpoint
-    from eevact.quantize.widths import Widths, parse_layer_bits
+    from eevact.quantize.widths import checkpoint_widths
+    from eevact.train.network import load_checkpoint
 
     for flag, target in (("--out", args.out), ("--report-json", args.report_json)):
         if target is not None:
@@ -105,9 +135,7 @@ def export_lava(args: argparse.Namespace) -> int:
     provenance = {"command": _command(args),
                   "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                   "created_by": f"eevact {__version__} export-lava"}
-    widths = Widths.of(weight_bits=args.weight_bits, decay_bits=args.decay_bits,
-                       threshold_bits=args.threshold_bits,
-                       layer_weight_bits=parse_layer_bits(args.layer_bits, "--layer-bits"))
+    widths = widths_from_args(args, checkpoint_widths(load_checkpoint(args.model)[1]))
     net, report = quantize_checkpoint(args.model, early_threshold=args.early_threshold,
                                       mean_threshold=args.mean_threshold, widths=widths,
                                       provenance=provenance)

@@ -30,6 +30,7 @@ COMMAND_MODULES = (
     "eevact.sim.cli",
     "eevact.sim.evaluate_cli",
     "eevact.sim.report_cli",
+    "eevact.sim.finetune_cli",
 )
 
 

@@ -83,8 +83,8 @@ from eevact.train.gated import EGRU as GatedEGRU, EGU as GatedEGU
 from eevact.train.neurons import ADLIF, LI, PLIF
 from eevact.quantize import gated
 from eevact.quantize.startup import cancel_startup
-from eevact.quantize.widths import (WEIGHT_BITS_MIN, Widths, check_bits, decay_mantissa,
-                                    threshold_mantissa)
+from eevact.quantize.widths import (WEIGHT_BITS_MIN, Widths, check_bits, checkpoint_widths,
+                                    decay_mantissa, threshold_mantissa)
 
 W_MAX = 2 ** (WEIGHT_BITS - 1) - 1                  # 127: the largest mantissa at 8 bits
 W_MIN = -(2 ** (WEIGHT_BITS - 1))                   # -128
@@ -871,16 +871,21 @@ def sha256_of(path: str | Path) -> str:
 
 
 def quantize_checkpoint(path: str | Path, *, early_threshold: float | None = None,
-                        mean_threshold: float | None = None, weight_percentile: float = 100.0,
-                        weight_bits: int = WEIGHT_BITS, widths: Widths | None = None,
+                        mean_threshold: float | None = None, weight_percentile: float | None = None,
+                        weight_bits: int | None = None, widths: Widths | None = None,
                         provenance: dict | None = None) -> tuple[IntNetwork, QuantReport]:
     """``model.pt`` → ``(IntNetwork, QuantReport)``; provenance records the file's SHA-256,
     the eevact version and the checkpoint's config and metadata (``provenance`` adds to it).
-    ``weight_bits`` / ``weight_percentile``: as in :func:`quantize_model`, checked before the
-    file is read; ``widths`` as in :func:`quantize_model`."""
-    if widths is None:
-        widths = Widths.of(weight_bits=weight_bits, weight_percentile=weight_percentile)
+    ``weight_bits`` / ``weight_percentile`` (default 8, 100): as in :func:`quantize_model`,
+    checked before the file is read; ``widths`` as in :func:`quantize_model`. With none of
+    the three, a fine-tuned checkpoint is quantized at the widths it was fine-tuned for
+    (:func:`eevact.quantize.widths.checkpoint_widths`), any other at Loihi 2's."""
+    if widths is None and (weight_bits is not None or weight_percentile is not None):
+        widths = Widths.of(weight_bits=WEIGHT_BITS if weight_bits is None else weight_bits,
+                           weight_percentile=100.0 if weight_percentile is None else weight_percentile)
     model, ckpt = load_checkpoint(path)
+    if widths is None:
+        widths = checkpoint_widths(ckpt) or Widths()
     try:
         encoding = Encoding.from_dict(ckpt["encoding"]).to_dict()
     except InputError as exc:

@@ -149,3 +149,10 @@ def parse_layer_bits(text: str | None, flag: str) -> dict[str, int]:
             raise InputError(f"{flag} gives layer {layer} twice")
         out[layer] = value
     return out
+
+
+def checkpoint_widths(checkpoint: dict) -> Widths | None:
+    """The widths a fine-tuned checkpoint was trained for (``metadata["finetune"]["widths"]``,
+    written by ``eevact finetune``), else None."""
+    record = (checkpoint.get("metadata") or {}).get("finetune")
+    return None if not record else Widths.from_dict(record["widths"])

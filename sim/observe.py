@@ -175,8 +175,7 @@ class Observer:
         # |mulshift(x, k, n)| ≤ |x|·|k|/2ⁿ ≤ |x| for every k here (|ka| < 2¹⁵, dv ≤ 4096)
         peak_v, peak_w = _peak(v_prev), _peak(w_prev)
         if peak_v + peak_w + _peak(a) * (1 << ACT_SHIFT) + _peak(c.bias) > STATE_MAX:
-            v_hat = (ms(v_prev, c.keep_v, DECAY_SHIFT) - ms(w_prev, c.dv, DECAY_SHIFT)
-                     + (a << ACT_SHIFT) + c.bias)
+            v_hat = adlif_rule.membrane_before_clip(a, v_prev, w_prev, c)
             self._count(counts, "v_saturations", v_hat.abs() > STATE_MAX, valid)
             coupling = v_hat.clamp(-STATE_MAX, STATE_MAX) if c.same_step else v_prev
         else:
@@ -185,8 +184,8 @@ class Observer:
                 + _peak(c.kb) > STATE_MAX:
             if coupling is None:
                 coupling = (v_prev if not c.same_step else
-                            (ms(v_prev, c.keep_v, DECAY_SHIFT) - ms(w_prev, c.dv, DECAY_SHIFT)
-                             + (a << ACT_SHIFT) + c.bias).clamp(-STATE_MAX, STATE_MAX))
+                            adlif_rule.membrane_before_clip(a, v_prev, w_prev, c)
+                            .clamp(-STATE_MAX, STATE_MAX))
             w_new = (ms(w_prev, c.keep_w, DECAY_SHIFT) + ms(coupling, c.ka, KA_SHIFT)
                      + c.kb * rec["s"])
             self._count(counts, "w_saturations", w_new.abs() > STATE_MAX, valid)

@@ -201,6 +201,20 @@ def _resolve_encoding(base, overrides: dict | None):
     return Encoding.from_dict({**base.to_dict(), **overrides})
 
 
+@dataclass(frozen=True)
+class Start:
+    """Fine-tuning instead of training from scratch: begin from the trained ``checkpoint``
+    (its network, encoding, classes and weights; no calibration) and train the module that
+    ``wrap(net)`` returns, whose parameters must be the network's own (a fake-quantized
+    view of it, :class:`eevact.sim.fakequant.FakeQuantNet`). ``settings``: what ``wrap``
+    depends on, recorded in ``train_state.pt`` (a resume must match them); ``metadata``:
+    added to the written ``model.pt``'s metadata."""
+    checkpoint: Path
+    wrap: Callable
+    settings: dict
+    metadata: dict
+
+
 def _check_positive(name: str, value, kind=int):
     if value is None or isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0 \
             or (kind is int and int(value) != value):
@@ -355,7 +369,8 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
                 crop_ms: float | None = None, loss: str = "cem", tet_every: int | None = None,
                 network: dict | None = None, encoding: dict | None = None, data_format: str = "folder",
                 device: str = "cpu", threads: int = 2, workers: int = 0, resume: bool = False,
-                log: Callable[[str], None] | None = None, progress: bool = True) -> Path:
+                log: Callable[[str], None] | None = None, progress: bool = True,
+                from_model: Start | None = None) -> Path:
     """Trains a float model on the dataset's train split and writes ``out_dir/model.pt``.
 
     ``preset`` picks the network (:func:`eevact.train.network.network_config`, with the
@@ -375,7 +390,9 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
     comb; nats, mean over the epoch's samples), ``train_acc`` (mean-membrane Top-1 on the
     augmented training crops), ``lr`` (after the epoch), ``seconds``, ``samples``,
     ``samples_per_s``, ``samples_per_rank``) and ``train_state.pt``. Under torchrun only
-    rank 0 writes. Returns the path of ``model.pt``.
+    rank 0 writes. Returns the path of ``model.pt``. ``from_model``: fine-tune a trained model
+    (:class:`Start`; ``preset`` then only picks the optimisation defaults, and ``network`` /
+    ``encoding`` overrides are refused: both come from the checkpoint).
     """
     from torch.utils.data import DataLoader
     from tqdm import tqdm
@@ -407,22 +424,42 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
         raise InputError(f"output folder {out_dir} is a file")
     source = open_dataset(data_dir, data_format)
     fingerprint = source.fingerprint()
-    enc = _resolve_encoding(source.encoding, encoding)
-    frame_shape = tuple(enc.frame_shape)
-    derived = {"in_channels": frame_shape[0], "input_size": list(frame_shape[1:]),
-               "n_classes": len(source.class_names)}
-    overrides = dict(network or {})
-    for key, value in derived.items():
-        given = overrides.get(key, value)
-        if (list(given) if isinstance(given, (list, tuple)) else given) != value:
-            raise InputError(f"network {key} = {given!r} contradicts the dataset {data_dir} "
-                             f"({value!r}); it is taken from the data")
-    config = network_config(preset, {**overrides, **derived})
+    start_net = None
+    if from_model is not None:
+        from eevact.eventdata.events import Encoding
+        from eevact.train.network import load_checkpoint
+
+        if network or encoding:
+            raise InputError("fine-tuning keeps the checkpoint's network and encoding: no "
+                             "network or encoding overrides")
+        start_net, checkpoint = load_checkpoint(from_model.checkpoint)
+        if list(checkpoint["class_names"]) != list(source.class_names):
+            raise InputError(f"dataset {data_dir} has classes {list(source.class_names)}, but "
+                             f"{from_model.checkpoint} was trained on {checkpoint['class_names']}")
+        enc = Encoding.from_dict(checkpoint["encoding"])
+        if tuple(enc.frame_shape[1:]) != tuple(source.encoding.frame_shape[1:]):
+            raise InputError(f"dataset {data_dir} has frames {source.encoding.frame_shape}, "
+                             f"{from_model.checkpoint} expects {enc.frame_shape}")
+        config = start_net.config
+    else:
+        enc = _resolve_encoding(source.encoding, encoding)
+        frame_shape = tuple(enc.frame_shape)
+        derived = {"in_channels": frame_shape[0], "input_size": list(frame_shape[1:]),
+                   "n_classes": len(source.class_names)}
+        overrides = dict(network or {})
+        for key, value in derived.items():
+            given = overrides.get(key, value)
+            if (list(given) if isinstance(given, (list, tuple)) else given) != value:
+                raise InputError(f"network {key} = {given!r} contradicts the dataset {data_dir} "
+                                 f"({value!r}); it is taken from the data")
+        config = network_config(preset, {**overrides, **derived})
     settings = json.loads(json.dumps(plain({
         "preset": preset, "seed": seed, "epochs": epochs, "batch_size": batch_size, "lr": lr,
         "crop_ms": crop_ms, "loss": loss, "tet_every": tet_every, "network": config.to_dict(),
         "encoding": enc.to_dict(), "data_format": data_format, "dataset_sha256": fingerprint,
-        "world_size": launch.world})))
+        "world_size": launch.world,
+        **({} if from_model is None else {"start": {"checkpoint_sha256": _sha256(from_model.checkpoint),
+                                               **from_model.settings}})})))
     state_path = out_dir / STATE_FILE
     state = _load_state(state_path, settings) if resume and state_path.is_file() else None
     if resume and state is None:
@@ -433,25 +470,25 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
 
     with _torch_settings(threads, dev), _process_group(launch, dev):
         torch.manual_seed(seed)
-        net = TwoStreamNet(config).to(dev)
+        net = (TwoStreamNet(config) if start_net is None else start_net).to(dev)
         dataset = EventDataset(source, "train", enc, crop_us=int(round(crop_ms * 1000)),
                                augment=True, seed=seed)
         if len(dataset) == 0:
             raise InputError(f"dataset {data_dir} has no recordings in its train split")
-        if state is None:
+        if state is not None:
+            net.load_state_dict(state["model"])
+        elif from_model is None:
             frames, _, lengths = calibration_batch(dataset, batch_size)
             calibrate_fusion(net, frames.to(dev), lengths.to(dev))
-        else:
-            net.load_state_dict(state["model"])
         if launch.rank > 0:
             torch.manual_seed(_rank_seed(seed, launch.rank))
-        model = net
+        model = net if from_model is None else from_model.wrap(net)
         if launch.world > 1:
             from torch.nn.parallel import DistributedDataParallel
-            if dev.type == "cuda":
-                net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(net)
+            if dev.type == "cuda" and from_model is None:  # fine-tuning runs on the CPU
+                net = model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(net)
             # DDP broadcasts rank 0's parameters and buffers: every rank starts identical.
-            model = DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
+            model = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
         sampler = EpochSampler(dataset, num_replicas=launch.world, rank=launch.rank, shuffle=True, seed=seed)
         loader = DataLoader(_EpochItems(dataset), batch_size=batch_size, sampler=sampler,
                             collate_fn=collate_padded, num_workers=workers, persistent_workers=workers > 0,
@@ -467,7 +504,8 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
             _set_rng_state(state["rng"][launch.rank], dev)
             history, start = list(state["history"]), int(state["epoch"])
             say(f"resuming {state_path} after epoch {start}/{epochs}")
-        say(f"training {preset} ({count_parameters(net):,} parameters, {loss} loss) on {len(dataset)} "
+        say(f"{'training' if from_model is None else 'fine-tuning'} {preset if from_model is None else from_model.checkpoint} "
+            f"({count_parameters(net):,} parameters, {loss} loss) on {len(dataset)} "
             f"recordings, {epochs} epochs" + (f", {launch.world} processes" if launch.world > 1 else ""))
         for epoch in range(start, epochs):
             sampler.set_epoch(epoch)
@@ -527,12 +565,18 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
                 "final_train_loss": history[-1]["loss"], "train_samples": len(dataset),
                 "parameters": count_parameters(net), "data_dir": str(data_dir.resolve()),
                 "dataset_sha256": fingerprint,
+                **({} if from_model is None else from_model.metadata),
             }
             final = TwoStreamNet(config)
             final.load_state_dict({k: t.detach().cpu() for k, t in net.state_dict().items()})
             save_checkpoint(path, final, config, source.class_names, enc.to_dict(), metadata)
         _barrier(launch)
     return path
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def _write_state(path: Path, state: dict) -> None:

@@ -92,6 +92,15 @@ class ADLIFConstants:
                    vth=int(p.vth) << VTH_SHIFT, same_step=bool(int(p.same_step)))
 
 
+def membrane_before_clip(a: torch.Tensor, v: torch.Tensor, w: torch.Tensor,
+                         c: ADLIFConstants) -> torch.Tensor:
+    """``v̂`` of the rule before its clip, ``mulshift(v, 4096 − dv, 12) − mulshift(w, dv, 12) +
+    (a << 6) + bias`` (int64; any leading axes: a step, or a chunk of steps with the states
+    of the step before each)."""
+    return (mulshift(v, c.keep_v, DECAY_SHIFT) - mulshift(w, c.dv, DECAY_SHIFT)
+            + (a << ACT_SHIFT) + c.bias)
+
+
 def adlif_step(a: torch.Tensor, state: ADLIFState, consts: ADLIFConstants
                ) -> tuple[torch.Tensor, ADLIFState]:
     """One step of the ADLIF rule (module docstring): ``(a, (v, w)) → (s, (v', w'))``.
@@ -101,8 +110,7 @@ def adlif_step(a: torch.Tensor, state: ADLIFState, consts: ADLIFConstants
     """
     c = consts
     v, w = state.v, state.w
-    v_hat = (mulshift(v, c.keep_v, DECAY_SHIFT) - mulshift(w, c.dv, DECAY_SHIFT)
-             + (a << ACT_SHIFT) + c.bias).clamp_(-STATE_LIMIT, STATE_LIMIT)
+    v_hat = membrane_before_clip(a, v, w, c).clamp_(-STATE_LIMIT, STATE_LIMIT)
     s = v_hat > c.vth
     coupling = v_hat if c.same_step else v
     w_new = (mulshift(w, c.keep_w, DECAY_SHIFT) + mulshift(coupling, c.ka, KA_SHIFT)
