@@ -166,7 +166,7 @@ def make_row(evaluation: dict, widths: Widths | None = None, sweeps=(), quantiza
         "synops": {k: float(evaluation["synops"][k]) for k in ("macs", "acs")},
         "pipeline_latency_steps": evaluation["info"].get("pipeline_latency_steps", 0),
         "agreement": (evaluation.get("agreement") or {}).get("agreement"),
-        "topk": evaluation["topk"],
+        "topk": {k: [round(a, 6) for a in curve] for k, curve in evaluation["topk"].items()},
         "observed": evaluation.get("observed"),
     }
     if widths is None:
@@ -214,15 +214,17 @@ def _set_context(model: str, data_dir: str, data_format: str, readout: str, batc
                     batch_size=batch_size, float_scores=float_scores, dataset=None)
 
 
-def _evaluate_point(widths_dict: dict, sweeps: list[str], observe: bool) -> dict:
-    """One integer row: quantize at the widths, score on the test split (module docstring)."""
+def _evaluate_point(widths_dict: dict, sweeps: list[str], observe: bool,
+                    model: str | None = None, label: str | None = None) -> dict:
+    """One integer row: quantize at the widths, score on the test split (module docstring);
+    ``model``: another checkpoint than the report's (a fine-tuned one)."""
     from eevact import __version__
     from eevact.quantize.convert import quantize_checkpoint
     from eevact.sim.evaluate_cli import open_test_split, score_network
 
     c = _CONTEXT
     widths = Widths.from_dict(widths_dict)
-    net, qreport = quantize_checkpoint(c["model"], widths=widths,
+    net, qreport = quantize_checkpoint(model or c["model"], widths=widths,
                                        provenance={"created_by": f"eevact {__version__} report"})
     if c["dataset"] is None:
         c["dataset"] = open_test_split(net, Path(c["data_dir"]), c["data_format"], source=c["model"])
@@ -230,10 +232,33 @@ def _evaluate_point(widths_dict: dict, sweeps: list[str], observe: bool) -> dict
                                progress=False, float_scores=c["float_scores"], observe=observe,
                                info={"model": c["model"], "data": c["data_dir"],
                                      "widths": widths.to_dict()})
-    return make_row(evaluation, widths, sweeps, quantization_summary(qreport))
+    row = make_row(evaluation, widths, sweeps, quantization_summary(qreport), label=label)
+    row["model"] = model
+    return row
 
 
 # --- resuming ------------------------------------------------------------------------------
+
+def _finetuned_models(paths, base_net) -> list[tuple[Path, Widths]]:
+    """``[(path, the widths it was fine-tuned for)]``; InputError for a model that is no
+    fine-tuned checkpoint or was built for other classes."""
+    from eevact.quantize.widths import checkpoint_widths
+    from eevact.train.network import load_checkpoint
+
+    out = []
+    for path in paths:
+        path = Path(path)
+        _, checkpoint = load_checkpoint(path)
+        widths = checkpoint_widths(checkpoint)
+        if widths is None:
+            raise InputError(f"--finetuned {path} was not written by 'eevact finetune' "
+                             "(its metadata names no fine-tuning widths)")
+        if list(checkpoint["class_names"]) != list(base_net.class_names):
+            raise InputError(f"--finetuned {path} has classes {checkpoint['class_names']}, the "
+                             f"report's model {base_net.class_names}")
+        out.append((path, widths))
+    return out
+
 
 def data_fingerprint(data_dir: Path) -> str:
     """SHA-256 over the relative path, size and modification time of every file below
@@ -284,14 +309,17 @@ class _Partial:
 def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
                grid: Grid = Grid(), readout: str = "mean", batch_size: int = 16,
                data_format: str = "folder", observe: str = "baseline", jobs: int = 1,
-               fresh: bool = False, progress: bool = True) -> dict:
+               fresh: bool = False, progress: bool = True, finetuned=()) -> dict:
     """The whole report (module docstring): evaluates, then writes
     :data:`eevact.sim.report_render.OUTPUTS` into ``out_dir``; returns the ``report.json`` dict.
 
     Rows: the float model first, then :func:`grid_points`. ``observe``: ``"baseline"``
     (default), ``"all"`` or ``"none"``: which integer rows also count what happened inside.
     ``jobs``: processes evaluating grid points (1: this one). ``fresh``: ignore finished
-    points of an interrupted run.
+    points of an interrupted run. ``finetuned``: models written by ``eevact finetune`` from
+    this one; each adds the report model at the fine-tuned widths (sweep ``before``, if the
+    grid lacks that point), the fine-tuned model there (``after``) and the fine-tuned float
+    model (``after-float``): the before/after comparison.
     """
     import torch
     from tqdm import tqdm
@@ -324,8 +352,17 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     base_net, base_report = quantize_checkpoint(model)
     open_test_split(base_net, data_dir, data_format, source=model)
     points = grid_points(grid, list(base_report.layers))
+    tuned = _finetuned_models(finetuned, base_net)
+    for _, widths in tuned:
+        found = next((sweeps for w, sweeps in points if w == widths), None)
+        if found is None:
+            points.append((widths, ["before"]))
+        elif "before" not in found:
+            found.append("before")
     for widths, _ in points:  # every point quantizes: a bad one fails before any evaluation
         quantize_checkpoint(model, widths=widths)
+    for path, widths in tuned:
+        quantize_checkpoint(path, widths=widths)
 
     model_sha = sha256_of(model)
     partial = _Partial(out_dir, {"model_sha256": model_sha, "data": data_fingerprint(data_dir),
@@ -353,6 +390,13 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
 
         keys = [{"widths": w.to_dict(), "observe": observe == "all" or s[0] == "baseline"}
                 for w, s in points]
+        tasks = [(None, None) for _ in points]
+        for path, widths in tuned:
+            points.append((widths, ["after"]))
+            keys.append({"widths": widths.to_dict(), "observe": observe == "all",
+                         "model": sha256_of(path)})
+            tasks.append((str(path), f"fine-tuned {path.parent.name}: {widths.label()}"))
+        bar.total += len(tuned)
         rows = [partial.get(k) for k in keys]
         bar.update(sum(r is not None for r in rows))
         todo = [i for i, r in enumerate(rows) if r is None]
@@ -368,7 +412,8 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
             _set_context(*args, threads=None)
             for i in todo:
                 bar.set_postfix_str(points[i][0].label())
-                finished(i, _evaluate_point(keys[i]["widths"], points[i][1], keys[i]["observe"]))
+                finished(i, _evaluate_point(keys[i]["widths"], points[i][1], keys[i]["observe"],
+                                            *tasks[i]))
         else:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -377,9 +422,21 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
             with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
                                      initializer=_set_context, initargs=(*args, threads)) as pool:
                 futures = {pool.submit(_evaluate_point, keys[i]["widths"], points[i][1],
-                                       keys[i]["observe"]): i for i in todo}
+                                       keys[i]["observe"], *tasks[i]): i for i in todo}
                 for future in as_completed(futures):
                     finished(futures[future], future.result())
+        tuned_floats = []
+        for path, _ in tuned:
+            row = partial.get({"float": sha256_of(path)})
+            if row is None:
+                evaluation = evaluate_checkpoint(path, data_dir, readouts=(readout,),
+                                                 batch_size=batch_size, progress=False,
+                                                 data_format=data_format)[readout]
+                row = make_row(evaluation, label=f"fine-tuned {path.parent.name}: float",
+                               sweeps=["after-float"])
+                row["model"] = str(path)
+                partial.put({"float": sha256_of(path)}, row)
+            tuned_floats.append(row)
     finally:
         bar.close()
 
@@ -406,7 +463,8 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
         "observation_times_s": [(t + 1) * (base_net.dt_us * 1e-6)
                                 for t in range(len(float_row["topk"]["1"]))],
         "narrowest": {sweep: narrowest(rows, float_top1, sweep, axes[sweep]) for sweep in WIDTH_SWEEPS},
-        "rows": [float_row, *rows],
+        "finetuned": [{"model": str(p), "widths": w.to_dict()} for p, w in tuned],
+        "rows": [float_row, *rows, *tuned_floats],
     }
     write_outputs(result, out_dir)
     partial.remove()

@@ -84,6 +84,10 @@ def register(subparsers) -> None:
                    help="which integer rows also count saturations, wraps, spike rates and "
                         "SynOps per layer on the test split (a few times slower per row): "
                         "baseline (the 8-bit row, default), all, none")
+    p.add_argument("--finetuned", action="append", default=[], metavar="FILE",
+                   help="a model.pt written by 'eevact finetune' from MODEL (repeatable): the "
+                        "report adds it at its widths beside MODEL at the same widths, and its "
+                        "float network (before and after fine-tuning)")
     p.add_argument("--jobs", type=int, default=1, metavar="N",
                    help="processes evaluating grid points (default 1); results are identical "
                         "for every N")
@@ -167,7 +171,8 @@ def report(args: argparse.Namespace) -> int:
                 layer_bits=layer_bits[0] if layer_bits else None)
     result = run_report(args.model, args.data, args.out, grid=grid, readout=args.readout,
                         batch_size=args.batch_size, data_format=args.format,
-                        observe=args.observe, jobs=args.jobs, fresh=args.fresh)
+                        observe=args.observe, jobs=args.jobs, fresh=args.fresh,
+                        finetuned=args.finetuned)
     at = result["reference_time_s"]
     where = f"at {at:g} s" if at is not None else "at the end"
     cells = [f"{row['label']} {row['top1_at_reference']:.3f}" for row in result["rows"]]

@@ -24,7 +24,8 @@ VS_QUANT_PNG = "accuracy_vs_quantization.png"
 LAYERS_PNG = "layer_sensitivity.png"
 OVER_TIME_PNG = "accuracy_over_time.png"
 SYNOPS_PNG = "synops_per_layer.png"
-PLOTS = (VS_QUANT_PNG, LAYERS_PNG, OVER_TIME_PNG, SYNOPS_PNG)
+FINETUNE_PNG = "finetuning.png"
+PLOTS = (VS_QUANT_PNG, LAYERS_PNG, OVER_TIME_PNG, SYNOPS_PNG, FINETUNE_PNG)
 OUTPUTS = (REPORT_JSON, REPORT_MD, REPORT_HTML, *PLOTS)
 
 SWEEP_TITLES = {"weights": "Weight mantissa bits", "decays": "Decay bits",
@@ -55,7 +56,16 @@ def _times(result: dict) -> list[str]:
 
 
 def _float_row(result: dict) -> dict:
-    return next(r for r in result["rows"] if r["widths"] is None)
+    return next(r for r in result["rows"] if r["widths"] is None and not r["sweeps"])
+
+
+def _finetune_rows(result: dict, tuned: dict) -> tuple[dict, dict, dict]:
+    """``(before, after, after-float)`` rows of one fine-tuned model."""
+    rows = result["rows"]
+    before = next(r for r in rows if "before" in r["sweeps"] and r["widths"] == tuned["widths"])
+    after = next(r for r in rows if "after" in r["sweeps"] and r.get("model") == tuned["model"])
+    after_float = next(r for r in rows if "after-float" in r["sweeps"] and r.get("model") == tuned["model"])
+    return before, after, after_float
 
 
 def _baseline(result: dict) -> dict:
@@ -141,6 +151,17 @@ def blocks(result: dict) -> list[tuple]:
                          f"{result['n_samples']} recordings one recording is "
                          f"{100 / result['n_samples']:.1f} points of Top-1."))
         out.append(("img", LAYERS_PNG, "Top-1 lost per layer"))
+    if result.get("finetuned"):
+        out.append(("h2", "Before and after fine-tuning"))
+        out.append(("p", "Each fine-tuned model (`eevact finetune`) at the widths it was "
+                         "fine-tuned for, beside the report's model quantized at the same widths "
+                         "and the fine-tuned model's own float network. Agreement is with the "
+                         "report's float model."))
+        cells = [_row_cells(flt, times)]
+        for tuned in result["finetuned"]:
+            cells += [_row_cells(r, times) for r in _finetune_rows(result, tuned)]
+        out.append(("table", head, cells))
+        out.append(("img", FINETUNE_PNG, "Top-1 over observation time before and after fine-tuning"))
     out.append(("h2", "Accuracy over observation time"))
     out.append(("img", OVER_TIME_PNG, "Top-1 over observation time"))
     observed = [r for r in result["rows"] if r.get("observed")]
@@ -374,6 +395,30 @@ def plot_over_time(result: dict) -> bytes:
     return _png(fig)
 
 
+def plot_finetuning(result: dict) -> bytes:
+    """Top-1 over observation time: the float model, and per fine-tuned model the report's
+    model at its widths (dashed) and the fine-tuned one (solid), in one colour."""
+    times = result["observation_times_s"]
+    fig = _figure(7.2, 4.2)
+    ax = fig.add_subplot()
+    ax.plot(times, [100 * a for a in _float_row(result)["topk"]["1"]], color="k", linewidth=1.2,
+            label="float")
+    for i, tuned in enumerate(result["finetuned"]):
+        before, after, _ = _finetune_rows(result, tuned)
+        colour = f"C{i}"
+        for r, style, what in ((before, "--", "before"), (after, "-", "after")):
+            curve = r["topk"]["1"]
+            ax.plot(times[:len(curve)], [100 * a for a in curve], style, color=colour,
+                    linewidth=1.2, label=f"{what}: {before['label']}")
+    ax.set_xlabel("observation time (s)")
+    ax.set_ylabel("Top-1 accuracy (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small")
+    ax.set_title("fine-tuning")
+    return _png(fig)
+
+
 def write_outputs(result: dict, out_dir: str | Path) -> None:
     """The plots, ``report.md``, ``report.html``, then ``report.json``, each atomically."""
     out_dir = Path(out_dir)
@@ -383,6 +428,8 @@ def write_outputs(result: dict, out_dir: str | Path) -> None:
         plots[LAYERS_PNG] = plot_layer_sensitivity(result)
     if _baseline(result).get("observed"):
         plots[SYNOPS_PNG] = plot_synops(result)
+    if result.get("finetuned"):
+        plots[FINETUNE_PNG] = plot_finetuning(result)
     for name, png in plots.items():
         with atomic_path(out_dir / name) as tmp:
             tmp.write_bytes(png)
@@ -391,4 +438,4 @@ def write_outputs(result: dict, out_dir: str | Path) -> None:
             (out_dir / name).unlink(missing_ok=True)
     write_text(out_dir / REPORT_MD, render_markdown(result))
     write_text(out_dir / REPORT_HTML, render_html(result, plots))
-    write_text(out_dir / REPORT_JSON, json.dumps(result, indent=1) + "\n")
+    write_text(out_dir / REPORT_JSON, json.dumps(result) + "\n")

@@ -185,3 +185,27 @@ def test_torchrun_two_processes(benchmark, tmp_path):
     assert checkpoint["metadata"]["finetune"]["widths"]["weight_bits"] == 6
     log = json.loads((out / "train_log.json").read_text())
     assert log[0]["samples"] == 216 and log[0]["samples_per_rank"] == [108, 108]
+
+
+def test_report_shows_before_and_after(finetuned, benchmark, tmp_path):
+    out = tmp_path / "rep"
+    assert main(["report", str(model_path("plif")), "--data", str(benchmark), "--out", str(out),
+                 "--finetuned", str(finetuned / "model.pt"), "--weight-bits", "8",
+                 "--percentiles", "100", "--decay-bits", "none", "--threshold-bits", "none",
+                 "--layer-bits", "none", "--observe", "none", "--batch-size", "24"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    rows = {r["label"]: r for r in report["rows"]}
+    assert list(rows) == ["float", "8 bits, P100", "4 bits, P100, decays 8",
+                          "fine-tuned run: 4 bits, P100, decays 8", "fine-tuned run: float"]
+    assert rows["4 bits, P100, decays 8"]["sweeps"] == ["before"]
+    # the "after" row is what `eevact evaluate --backend fixed` says of the fine-tuned model,
+    # which quantizes it at its own widths
+    assert main(["evaluate", str(finetuned / "model.pt"), "--data", str(benchmark), "--out",
+                 str(tmp_path / "ev"), "--backend", "fixed", "--batch-size", "24"]) == 0
+    evaluation = json.loads((tmp_path / "ev" / "eval.json").read_text())
+    assert rows["fine-tuned run: 4 bits, P100, decays 8"]["table"] == evaluation["table"]
+    md = (out / "report.md").read_text()
+    assert "## Before and after fine-tuning" in md and "| fine-tuned run: float |" in md
+    assert (out / "finetuning.png").stat().st_size > 0
+    assert main(["report", str(model_path("plif")), "--data", str(benchmark), "--out",
+                 str(tmp_path / "bad"), "--finetuned", str(model_path("plif"))]) == 2

@@ -109,7 +109,8 @@ def setup(active_tiny_model):
 def test_report_writes_every_output(setup):
     root, _, _, report = setup
     for name in OUTPUTS:
-        assert (root / "rep" / name).stat().st_size > 0, name
+        if name != "finetuning.png":            # only with --finetuned (tests/test_finetune.py)
+            assert (root / "rep" / name).stat().st_size > 0, name
     labels = [r["label"] for r in report["rows"]]
     assert labels == ["float", "8 bits, P100", "8 bits, P99", "4 bits, P100", "4 bits, P99",
                       "8 bits, P100, decays 6", "8 bits, P100, thresholds 6",
@@ -150,7 +151,8 @@ def test_rows_equal_what_evaluate_reports(setup):
     for row, evaluation in ((rows["float"], float_eval), (rows["8 bits, P100"], fixed_eval)):
         assert row["table"] == evaluation["table"]
         assert row["agreement"] == (evaluation.get("agreement") or {}).get("agreement")
-        assert row["final"] == evaluation["final"] and row["topk"] == evaluation["topk"]
+        assert row["final"] == evaluation["final"]
+        assert row["topk"] == {k: [round(a, 6) for a in c] for k, c in evaluation["topk"].items()}
         assert row["synops"] == {k: evaluation["synops"][k] for k in ("macs", "acs")}
         assert row["params"] == evaluation["params"]
         # compared values that could not all be zero or constant: the model tells recordings
@@ -329,11 +331,11 @@ def test_interrupted_report_resumes_and_jobs_give_identical_rows(setup, tmp_path
     calls = []
     real = report_module._evaluate_point
 
-    def interrupted(widths, sweeps, observe):
+    def interrupted(*args):
         if len(calls) == 3:
             raise KeyboardInterrupt
-        calls.append(widths)
-        return real(widths, sweeps, observe)
+        calls.append(args)
+        return real(*args)
 
     monkeypatch.setattr(report_module, "_evaluate_point", interrupted)
     out = tmp_path / "rep"
@@ -381,7 +383,8 @@ def test_html_opens_in_a_real_browser_with_every_plot_and_table(setup, tmp_path)
     assert 'data-loaded="1"' in dom, run.stderr[-2000:]
     images = re.findall(r'<img [^>]*>', dom)
     files = sorted(re.search(r'data-file="([^"]+)"', i).group(1) for i in images)
-    assert files == sorted(OUTPUTS[3:])                          # every plot, once
+    plots = [name for name in OUTPUTS[3:] if (root / "rep" / name).exists()]
+    assert len(plots) == 4 and files == sorted(plots)               # every plot, once
     for img in images:
         w, h = map(int, re.search(r'data-natural="(\d+)x(\d+)"', img).groups())
         assert w > 300 and h > 200, img[:200]
