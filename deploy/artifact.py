@@ -44,6 +44,8 @@ from eevact.quantize.ir import NODE_TYPES, IntNetwork, node_fields
 
 FORMAT = "eevact-ir"
 FORMAT_VERSION = 2
+#: Config fields added within version 2, read as their default from a file that lacks them.
+ADDED_IN_VERSION_2 = {"state_bits"}
 #: Versions this eevact reads.
 READ_VERSIONS = (1, 2)
 _STR = h5py.string_dtype(encoding="utf-8")
@@ -137,10 +139,10 @@ def _read_node(g: h5py.Group, name: str, version: int):
     initial = {k for k, m in ir.parameter_fields(NODE_TYPES[type_name]).items()
                if m["role"] == "initial"}
     for key, kind in _kinds(type_name).items():
-        if (version == 1 or key in initial) and key in defaults and key not in g \
-                and key not in g.attrs:
-            # a field added after version 1, or an initial state added within version 2
-            # (a file written before it started that state at 0, its default)
+        if (version == 1 or key in initial or key in ADDED_IN_VERSION_2) and key in defaults \
+                and key not in g and key not in g.attrs:
+            # a field added after version 1, or an initial state or a state width added
+            # within version 2 (a file written before it meant the default: 0, 24 bits)
             values[key] = defaults[key]
         elif kind == "array":
             if key not in g or not isinstance(g[key], h5py.Dataset):

@@ -28,7 +28,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 WIDTH_FLAGS = (("--weight-bits", "weight_bits"), ("--weight-percentile", "weight_percentile"),
                ("--decay-bits", "decay_bits"), ("--threshold-bits", "threshold_bits"),
-               ("--layer-bits", "layer_bits"))
+               ("--layer-bits", "layer_bits"), ("--state-bits", "state_bits"))
 
 
 def add_width_arguments(parser: argparse.ArgumentParser, from_checkpoint: bool = False) -> None:
@@ -52,6 +52,11 @@ def add_width_arguments(parser: argparse.ArgumentParser, from_checkpoint: bool =
                              "(the layer's scale is capped so it does), EGU/EGRU thresholds become "
                              "a T-bit mantissa times a power of two"
                              + own % "each unit's own width, 17 bits for vth")
+    parser.add_argument("--state-bits", type=int, default=None, metavar="W",
+                        help="state width, 12..24: every neuron's states saturate at "
+                             "±(2^(W-1)-1), the LIF current wraps at 2^(W-1); below 24 no Loihi 2 "
+                             "setting, a what-if that the reference and Lava (a narrowed stock "
+                             "LIF model) run alike" + own % "24")
     parser.add_argument("--layer-bits", default=None, metavar="LAYER=B[,...]",
                         help="weight mantissa widths of single layers, overriding --weight-bits "
                              "for them, e.g. 'fusion=4,readout=6' (layers: common, ventral.0, ..., "

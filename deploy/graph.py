@@ -35,6 +35,8 @@ agree bit for bit. How each node maps, and why:
   floor each part separately, so such a Dense is rejected.
 * ``LIF`` -> ``lava.proc.lif.process.LIF`` (``PyLifModelBitAcc``), shape ``(W, H, C)``
   behind a conv, ``(N,)`` behind a dense; a per-channel bias is broadcast over ``(H, W)``.
+  A LIF with ``state_bits`` < 24 (the report's what-if widths, no chip setting) is
+  :class:`eevact.deploy.narrow_lif.process.NarrowLIF`: the stock model at that width.
 * Every other neuron type -> the Process of our own that :data:`eevact.deploy.processes.OWN_PROCESSES`
   names for it (the readout: :class:`eevact.deploy.readout.process.LIReadout`), built by one
   generic rule (``_Builder._own``): its parameters under their IR names, input ``a_in``,
@@ -60,7 +62,8 @@ from lava.utils.weightutils import SignMode, determine_sign_mode
 from eevact.deploy.processes import OWN_PROCESSES
 from eevact.deploy.readout.process import LIReadout as LavaLIReadout
 from eevact.errors import InputError
-from eevact.quantize.ir import Concat, Conv, Dense, Flatten, Input, IntNetwork, LIF, parameter_fields
+from eevact.quantize.ir import (STATE_BITS, Concat, Conv, Dense, Flatten, Input, IntNetwork, LIF,
+                                parameter_fields)
 
 
 @dataclass(frozen=True)
@@ -336,9 +339,14 @@ class _Builder:
         bias = self.layout[name].to_lava(_per_neuron(node.bias_mant, shape,
                                                      f"LIF {name!r} bias_mant"))
         v_init = self.layout[name].to_lava(_per_neuron(node.v_init, shape, f"LIF {name!r} v_init"))
-        lif = LavaLIF(shape=lava_shape(shape), du=int(node.du), dv=int(node.dv),
+        params = dict(shape=lava_shape(shape), du=int(node.du), dv=int(node.dv),
                       vth=int(node.vth), bias_mant=np.ascontiguousarray(bias),
                       bias_exp=int(node.bias_exp), v=np.ascontiguousarray(v_init), name=name)
+        if int(node.state_bits) == STATE_BITS:
+            lif = LavaLIF(**params)
+        else:  # the report's what-if widths: the stock model at a narrower width
+            from eevact.deploy.narrow_lif.process import NarrowLIF
+            lif = NarrowLIF(state_bits=int(node.state_bits), **params)
         for port in inputs:
             port.connect(lif.a_in)
         self.processes[name] = [lif]

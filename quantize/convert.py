@@ -346,7 +346,7 @@ def quantize_adlif_layer(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray
                          neuron: str, shape: tuple[int, ...], max_input: int,
                          weight_percentile: float = 100.0,
                          weight_bits: int = WEIGHT_BITS, decay_bits: int = DECAY_BITS,
-                         vth_max: int = VTH_MAX) -> _Quantized:
+                         vth_max: int = VTH_MAX, state_limit: int = STATE_MAX) -> _Quantized:
     """One synapse + adLIF layer (IR :class:`~eevact.quantize.ir.ADLIF`) from folded float
     ``weight (out, ...)``, ``bias (out,)`` and the clamped per-channel ``α, β, a, b`` (out,).
 
@@ -389,8 +389,8 @@ def quantize_adlif_layer(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray
     scale, capped = spiking_scale(w_eff, theta, weight_percentile, weight_bits, vth_max=vth_max)
     w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale, weight_bits)
     raw_bias = np.rint(b_eff * scale)
-    saturated = int(np.count_nonzero(np.abs(raw_bias) > STATE_MAX))
-    bias_int = np.clip(raw_bias, -STATE_MAX, STATE_MAX).astype(np.int64)
+    saturated = int(np.count_nonzero(np.abs(raw_bias) > state_limit))
+    bias_int = np.clip(raw_bias, -state_limit, state_limit).astype(np.int64)
     vth = int(np.clip(np.rint(scale * theta / (1 << VTH_SHIFT)), 0, vth_max))
     dv, dw = decay_of(alpha, decay_bits), decay_of(beta, decay_bits)
     ka_float = (1.0 - beta) * a
@@ -399,8 +399,8 @@ def quantize_adlif_layer(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray
     ka = np.clip(raw_ka, KA_MIN, KA_MAX).astype(np.int64)
     kb_float = (1.0 - beta) * b
     raw_kb = np.rint(kb_float * scale)
-    kb_saturated = int(np.count_nonzero(np.abs(raw_kb) > STATE_MAX))
-    kb = np.clip(raw_kb, -STATE_MAX, STATE_MAX).astype(np.int64)
+    kb_saturated = int(np.count_nonzero(np.abs(raw_kb) > state_limit))
+    kb = np.clip(raw_kb, -state_limit, state_limit).astype(np.int64)
     report = _layer_report(
         synapse, neuron, scale, w_int, (clipped, err_max, err_mean), max_input, bias_int, b_eff,
         saturated, dv, alpha, bias_exp=None, thresholds={"vth": vth},
@@ -438,7 +438,8 @@ def _trigger_level(value: float | None, scale: float, shift: int, hi: int, what:
 def quantize_readout(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray, *, synapse: str,
                      neuron: str, early_threshold: float | None, mean_threshold: float | None,
                      weight_percentile: float = 100.0, weight_bits: int = WEIGHT_BITS,
-                     decay_bits: int = DECAY_BITS) -> tuple[np.ndarray, LIReadout, LayerReport]:
+                     decay_bits: int = DECAY_BITS,
+                     state_limit: int = STATE_MAX) -> tuple[np.ndarray, LIReadout, LayerReport]:
     """The LI readout: one scale for all classes (so argmax is preserved), ``(1 − α_c)`` folded
     into each class's row, ``dv_c = rint((1 − α_c)·4096)``, bias in state units (24 bits),
     ``weight_bits``-bit weight mantissas like every other synapse layer."""
@@ -451,8 +452,8 @@ def quantize_readout(weight: np.ndarray, bias: np.ndarray, alpha: np.ndarray, *,
         scale = float(1 << ACT_SHIFT)
     w_int, clipped, err_max, err_mean = quantize_weights(w_eff, scale, weight_bits)
     raw_bias = np.rint(b_eff * scale)
-    saturated = int(np.count_nonzero(np.abs(raw_bias) > STATE_MAX))
-    bias_int = np.clip(raw_bias, -STATE_MAX, STATE_MAX).astype(np.int64)
+    saturated = int(np.count_nonzero(np.abs(raw_bias) > state_limit))
+    bias_int = np.clip(raw_bias, -state_limit, state_limit).astype(np.int64)
     dv = decay_of(alpha, decay_bits)
     vth_early = _trigger_level(early_threshold, scale, VTH_SHIFT, VTH_MAX, "early threshold")
     vth_mean = _trigger_level(mean_threshold, scale, 0, STATE_MAX, "mean threshold")
@@ -540,8 +541,11 @@ class _Builder:
                                   weight_percentile=widths.weight_percentile, widths=widths)
         self.widths = widths
         self.weight_percentile = widths.weight_percentile
-        #: the LIF's and adLIF's largest ``vth`` (:mod:`eevact.quantize.widths`)
-        self.vth_max = VTH_MAX if widths.threshold_bits is None else (1 << widths.threshold_bits) - 1
+        #: where every state saturates, and the LIF's and adLIF's largest ``vth``: its
+        #: threshold width, and ``vth << 6`` inside the state (:mod:`eevact.quantize.widths`)
+        self.state_limit = (1 << (widths.state_bits - 1)) - 1
+        self.vth_max = min(VTH_MAX if widths.threshold_bits is None else (1 << widths.threshold_bits) - 1,
+                           self.state_limit >> VTH_SHIFT)
         self.recurrent_edges: list[tuple[str, str]] = []
 
     def add(self, name: str, node, source: str | None) -> str:
@@ -594,6 +598,7 @@ class _Builder:
                       weight_bits=self.widths.weight_bits_of(name),
                       decay_bits=self.widths.decay_bits, vth_max=self.vth_max)
         if neuron_child == "adlif":
+            common["state_limit"] = self.state_limit
             unit = block.adlif
             alpha, beta, a, b = (p.detach().double().numpy().reshape(-1) for p in unit.clamped(3))
             theta = unit.theta.detach().double()
@@ -619,8 +624,11 @@ class _Builder:
             raise InputError(f"layer fusion.linear expects {module.linear.in_features} inputs, "
                              f"the streams give {in_features}")
         w_lo, w_hi = weight_range(self.widths.weight_bits_of("fusion"))
-        quantize = gated.quantize_egu if unit == "egu" else gated.quantize_egru
-        fusion = quantize(module, self.weight_percentile, w_lo, w_hi)
+        if unit == "egu":
+            fusion = gated.quantize_egu(module, self.weight_percentile, w_lo, w_hi, self.state_limit)
+        else:
+            fusion = gated.quantize_egru(module, self.weight_percentile, w_lo, w_hi,
+                                         self.widths.state_bits)
         fusion.unit.vth, vth_exp = threshold_mantissa(fusion.unit.vth, self.widths.threshold_bits)
         fusion.details["vth_exponent"] = vth_exp
         self.add("fusion.dense", fusion.dense, source)
@@ -644,7 +652,8 @@ class _Builder:
         s_ro, k = gated.graded_readout_scale(fusion.event_scale, es, ref, w_hi)
         dv = decay_of(alpha, self.widths.decay_bits)
         li_node, bias_int, saturated = gated.readout_node(w_int, bias, alpha, s_ro, dv, early_threshold,
-                                                          mean_threshold, _trigger_level)
+                                                          mean_threshold, _trigger_level,
+                                                          self.state_limit)
         bits = gated.payload_bits(fusion.event_max, es)
         w_eff = weight * (1.0 - alpha)[:, None]
         err = np.abs(w_int * ref / w_hi - w_eff) / max(float(np.abs(w_eff).max(initial=0.0)), 1e-300)
@@ -834,7 +843,7 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
             linear.weight.detach().double().numpy(), bias, alpha, synapse="readout.dense",
             neuron="readout.li", early_threshold=early_threshold, mean_threshold=mean_threshold,
             weight_percentile=weight_percentile, weight_bits=widths.weight_bits_of("readout"),
-            decay_bits=widths.decay_bits)
+            decay_bits=widths.decay_bits, state_limit=b.state_limit)
         readout_dense = Dense(weight=w_int, weight_exp=0, num_message_bits=0)
     else:
         readout_dense, li_node, report = b.graded_readout(
@@ -853,6 +862,9 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
                                 "early_threshold": early_threshold, "mean_threshold": mean_threshold}
     if widths != Widths.of(weight_bits=weight_bits, weight_percentile=weight_percentile):
         metadata["quantization"]["widths"] = widths.to_dict()
+    for node in b.nodes.values():  # every neuron's states at the one width (ir.state_limit)
+        if hasattr(node, "state_bits"):
+            node.state_bits = widths.state_bits
     net = IntNetwork(nodes=b.nodes, edges=b.edges, dt_us=int(dt_us), class_names=[str(c) for c in class_names],
                      encoding=enc.to_dict(), scales=b.scales, metadata=metadata,
                      recurrent_edges=b.recurrent_edges)

@@ -73,10 +73,12 @@ def _mantissas(values: np.ndarray, factor: float, w_lo: int, w_hi: int) -> tuple
     return np.clip(raw, w_lo, w_hi).astype(np.int64), clipped
 
 
-def _state(values: np.ndarray, lo: int = -STATE_MAX) -> tuple[np.ndarray, int]:
+def _state(values: np.ndarray, lo: int | None = None, hi: int = STATE_MAX) -> tuple[np.ndarray, int]:
+    """``rint(values)`` clipped to ``[lo, hi]`` (``lo`` default ``−hi``), and how many clipped."""
+    lo = -hi if lo is None else lo
     raw = np.rint(np.asarray(values, np.float64))
-    saturated = int(np.count_nonzero((raw < lo) | (raw > STATE_MAX)))
-    return np.clip(raw, lo, STATE_MAX).astype(np.int64), saturated
+    saturated = int(np.count_nonzero((raw < lo) | (raw > hi)))
+    return np.clip(raw, lo, hi).astype(np.int64), saturated
 
 
 def pwl_table(fn, scale: float, half_range: float, out_scale: float) -> tuple[int, int, np.ndarray]:
@@ -135,7 +137,13 @@ def _errors(parts) -> tuple[float, float]:
     return float(e.max(initial=0.0)), float(e.mean()) if e.size else 0.0
 
 
-def quantize_egu(module, percentile: float, w_lo: int, w_hi: int) -> GatedFusion:
+def egru_state_scale(state_bits: int = 24) -> int:
+    """The EGRU's state scale ``S``: 2^16 (1.0 in float), or ``2^(state_bits − 2)`` when a
+    narrower state could not hold ``±S`` (``|c| ≤ S``)."""
+    return min(EGRU_STATE_SCALE, 1 << (int(state_bits) - 2))
+
+
+def quantize_egu(module, percentile: float, w_lo: int, w_hi: int, limit: int = STATE_MAX) -> GatedFusion:
     """The EGU fusion layer (``train.gated.EGU``: ``linear`` N→2H, ``threshold``)."""
     H = int(module.hidden)
     W = module.linear.weight.detach().double().numpy()
@@ -146,22 +154,23 @@ def quantize_egu(module, percentile: float, w_lo: int, w_hi: int) -> GatedFusion
     wu, cu = _mantissas(W[:H], s_g, w_lo, w_hi)
     wz, cz = _mantissas(W[H:], s_c / (1 << ACT_SHIFT), w_lo, w_hi)
     bias_u, su = _state(b[:H] * s_g)
-    bias_z, sz = _state(b[H:] * s_c)
-    vth, sv = _state(theta * s_c, lo=0)
+    bias_z, sz = _state(b[H:] * s_c, hi=limit)
+    vth, sv = _state(theta * s_c, lo=0, hi=limit)
     gate_lo, gate_shift, gate_table = pwl_table(sigmoid, s_g, 8.0, GATE_ONE)
     unit = EGU(H, gate_lo=gate_lo, gate_shift=gate_shift, gate_table=gate_table,
                bias_u=bias_u, bias_z=bias_z, vth=vth, event_shift=0)
     return GatedFusion(Dense(weight=np.concatenate([wu, wz]), weight_exp=0, num_message_bits=0),
-                       unit, None, 0, s_c, STATE_MAX,
+                       unit, None, 0, s_c, limit,
                        {"gate_scale": s_g, "state_scale": s_c}, int(W.size), cu + cz,
                        3 * H, su + sz + sv,
                        _errors([(wu, s_g, W[:H]), (wz, s_c / (1 << ACT_SHIFT), W[H:])]))
 
 
-def quantize_egru(module, percentile: float, w_lo: int, w_hi: int) -> GatedFusion:
+def quantize_egru(module, percentile: float, w_lo: int, w_hi: int,
+                  state_bits: int = 24) -> GatedFusion:
     """The EGRU fusion layer (``train.gated.EGRU``: ``linear`` N→3H, ``recurrent`` H→3H)."""
     H = int(module.hidden)
-    S = EGRU_STATE_SCALE
+    S = egru_state_scale(state_bits)
     W = module.linear.weight.detach().double().numpy()
     b = module.linear.bias.detach().double().numpy()
     R = module.recurrent.weight.detach().double().numpy()
@@ -182,7 +191,7 @@ def quantize_egru(module, percentile: float, w_lo: int, w_hi: int) -> GatedFusio
     bias_r, s2 = _state((b[H:2 * H] + bR[H:2 * H]) * s_g)
     bias_z, s3 = _state(b[2 * H:] * s_z)
     bias_hz, s4 = _state(bR[2 * H:] * s_z)
-    vth, s5 = _state(theta * S, lo=0)
+    vth, s5 = _state(theta * S, lo=0, hi=(1 << (int(state_bits) - 1)) - 1)
     gate_lo, gate_shift, gate_table = pwl_table(sigmoid, s_g, 8.0, GATE_ONE)
     tanh_lo, tanh_shift, tanh_table = pwl_table(np.tanh, s_z, 4.0, S)
     unit = EGRU(H, gate_lo=gate_lo, gate_shift=gate_shift, gate_table=gate_table,
@@ -237,10 +246,11 @@ def int32_margin(weight: np.ndarray, event_max: int, event_shift: int) -> int:
         (int(event_max) >> int(event_shift))
 
 
-def readout_node(w_int, bias, alpha, s_ro: float, dv, early, mean, trigger_level):
+def readout_node(w_int, bias, alpha, s_ro: float, dv, early, mean, trigger_level,
+                 limit: int = STATE_MAX):
     raw = np.rint(bias * (1.0 - alpha) * s_ro)
-    saturated = int(np.count_nonzero(np.abs(raw) > STATE_MAX))
-    bias_int = np.clip(raw, -STATE_MAX, STATE_MAX).astype(np.int64)
+    saturated = int(np.count_nonzero(np.abs(raw) > limit))
+    bias_int = np.clip(raw, -limit, limit).astype(np.int64)
     vth_early = trigger_level(early, s_ro, VTH_SHIFT, (1 << VTH_BITS) - 1, "early threshold")
     vth_mean = trigger_level(mean, s_ro, 0, STATE_MAX, "mean threshold")
     node = LIReadout(n_classes=int(w_int.shape[0]), dv=dv, bias=bias_int, vth_early=vth_early,

@@ -20,6 +20,10 @@ Conventions (the reference's; ``deploy/`` translates them to Lava's):
 * Neuron arithmetic is that of Lava's ``PyLifModelBitAcc`` (``docs/artifact-format.md``, LIF):
   24-bit states, 12-bit decays applied as ``sign(x)·((|x|·(4096 − d)) >> 12)``, synaptic
   input added as ``a_in << 6``, threshold compared as ``v > vth << 6``.
+* Every neuron node has ``state_bits`` (default 24): its states saturate at
+  ``±(2^(state_bits−1) − 1)`` (:func:`state_limit`) and the LIF current wraps at that width,
+  wherever the rules below say ``2²³``. Only 24 is a Loihi 2 setting; narrower widths are the
+  report's what-if sweep, run by both interpreters alike.
 """
 from __future__ import annotations
 
@@ -44,6 +48,22 @@ DECAY_SHIFT = 12         # decays are in units of 2**-12
 STATE_MAX = (1 << (STATE_BITS - 1)) - 1
 #: The largest event payload a graded message may carry (Lava's graded spikes: 24 bits).
 PAYLOAD_BITS_MAX = 24
+#: The narrowest state a neuron node may declare (``state_bits``): what-if widths below
+#: Loihi 2's 24 bits for the accuracy-vs-quantization report; 24 is the deployable one.
+STATE_BITS_MIN = 12
+
+
+def state_limit(node) -> int:
+    """``2^(state_bits − 1) − 1``: where a neuron node's states saturate (``±``); 2²³ − 1 for
+    Loihi 2's 24-bit states."""
+    return (1 << (int(node.state_bits) - 1)) - 1
+
+
+def state_bits_field():
+    """The ``state_bits`` field of every neuron node type: the width its states saturate
+    (or, for the LIF current, wrap) at, 24 by default (Loihi 2); narrower widths only for
+    the report's what-if sweep (``quantize/widths.py``)."""
+    return param("config", STATE_BITS_MIN, STATE_BITS, default=STATE_BITS)
 
 
 # --- declared semantics -------------------------------------------------------------------
@@ -249,6 +269,7 @@ class LIF(NodeBase):
     bias_mant: np.ndarray = param("bias", *signed(BIAS_MANT_BITS), per="channel")
     bias_exp: int = param("exponent", *unsigned(BIAS_EXP_BITS), default=0)
     v_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="channel", zero_array=True)
+    state_bits: int = state_bits_field()
     TRACE: ClassVar = ("u", "v", "s")
     EVENTS: ClassVar = "s"
 
@@ -288,6 +309,7 @@ class LIReadout(NodeBase):
     v_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="channel", zero_array=True)
     S_init: np.ndarray = param("initial", -(1 << 40), 1 << 40, per="channel", zero_array=True)
     M_init: int = param("initial", -(1 << 40), 1 << 40, default=0)
+    state_bits: int = state_bits_field()
     TRACE: ClassVar = ("v", "S", "early", "mean")
 
     def n_units(self):
@@ -341,6 +363,7 @@ class ADLIF(NodeBase):
     same_step: int = param("config", 0, 1, default=0)
     v_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="channel", zero_array=True)
     w_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="channel", zero_array=True)
+    state_bits: int = state_bits_field()
     TRACE: ClassVar = ("v", "w", "s")
     EVENTS: ClassVar = "s"
 
@@ -395,6 +418,7 @@ class EGU(NodeBase):
     vth: np.ndarray = param("threshold", 0, STATE_MAX, per="unit")
     event_shift: int = param("exponent", 0, 23, default=0)
     c_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="unit", zero_array=True)
+    state_bits: int = state_bits_field()
     TRACE: ClassVar = ("c", "e", "s")
     EVENTS: ClassVar = "s"
 
@@ -442,6 +466,7 @@ class EGRU(NodeBase):
     vth: np.ndarray = param("threshold", 0, STATE_MAX, per="unit")
     event_shift: int = param("exponent", 0, 23, default=0)
     c_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="unit", zero_array=True)
+    state_bits: int = state_bits_field()
     TRACE: ClassVar = ("c", "e", "s")
     EVENTS: ClassVar = "s"
     RECURRENT_INPUT: ClassVar = True

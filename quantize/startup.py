@@ -50,8 +50,8 @@ import math
 import numpy as np
 import torch
 
-from eevact.quantize.ir import (ADLIF, DECAY_SHIFT, EGRU, EGU, GATE_ONE, KA_SHIFT, STATE_MAX,
-                                VTH_SHIFT, IntNetwork, LIF, LIReadout)
+from eevact.quantize.ir import (ADLIF, DECAY_SHIFT, EGRU, EGU, GATE_ONE, KA_SHIFT, VTH_SHIFT,
+                                IntNetwork, LIF, LIReadout, state_limit)
 from eevact.sim.rules import adlif as adlif_rule, egru as egru_rule, egu as egu_rule
 
 UNITY = 1 << DECAY_SHIFT
@@ -157,11 +157,12 @@ def adlif_start(node: ADLIF, steps: int) -> tuple[torch.Tensor, torch.Tensor, to
     for _ in range(steps):
         v, w, _ = adlif_preimage(v, w, k)
     v_init, w_init = v, w
-    ok = (v.abs() < STATE_MAX) & (w.abs() < STATE_MAX)
+    limit = state_limit(node)
+    ok = (v.abs() < limit) & (w.abs() < limit)
     state = adlif_rule.ADLIFState(v, w)
     for _ in range(steps):  # the forward check: the reference's rule itself
         s, state = adlif_rule.adlif_step(torch.zeros_like(v), state, k)
-        ok &= (s == 0) & (state.v.abs() < STATE_MAX) & (state.w.abs() < STATE_MAX)
+        ok &= (s == 0) & (state.v.abs() < limit) & (state.w.abs() < limit)
     tolerance = 0 if k.same_step else ADLIF_TOLERANCE
     ok &= (state.v.abs() <= tolerance) & (state.w.abs() <= tolerance)
     zero = torch.zeros_like(v)
@@ -221,10 +222,10 @@ def gated_start(node: EGU | EGRU, steps: int, recurrent: torch.Tensor | None = N
         c, landed = blend_preimage(c, g, z, step)
         ok &= landed
     c_init = c
-    ok &= c.abs() < STATE_MAX
+    ok &= c.abs() < state_limit(node)
     for _, _, step in parts:  # the forward check: the reference's rule itself
         e, c = step(c)
-        ok &= (e == 0) & (c.abs() < STATE_MAX)
+        ok &= (e == 0) & (c.abs() < state_limit(node))
     ok &= c == 0
     return torch.where(ok, c_init, 0).reshape(n), ok.reshape(n)
 
@@ -308,7 +309,7 @@ def cancel_startup(net: IntNetwork) -> dict:
             v_init = np.zeros(bias.shape, dtype=np.int64)
             for i, b in enumerate(bias.tolist()):
                 start, path = start_state(int(b), keep, steps)
-                if all(v <= threshold and abs(v) <= STATE_MAX for v in [start, *path]):
+                if all(v <= threshold and abs(v) <= state_limit(node) for v in [start, *path]):
                     v_init[i] = start
                 else:
                     stats["lif_kept_zero"] += 1
@@ -322,7 +323,7 @@ def cancel_startup(net: IntNetwork) -> dict:
             s_init = np.zeros(bias.shape, dtype=np.int64)
             for c in range(bias.size):
                 start, path = start_state(int(bias[c]), int(keep[c]), steps)
-                if all(abs(v) <= STATE_MAX for v in [start, *path]):
+                if all(abs(v) <= state_limit(node) for v in [start, *path]):
                     v_init[c], s_init[c] = start, -sum(path)
             node.v_init, node.S_init = v_init, s_init
             node.M_init = -int(node.vth_mean) * steps

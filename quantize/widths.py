@@ -23,6 +23,13 @@ bit-exactly, because a narrower number is still one of the IR's wider ones.
   does; the EGU's and EGRU's per-unit thresholds (state units, up to 23 bits) become a
   ``T``-bit mantissa times one power of two per layer, the smallest that fits every unit.
   The readout's trigger levels are user settings and keep their widths.
+* ``state_bits`` ``W`` (12..24): every neuron node's states saturate at ``±(2^(W−1) − 1)``
+  (the IR's ``state_bits`` field; the LIF current wraps at ``2^(W−1)``), the LIF's and
+  adLIF's ``vth`` is capped at ``(2^(W−1) − 1) >> 6`` (the scale lowered so it fits), biases
+  and thresholds in state units clip there, and the EGRU's state scale becomes
+  ``2^min(16, W−2)``. Only 24 is a Loihi 2 setting: a narrower state is the report's
+  what-if, which both interpreters run (Lava through
+  :mod:`eevact.deploy.narrow_lif` for the stock LIF).
 """
 from __future__ import annotations
 
@@ -30,7 +37,7 @@ import math
 from dataclasses import dataclass
 
 from eevact.errors import InputError
-from eevact.quantize.ir import DECAY_BITS, VTH_BITS, WEIGHT_BITS
+from eevact.quantize.ir import DECAY_BITS, STATE_BITS, STATE_BITS_MIN, VTH_BITS, WEIGHT_BITS
 
 #: The fewest bits each width may have (a sign and one magnitude bit for weights).
 WEIGHT_BITS_MIN = 2
@@ -55,10 +62,11 @@ class Widths:
     decay_bits: int = DECAY_BITS
     threshold_bits: int | None = None
     layer_weight_bits: tuple[tuple[str, int], ...] = ()
+    state_bits: int = STATE_BITS
 
     @classmethod
     def of(cls, *, weight_bits=WEIGHT_BITS, weight_percentile=100.0, decay_bits=DECAY_BITS,
-           threshold_bits=None, layer_weight_bits=None) -> "Widths":
+           threshold_bits=None, layer_weight_bits=None, state_bits=STATE_BITS) -> "Widths":
         """Checked widths; ``layer_weight_bits`` a mapping or pairs ``layer → bits``."""
         p = weight_percentile
         if isinstance(p, bool) or not isinstance(p, (int, float)) and not hasattr(p, "__float__") \
@@ -73,7 +81,8 @@ class Widths:
                             check_bits(threshold_bits, THRESHOLD_BITS_MIN, VTH_BITS, "threshold bits")),
             layer_weight_bits=tuple(sorted(
                 (str(k), check_bits(v, WEIGHT_BITS_MIN, WEIGHT_BITS, f"weight bits of layer {k}"))
-                for k, v in pairs.items())))
+                for k, v in pairs.items())),
+            state_bits=check_bits(state_bits, STATE_BITS_MIN, STATE_BITS, "state bits"))
 
     def weight_bits_of(self, layer: str) -> int:
         """The weight mantissa width of ``layer``."""
@@ -82,12 +91,13 @@ class Widths:
     def to_dict(self) -> dict:
         return {"weight_bits": self.weight_bits, "weight_percentile": self.weight_percentile,
                 "decay_bits": self.decay_bits, "threshold_bits": self.threshold_bits,
-                "layer_weight_bits": dict(self.layer_weight_bits)}
+                "layer_weight_bits": dict(self.layer_weight_bits), "state_bits": self.state_bits}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Widths":
         return cls.of(**{k: d[k] for k in ("weight_bits", "weight_percentile", "decay_bits",
-                                           "threshold_bits", "layer_weight_bits") if k in d})
+                                           "threshold_bits", "layer_weight_bits", "state_bits")
+                       if k in d})
 
     def label(self) -> str:
         """``"8 bits, P100"``, then what differs from the defaults: ``"8 bits, P100, decays 8"``,
@@ -97,6 +107,8 @@ class Widths:
             parts.append(f"decays {self.decay_bits}")
         if self.threshold_bits is not None:
             parts.append(f"thresholds {self.threshold_bits}")
+        if self.state_bits != STATE_BITS:
+            parts.append(f"states {self.state_bits}")
         parts += [f"{layer} {bits}" for layer, bits in self.layer_weight_bits]
         return ", ".join(parts)
 

@@ -180,8 +180,7 @@ class FakeQuantNet(nn.Module):
         if block.neuron_name != "adlif":
             states = rec["v"].to(x.dtype) / scale
             return _IntegerPLIF.apply(x, block.plif.alpha, block.plif.theta.to(x.dtype), rec["s"], states)
-        from eevact.sim.rules.adlif import (STATE_LIMIT, ADLIFConstants, ADLIFState,
-                                            membrane_before_clip)
+        from eevact.sim.rules.adlif import ADLIFConstants, ADLIFState, membrane_before_clip
 
         node = net.nodes[name]
         before = ADLIFState.initial(node, x.shape[1])
@@ -189,7 +188,7 @@ class FakeQuantNet(nn.Module):
         w_prev = torch.cat([before.w.unsqueeze(0), rec["w"][:-1]])
         a = trace[net.predecessors(name)[0]]["a"].to(torch.int64)
         consts = ADLIFConstants.of(node)
-        v_pre = membrane_before_clip(a, v_prev, w_prev, consts).clamp_(-STATE_LIMIT, STATE_LIMIT)
+        v_pre = membrane_before_clip(a, v_prev, w_prev, consts).clamp_(-consts.limit, consts.limit)
         unit = block.adlif
         alpha, beta, ka, kb = unit.clamped(x.dim())
         return _IntegerADLIF.apply(x, alpha, beta, ka, kb, unit.theta.to(x.dtype), rec["s"],

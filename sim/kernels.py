@@ -19,7 +19,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from eevact.quantize.ir import ACT_SHIFT, STATE_BITS
+from eevact.quantize.ir import ACT_SHIFT
 
 #: neurons per parallel task. Each neuron's time loop depends only on its own past, so the
 #: loops run neuron-parallel with time inside: one fork/join per chunk rather than one per
@@ -28,11 +28,12 @@ from eevact.quantize.ir import ACT_SHIFT, STATE_BITS
 BLOCK = 512
 
 _DRIVE = float(1 << ACT_SHIFT)                 # a << 6, as a float factor (exact)
-_V_LIMIT = float((1 << (STATE_BITS - 1)) - 1)  # ±(2²³ − 1)
+# Every kernel takes the node's state limit ``limit = 2^(state_bits − 1) − 1`` (2²³ − 1 at
+# Loihi 2's 24 bits, narrower for the report's what-if widths) as its last argument.
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def plif_chunk(a, bias, v, keep_v, vth, spikes):
+def plif_chunk(a, bias, v, keep_v, vth, spikes, limit):
     """In-range steps of a LIF with ``du = 4095`` (every PLIF), in place.
 
     ``a``: synaptic input ``(T, N)`` (float32, float64 or int64; integers, ``|a << 6| < 2²³``);
@@ -40,8 +41,9 @@ def plif_chunk(a, bias, v, keep_v, vth, spikes):
     float64, updated; ``keep_v = (4096 − dv) / 4096``; ``vth = vth << 6``; ``spikes``:
     ``(T, N)`` bool, written. Per step and neuron (all values exact integers in float64)::
 
-        v = clip(trunc(v · keep_v) + (a << 6) + bias, ±(2²³ − 1));  s = v > vth;  v = 0 where s
+        v = clip(trunc(v · keep_v) + (a << 6) + bias, ±limit);  s = v > vth;  v = 0 where s
     """
+    v_limit = float(limit)
     steps, n = a.shape
     for block in numba.prange((n + BLOCK - 1) // BLOCK):
         lo, hi = block * BLOCK, min(n, block * BLOCK + BLOCK)
@@ -50,7 +52,7 @@ def plif_chunk(a, bias, v, keep_v, vth, spikes):
             at, st = a[t, lo:hi], spikes[t, lo:hi]
             for i in range(vb.shape[0]):
                 x = np.trunc(vb[i] * keep_v) + at[i] * _DRIVE + bb[i]
-                x = min(max(x, -_V_LIMIT), _V_LIMIT)
+                x = min(max(x, -v_limit), v_limit)
                 fired = x > vth
                 st[i] = fired
                 vb[i] = 0.0 if fired else x
@@ -64,9 +66,6 @@ def plif_chunk(a, bias, v, keep_v, vth, spikes):
 # sim/rules/ are the readable form, and tests/test_kernels.py checks the two against each
 # other through saturation, resets and the tables' ends.
 
-_STATE_MAX = (1 << (STATE_BITS - 1)) - 1
-
-
 @numba.njit(cache=True, nogil=True, inline="always")
 def _mulshift(x, k, n):
     """``sign(x·k)·(|x·k| >> n)`` (rounds toward zero)."""
@@ -75,8 +74,8 @@ def _mulshift(x, k, n):
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _clip24(x):
-    return _STATE_MAX if x > _STATE_MAX else (-_STATE_MAX if x < -_STATE_MAX else x)
+def _clip(x, limit):
+    return limit if x > limit else (-limit if x < -limit else x)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -94,7 +93,7 @@ def _pwl(x, lo, shift, table):
 
 @numba.njit(parallel=True, cache=True, nogil=True)
 def adlif_chunk(a, v, w, keep_v, dv, keep_w, ka, kb, bias, vth, same_step, spikes, v_out, w_out,
-                record):
+                record, limit):
     """The ADLIF rule over ``a (T, N)`` (float32, float64 or int64; integers), in float64.
 
     ``v``, ``w``: ``(N,)`` float64 states (integers), updated in place. Per neuron ``(N,)``
@@ -110,6 +109,7 @@ def adlif_chunk(a, v, w, keep_v, dv, keep_w, ka, kb, bias, vth, same_step, spike
     zero; every sum stays below 2⁵³ (``|a << 6| < 2³⁸``).
     """
     steps, n = a.shape
+    v_limit = float(limit)
     for block in numba.prange((n + BLOCK - 1) // BLOCK):
         lo, hi = block * BLOCK, min(n, block * BLOCK + BLOCK)
         vb, wb, bb = v[lo:hi], w[lo:hi], bias[lo:hi]
@@ -119,11 +119,11 @@ def adlif_chunk(a, v, w, keep_v, dv, keep_w, ka, kb, bias, vth, same_step, spike
             for i in range(vb.shape[0]):
                 vi, wi = vb[i], wb[i]
                 vh = np.trunc(vi * kvb[i]) - np.trunc(wi * dvb[i]) + at[i] * _DRIVE + bb[i]
-                vh = min(max(vh, -_V_LIMIT), _V_LIMIT)
+                vh = min(max(vh, -v_limit), v_limit)
                 fired = vh > vth
                 coupling = vh if same_step else vi
                 wn = np.trunc(wi * kwb[i]) + np.trunc(coupling * kab[i]) + (kbb[i] if fired else 0.0)
-                wb[i] = min(max(wn, -_V_LIMIT), _V_LIMIT)
+                wb[i] = min(max(wn, -v_limit), v_limit)
                 vb[i] = 0.0 if fired else vh
                 st[i] = fired
             if record:
@@ -132,7 +132,7 @@ def adlif_chunk(a, v, w, keep_v, dv, keep_w, ka, kb, bias, vth, same_step, spike
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def egu_chunk(g, z, vth, c, e, c_out, e_out):
+def egu_chunk(g, z, vth, c, e, c_out, e_out, limit):
     """The EGU state recursion over precomputed gates ``g`` and candidates ``z`` ``(T, N)``
     int64: ``c = clip(((g·c + (4096 − g)·z + 2048) >> 12) − e)``, ``e = c where c ≥ vth``;
     ``c``, ``e`` ``(N,)`` updated in place, every step written to ``c_out``, ``e_out``."""
@@ -141,7 +141,7 @@ def egu_chunk(g, z, vth, c, e, c_out, e_out):
         lo, hi = block * BLOCK, min(n, block * BLOCK + BLOCK)
         for t in range(steps):
             for i in range(lo, hi):
-                ci = _clip24(((g[t, i] * c[i] + (4096 - g[t, i]) * z[t, i] + 2048) >> 12) - e[i])
+                ci = _clip(((g[t, i] * c[i] + (4096 - g[t, i]) * z[t, i] + 2048) >> 12) - e[i], limit)
                 ei = ci if ci >= vth[i] else 0
                 c[i] = ci
                 e[i] = ei
@@ -152,7 +152,7 @@ def egu_chunk(g, z, vth, c, e, c_out, e_out):
 # serial: one step of a fusion layer is a few thousand units, less work than a fork/join
 @numba.njit(cache=True, nogil=True)
 def egru_cell(x_u, x_r, x_z, h_z, bias_hz, vth, gate_lo, gate_shift, gate_table, tanh_lo,
-              tanh_shift, tanh_table, c, c_out, e_out):
+              tanh_shift, tanh_table, c, c_out, e_out, limit):
     """One EGRU step for ``N`` units (int64): ``x_u``, ``x_r`` the gate pre-activations
     (input, recurrent and bias summed), ``x_z`` the candidate's input part plus its bias,
     ``h_z`` its recurrent part; ``c`` updated in place; ``c_out``, ``e_out`` written."""
@@ -161,7 +161,7 @@ def egru_cell(x_u, x_r, x_z, h_z, bias_hz, vth, gate_lo, gate_shift, gate_table,
         g_r = _pwl(x_r[i], gate_lo, gate_shift, gate_table)
         z = _pwl(x_z[i] + ((g_r * (h_z[i] + bias_hz[i]) + 2048) >> 12), tanh_lo, tanh_shift,
                  tanh_table)
-        c_hat = _clip24((g_u * c[i] + (4096 - g_u) * z + 2048) >> 12)
+        c_hat = _clip((g_u * c[i] + (4096 - g_u) * z + 2048) >> 12, limit)
         if c_hat >= vth[i]:
             e_out[i] = c_hat
             c[i] = c_hat - vth[i]
@@ -264,7 +264,7 @@ def scatter_dense(x, wt, out):
 # serial: a readout is a few classes per recording, far less work than a fork/join
 @numba.njit(cache=True, nogil=True)
 def readout_chunk(a, keep, bias, vth_early, vth_mean, early_on, mean_on, v, S, M,
-                  v_out, S_out, early, mean):
+                  v_out, S_out, early, mean, limit):
     """The LIReadout rule (:func:`eevact.sim.reference.li_readout_step`) over ``a (T, B, n)``
     int64: ``v``, ``S``, ``M`` ``(B, n)`` int64 updated in place, ``keep = 4096 − dv`` and
     ``bias`` ``(n,)`` int64, ``vth_early`` = ``vth_early << 6``; writes the states after each
@@ -273,7 +273,7 @@ def readout_chunk(a, keep, bias, vth_early, vth_mean, early_on, mean_on, v, S, M
     for t in range(steps):
         for b in range(batch):
             for k in range(n):
-                vk = _clip24(_mulshift(v[b, k], keep[k], 12) + (a[t, b, k] << 6) + bias[k])
+                vk = _clip(_mulshift(v[b, k], keep[k], 12) + (a[t, b, k] << 6) + bias[k], limit)
                 v[b, k] = vk
                 S[b, k] += vk
                 M[b, k] += vth_mean

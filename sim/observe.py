@@ -8,7 +8,8 @@ recomputes, from the node's rule and the recorded values of the step before, the
 met a clip or a wrap, because a trace holds states *after* their resets (a membrane that hit
 its limit and fired is 0 in the trace).
 
-Per node (``limit`` = 2²³ − 1, the 24-bit state range; ``steps`` = valid steps × units):
+Per node (``limit`` = 2^(state_bits − 1) − 1, 2²³ − 1 for Loihi 2's 24-bit states; the LIF's
+current wraps at 2^(state_bits − 1); ``steps`` = valid steps × units):
 
 ========== ================ ================================================================
 node       count            what it counts (steps × units where …)
@@ -41,7 +42,8 @@ import torch.nn.functional as F
 
 from eevact.early.synops import conv_fanout, dense_fanout
 from eevact.quantize.ir import (ACT_SHIFT, ADLIF, DECAY_SHIFT, EGRU, EGU, GATE_ONE, GATE_SHIFT,
-                                KA_SHIFT, STATE_MAX, Conv, Dense, LIF, LIReadout)
+                                KA_SHIFT, Conv, Dense, LIF, LIReadout,
+                                state_limit)
 from eevact.sim import reference as R
 from eevact.sim.rules import adlif as adlif_rule, egru as egru_rule, egu as egu_rule  # noqa: F401 (registers)
 
@@ -158,61 +160,63 @@ class Observer:
         # each recomputation only where its bound (|decay(x)| ≤ |x|) allows a count
         counts.setdefault("u_wraps", 0)
         counts.setdefault("v_saturations", 0)
-        if _peak(u_prev, a) * (1 << ACT_SHIFT) >= R.MAX_UV:
+        if _peak(u_prev, a) * (1 << ACT_SHIFT) >= c.max_uv:
             current = R.decay(u_prev, c.keep_u) + (a << ACT_SHIFT)
-            self._count(counts, "u_wraps", (current > R.MAX_UV) | (current <= -R.MAX_UV), valid)
-        if _peak(v_prev, rec["u"], c.bias) > R.V_LIMIT:
+            self._count(counts, "u_wraps", (current > c.max_uv) | (current <= -c.max_uv), valid)
+        if _peak(v_prev, rec["u"], c.bias) > c.v_limit:
             self._count(counts, "v_saturations",
-                        (R.decay(v_prev, c.keep_v) + rec["u"] + c.bias).abs() > R.V_LIMIT, valid)
+                        (R.decay(v_prev, c.keep_v) + rec["u"] + c.bias).abs() > c.v_limit, valid)
         return R.LIFState(rec["u"][-1].clone(), rec["v"][-1].clone())
 
     def _adlif(self, name, node, a, rec, before, valid, counts):
         c = self._consts.setdefault(name, adlif_rule.ADLIFConstants.of(node))
-        ms = adlif_rule.mulshift
+        ms, limit = adlif_rule.mulshift, c.limit
         v_prev, w_prev = _previous(rec["v"], before.v), _previous(rec["w"], before.w)
         counts.setdefault("v_saturations", 0)
         counts.setdefault("w_saturations", 0)
         # |mulshift(x, k, n)| ≤ |x|·|k|/2ⁿ ≤ |x| for every k here (|ka| < 2¹⁵, dv ≤ 4096)
         peak_v, peak_w = _peak(v_prev), _peak(w_prev)
-        if peak_v + peak_w + _peak(a) * (1 << ACT_SHIFT) + _peak(c.bias) > STATE_MAX:
+        if peak_v + peak_w + _peak(a) * (1 << ACT_SHIFT) + _peak(c.bias) > limit:
             v_hat = adlif_rule.membrane_before_clip(a, v_prev, w_prev, c)
-            self._count(counts, "v_saturations", v_hat.abs() > STATE_MAX, valid)
-            coupling = v_hat.clamp(-STATE_MAX, STATE_MAX) if c.same_step else v_prev
+            self._count(counts, "v_saturations", v_hat.abs() > limit, valid)
+            coupling = v_hat.clamp(-limit, limit) if c.same_step else v_prev
         else:
             coupling = None
-        if peak_w + min(max(peak_v, _peak(rec["v"])) if c.same_step else peak_v, STATE_MAX) \
-                + _peak(c.kb) > STATE_MAX:
+        if peak_w + min(max(peak_v, _peak(rec["v"])) if c.same_step else peak_v, limit) \
+                + _peak(c.kb) > limit:
             if coupling is None:
                 coupling = (v_prev if not c.same_step else
                             adlif_rule.membrane_before_clip(a, v_prev, w_prev, c)
-                            .clamp(-STATE_MAX, STATE_MAX))
+                            .clamp(-limit, limit))
             w_new = (ms(w_prev, c.keep_w, DECAY_SHIFT) + ms(coupling, c.ka, KA_SHIFT)
                      + c.kb * rec["s"])
-            self._count(counts, "w_saturations", w_new.abs() > STATE_MAX, valid)
+            self._count(counts, "w_saturations", w_new.abs() > limit, valid)
         return adlif_rule.ADLIFState(rec["v"][-1].clone(), rec["w"][-1].clone())
 
     def _egu(self, name, node, a, rec, before, valid, counts):
         k = self._consts.setdefault(name, egu_rule.EGUConstants.of(node))
+        limit = k.limit
         c_prev, e_prev = _previous(rec["c"], before[0]), _previous(rec["e"], before[1])
         counts.setdefault("c_saturations", 0)
         g, z = egu_rule.gate_and_candidate(a, k)
         # a convex blend of c and z, rounded, minus e: |blend| ≤ max(|c|, |z|) + 1 + |e|
-        if max(_peak(c_prev), _peak(z)) + 1 + _peak(e_prev) > STATE_MAX:
+        if max(_peak(c_prev), _peak(z)) + 1 + _peak(e_prev) > limit:
             blend = ((g * c_prev + (GATE_ONE - g) * z + egu_rule.HALF) >> GATE_SHIFT) - e_prev
-            self._count(counts, "c_saturations", blend.abs() > STATE_MAX, valid)
+            self._count(counts, "c_saturations", blend.abs() > limit, valid)
         return rec["c"][-1].clone(), rec["e"][-1].clone()
 
     def _egru(self, name, node, a, rec, before, valid, counts):
+        limit = state_limit(node)
         c_hat = torch.where(rec["e"] != 0, rec["e"], rec["c"])
-        self._count(counts, "c_saturations", c_hat.abs() >= STATE_MAX, valid)
+        self._count(counts, "c_saturations", c_hat.abs() >= limit, valid)
         return rec["c"][-1].clone(), rec["e"][-1].clone()
 
     def _readout(self, name, node, a, rec, before, valid, counts):
         c = self._consts.setdefault(name, R.ReadoutConstants.of(node))
         v_prev = _previous(rec["v"], before.v)
         counts.setdefault("v_saturations", 0)
-        if _peak(v_prev, c.bias) + _peak(a) * (1 << ACT_SHIFT) > R.V_LIMIT:
+        if _peak(v_prev, c.bias) + _peak(a) * (1 << ACT_SHIFT) > c.v_limit:
             self._count(counts, "v_saturations",
-                        (R.decay(v_prev, c.keep) + (a << ACT_SHIFT) + c.bias).abs() > R.V_LIMIT,
+                        (R.decay(v_prev, c.keep) + (a << ACT_SHIFT) + c.bias).abs() > c.v_limit,
                         valid)
         return R.ReadoutState(rec["v"][-1].clone(), rec["S"][-1].clone(), before.M)

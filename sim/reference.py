@@ -44,7 +44,7 @@ import torch.nn.functional as F
 from eevact.errors import InputError
 from eevact.quantize.ir import (
     ACT_SHIFT, DECAY_SHIFT, STATE_BITS, VTH_SHIFT, Concat, Conv, Dense, Flatten, Input,
-    IntNetwork, LIF, LIReadout,
+    IntNetwork, LIF, LIReadout, state_limit,
 )
 
 #: 2**23: Lava's ``max_uv_val`` of the 24-bit states (``uv_bitwidth = 24``).
@@ -134,19 +134,24 @@ class LIFConstants:
     ``keep_u = 4096 − (du + 1)`` (Lava's ``ds_offset = 1``), ``keep_v = 4096 − dv``
     (``dm_offset = 0``), ``bias`` = ``bias_mant << bias_exp`` (int64 tensor broadcastable
     to ``(B, *shape)``; 13-bit mantissa, 3-bit exponent → at most 20 bits), ``vth`` =
-    ``vth << 6`` (17-bit → 23-bit).
+    ``vth << 6`` (17-bit → 23-bit); ``max_uv = 2^(state_bits − 1)`` (Lava's ``max_uv_val``,
+    2²³ at 24 bits) and ``v_limit = max_uv − 1``: where the current wraps and the voltage
+    saturates.
     """
     keep_u: int
     keep_v: int
     bias: torch.Tensor
     vth: int
+    max_uv: int = MAX_UV
+    v_limit: int = V_LIMIT
 
     @classmethod
     def of(cls, p: LIF) -> "LIFConstants":
         bias = _as_long(p.bias_mant) << int(p.bias_exp)
+        max_uv = 1 << (int(p.state_bits) - 1)
         return cls(keep_u=DECAY_UNITY - (int(p.du) + 1), keep_v=DECAY_UNITY - int(p.dv),
                    bias=_per_neuron(bias, tuple(p.shape), "LIF bias_mant"),
-                   vth=int(p.vth) << VTH_SHIFT)
+                   vth=int(p.vth) << VTH_SHIFT, max_uv=max_uv, v_limit=max_uv - 1)
 
 
 def _per_neuron(values: torch.Tensor, shape: tuple[int, ...], what: str) -> torch.Tensor:
@@ -184,8 +189,9 @@ def lif_step(a: torch.Tensor, state: LIFState, p: LIF,
         wrapped_curr = np.where(wrapped_curr <= -self.max_uv_val,
                                 decayed_curr + 2 * self.max_uv_val, wrapped_curr)
 
-    ``in_range=True`` states that the caller has proved ``|a << 6| < 2²³`` and
-    ``|c| < 2²³`` for every neuron (:func:`run_reference` does, per chunk, from ``max|a|``
+    (``2²³`` is ``max_uv = 2^(state_bits − 1)``, ``2²³ − 1`` the ``v_limit``: a node's
+    ``state_bits``.) ``in_range=True`` states that the caller has proved ``|a << 6| < 2²³``
+    and ``|c| < 2²³`` for every neuron (:func:`run_reference` does, per chunk, from ``max|a|``
     and ``max|u|``). Then every wrap above is the identity (before the clip
     ``|v'| < 2²³ + 2²³ + 2²⁰``, far inside int32) and the step skips them.
 
@@ -196,13 +202,13 @@ def lif_step(a: torch.Tensor, state: LIFState, p: LIF,
         u = a << ACT_SHIFT
         if c.keep_u:
             u += decay(state.u, c.keep_u)
-        v = (decay(state.v, c.keep_v) + u).add_(c.bias).clamp_(-V_LIMIT, V_LIMIT)
+        v = (decay(state.v, c.keep_v) + u).add_(c.bias).clamp_(-c.v_limit, c.v_limit)
     else:
         # np.left_shift(activation_in, 6) and `decayed_curr += activation_in` run in int32
         cur = wrap_int32(decay(state.u, c.keep_u) + wrap_int32(a << ACT_SHIFT))
-        u = torch.where(cur > MAX_UV, cur - 2 * MAX_UV, cur)
-        u = torch.where(u <= -MAX_UV, cur + 2 * MAX_UV, u)
-        v = wrap_int32(decay(state.v, c.keep_v) + u + c.bias).clamp_(-V_LIMIT, V_LIMIT)
+        u = torch.where(cur > c.max_uv, cur - 2 * c.max_uv, cur)
+        u = torch.where(u <= -c.max_uv, cur + 2 * c.max_uv, u)
+        v = wrap_int32(decay(state.v, c.keep_v) + u + c.bias).clamp_(-c.v_limit, c.v_limit)
     s = v > c.vth
     v = v.masked_fill_(s, 0)
     return s.to(torch.int64), LIFState(u, v)
@@ -246,6 +252,7 @@ class ReadoutConstants:
     vth_mean: int
     early_on: bool = True
     mean_on: bool = True
+    v_limit: int = V_LIMIT
 
     @classmethod
     def of(cls, p: LIReadout) -> "ReadoutConstants":
@@ -255,7 +262,7 @@ class ReadoutConstants:
             raise InputError(f"LIReadout dv/bias have {keep.numel()}/{bias.numel()} entries, "
                              f"expected n_classes = {n}")
         return cls(keep, bias, int(p.vth_early) << VTH_SHIFT, int(p.vth_mean),
-                   bool(p.early_on), bool(p.mean_on))
+                   bool(p.early_on), bool(p.mean_on), state_limit(p))
 
 
 def li_readout_step(a: torch.Tensor, state: ReadoutState, p: LIReadout,
@@ -275,7 +282,7 @@ def li_readout_step(a: torch.Tensor, state: ReadoutState, p: LIReadout,
     Returns ``early`` and ``mean`` as int64 0/1 and the new state.
     """
     c = ReadoutConstants.of(p) if consts is None else consts
-    v = (decay(state.v, c.keep) + (a << ACT_SHIFT) + c.bias).clamp_(-V_LIMIT, V_LIMIT)
+    v = (decay(state.v, c.keep) + (a << ACT_SHIFT) + c.bias).clamp_(-c.v_limit, c.v_limit)
     S = state.S + v
     M = state.M + c.vth_mean
     early = (v > c.vth_early) if c.early_on else torch.zeros_like(v, dtype=torch.bool)
@@ -871,7 +878,7 @@ def _lif_prepare(program: "_Program", name: str, node: LIF) -> LIFConstants:
             x_max = x_max if op.graded else 1  # binary Dense sees s != 0
         if x_max is not None and (isinstance(op, _ConvOp) or op.exp == 0):
             program.a_bound[name] = op.row_l1 * x_max
-            if consts.keep_u == 0 and (program.a_bound[name] << ACT_SHIFT) < MAX_UV \
+            if consts.keep_u == 0 and (program.a_bound[name] << ACT_SHIFT) < consts.max_uv \
                     and program.consumers[pred] == 1:
                 # the LIF always takes the float64 path: its synapse may hand over floats
                 program.float_out.add(pred)
@@ -905,7 +912,7 @@ def _readout_run(program, name, node, a, state, consts, record, recurrent):
     v_out, S_out, early, mean = (torch.empty_like(a) for _ in range(4))
     readout_chunk(a.numpy(), c.keep.contiguous().numpy(), c.bias.contiguous().numpy(),
                   c.vth_early, c.vth_mean, c.early_on, c.mean_on, v.numpy(), S.numpy(),
-                  M.numpy(), v_out.numpy(), S_out.numpy(), early.numpy(), mean.numpy())
+                  M.numpy(), v_out.numpy(), S_out.numpy(), early.numpy(), mean.numpy(), c.v_limit)
     return v_out, {"v": v_out, "S": S_out, "early": early, "mean": mean}, ReadoutState(v, S, M)
 
 
@@ -941,7 +948,8 @@ def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants
         bias = torch.broadcast_to(c.bias, v.shape).to(torch.float64).contiguous()
         v = v.contiguous()
         plif_chunk(a.contiguous().reshape(n, -1).numpy(), bias.reshape(-1).numpy(),
-                   v.reshape(-1).numpy(), keep_v, float(c.vth), spikes.reshape(n, -1).numpy())
+                   v.reshape(-1).numpy(), keep_v, float(c.vth), spikes.reshape(n, -1).numpy(),
+                   c.v_limit)
         u_last = a[-1].to(torch.int64) << ACT_SHIFT
         return spikes, LIFState(u_last, v.to(torch.int64))
     drive = a.to(torch.float64).mul_(1 << ACT_SHIFT)            # a << 6, exact (< 2²³)
@@ -952,7 +960,7 @@ def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants
     for t in range(n):
         u.mul_(keep_u).trunc_().add_(drive[t])
         v.mul_(keep_v).trunc_().add_(u).add_(bias)
-        v.clamp_(-V_LIMIT, V_LIMIT)
+        v.clamp_(-c.v_limit, c.v_limit)
         torch.gt(v, c.vth, out=spikes[t])
         v.masked_fill_(spikes[t], 0.0)
     return spikes, LIFState(u.to(torch.int64), v.to(torch.int64))
@@ -967,13 +975,13 @@ def _chunk_provably_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants,
     ``|u_t| ≤ |u_0| + t·A`` (``≤ A`` when ``keep_u = 0``, ``du = 4095``): the chunk is in
     range when that bound at ``t = n`` is below 2²³. ``a_bound``: a static bound on
     ``max|a|`` (from the synapse's weights and input range), tried before a pass over ``a``."""
-    if a_bound is not None and (a_bound << ACT_SHIFT) < MAX_UV and c.keep_u == 0:
+    if a_bound is not None and (a_bound << ACT_SHIFT) < c.max_uv and c.keep_u == 0:
         return True
     A = int(a.abs().max()) << ACT_SHIFT if a.numel() else 0
     if c.keep_u == 0:
-        return A < MAX_UV
+        return A < c.max_uv
     u0 = int(state.u.abs().max()) if state.u.numel() else 0
-    return u0 + a.shape[0] * A < MAX_UV
+    return u0 + a.shape[0] * A < c.max_uv
 
 
 def _concat_batches(parts: list[ReferenceResult]) -> ReferenceResult:

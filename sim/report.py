@@ -51,7 +51,7 @@ from eevact.quantize.widths import Widths
 REPORT_FORMAT = "eevact-report/2"
 PARTIAL_DIR = ".report-partial"
 #: The sweeps of widths, in report order (``layers`` is the per-layer sensitivity).
-WIDTH_SWEEPS = ("weights", "decays", "thresholds")
+WIDTH_SWEEPS = ("weights", "decays", "thresholds", "states")
 OBSERVE_CHOICES = ("baseline", "all", "none")
 #: What one integer row keeps of each layer's :class:`~eevact.quantize.convert.LayerReport`.
 LAYER_FIELDS = ("scale", "weight_mantissa_max", "weights_total", "weights_clipped",
@@ -69,12 +69,13 @@ class Grid:
     percentiles: tuple[float, ...] = (100.0, 99.9)
     decay_bits: tuple[int, ...] = (12, 10, 8, 6)
     threshold_bits: tuple[int, ...] = (12, 10, 8, 6)
+    state_bits: tuple[int, ...] = (20, 16)
     layer_bits: int | None = 4
 
     def check(self) -> "Grid":
         """Every value checked by :meth:`Widths.of` (InputError naming it), each axis without
         repeats, at least one weight width and percentile."""
-        for axis in ("weight_bits", "percentiles", "decay_bits", "threshold_bits"):
+        for axis in ("weight_bits", "percentiles", "decay_bits", "threshold_bits", "state_bits"):
             values = getattr(self, axis)
             if len(set(values)) != len(values):
                 raise InputError(f"the grid lists a value twice: {axis.replace('_', ' ')} "
@@ -89,6 +90,8 @@ class Grid:
             Widths.of(decay_bits=d)
         for t in self.threshold_bits:
             Widths.of(threshold_bits=t)
+        for w in self.state_bits:
+            Widths.of(state_bits=w)
         if self.layer_bits is not None:
             Widths.of(weight_bits=self.layer_bits)
         return self
@@ -96,6 +99,7 @@ class Grid:
     def to_dict(self) -> dict:
         return {"weight_bits": list(self.weight_bits), "percentiles": list(self.percentiles),
                 "decay_bits": list(self.decay_bits), "threshold_bits": list(self.threshold_bits),
+                "state_bits": list(self.state_bits),
                 "layer_bits": self.layer_bits}
 
 
@@ -119,6 +123,8 @@ def grid_points(grid: Grid, layers: list[str]) -> list[tuple[Widths, list[str]]]
         add(Widths.of(decay_bits=d), "decays")
     for t in grid.threshold_bits:
         add(Widths.of(threshold_bits=t), "thresholds")
+    for w in grid.state_bits:
+        add(Widths.of(state_bits=w), "states")
     if grid.layer_bits is not None:
         for layer in layers:
             add(Widths.of(layer_weight_bits={layer: grid.layer_bits}), "layers")
@@ -388,8 +394,9 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
             float_scores = torch.load(scores_path, weights_only=True)
         bar.update()
 
-        keys = [{"widths": w.to_dict(), "observe": observe == "all" or s[0] == "baseline"}
-                for w, s in points]
+        # the baseline, and every narrower state (what that sweep is about), are observed
+        keys = [{"widths": w.to_dict(), "observe": observe != "none" and (
+                    observe == "all" or s[0] == "baseline" or "states" in s)} for w, s in points]
         tasks = [(None, None) for _ in points]
         for path, widths in tuned:
             points.append((widths, ["after"]))
@@ -442,7 +449,8 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
 
     float_top1 = float_row["top1_at_reference"]
     key = reference_key(float_row)
-    axes = {"weights": "weight_bits", "decays": "decay_bits", "thresholds": "threshold_bits"}
+    axes = {"weights": "weight_bits", "decays": "decay_bits", "thresholds": "threshold_bits",
+            "states": "state_bits"}
     result = {
         "format": REPORT_FORMAT,
         "created_by": f"eevact {__version__} report",

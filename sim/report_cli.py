@@ -22,12 +22,14 @@ DEFAULT_WEIGHT_BITS = "8,7,6,5,4,3,2"
 DEFAULT_PERCENTILES = "100,99.9"
 DEFAULT_DECAY_BITS = "12,10,8,6"
 DEFAULT_THRESHOLD_BITS = "12,10,8,6"
+DEFAULT_STATE_BITS = "20,16"
 DEFAULT_LAYER_BITS = "4"
 #: The ranges of eevact.quantize.widths, spelled out so that the parser imports no numpy or
 #: torch (tests/test_report.py checks that they agree).
 WEIGHT_BITS_RANGE = (2, 8)
 DECAY_BITS_RANGE = (2, 12)
 THRESHOLD_BITS_RANGE = (2, 17)
+STATE_BITS_RANGE = (12, 24)
 OBSERVE_CHOICES = ("baseline", "all", "none")
 
 DESCRIPTION = (
@@ -35,10 +37,10 @@ DESCRIPTION = (
     "the float model (MODEL, a model.pt) and, at every point of the grid, the bit-exact "
     "integer reference of the model quantized in memory at that point's widths (exactly as "
     "export-lava with the same flags), on the test split, every recording from its start. "
-    "The grid is four sweeps around Loihi 2's widths (8-bit weights at percentile 100, "
+    "The grid is five sweeps around Loihi 2's widths (8-bit weights at percentile 100, "
     "12-bit decays, 17-bit thresholds, 24-bit states), each varying one thing: weight bits x "
-    "percentiles, decay bits, threshold mantissa bits, and one layer at a time at "
-    "--layer-bits. Writes OUT/report.json (every row: Top-1/3/5 at 0.3/0.6/1.0/1.5/2.0 s and "
+    "percentiles, decay bits, threshold mantissa bits, state bits, and one layer at a time "
+    "at --layer-bits. Writes OUT/report.json (every row: Top-1/3/5 at 0.3/0.6/1.0/1.5/2.0 s and "
     "at the end, agreement with the float model over all (recording, step) pairs, weights "
     "clipped, weight errors, warnings, SynOps; what was observed inside the network: "
     "saturations, wraps, spike rates, SynOps per layer float vs integer), OUT/report.md and a "
@@ -77,6 +79,11 @@ def register(subparsers) -> None:
                         f"so it fits), EGU/EGRU thresholds as T-bit mantissas with a shared "
                         f"exponent, each T {THRESHOLD_BITS_RANGE[0]}..{THRESHOLD_BITS_RANGE[1]} "
                         f"(default {DEFAULT_THRESHOLD_BITS}; 'none' skips it)")
+    p.add_argument("--state-bits", default=DEFAULT_STATE_BITS, metavar="W[,W...]",
+                   help=f"state sweep: every neuron's states saturate at ±(2^(W-1)-1) (the LIF "
+                        f"current wraps there), each W {STATE_BITS_RANGE[0]}..{STATE_BITS_RANGE[1]}; "
+                        f"24 is Loihi 2's (the baseline), narrower ones are what-ifs; these rows "
+                        f"are always observed (default {DEFAULT_STATE_BITS}; 'none' skips it)")
     p.add_argument("--layer-bits", default=DEFAULT_LAYER_BITS, metavar="B",
                    help=f"per-layer sensitivity: each layer alone at B-bit weights, the rest "
                         f"at 8 (default {DEFAULT_LAYER_BITS}; 'none' skips it)")
@@ -168,6 +175,7 @@ def report(args: argparse.Namespace) -> int:
                 decay_bits=parse_bits(args.decay_bits, "--decay-bits", DECAY_BITS_RANGE),
                 threshold_bits=parse_bits(args.threshold_bits, "--threshold-bits",
                                           THRESHOLD_BITS_RANGE),
+                state_bits=parse_bits(args.state_bits, "--state-bits", STATE_BITS_RANGE),
                 layer_bits=layer_bits[0] if layer_bits else None)
     result = run_report(args.model, args.data, args.out, grid=grid, readout=args.readout,
                         batch_size=args.batch_size, data_format=args.format,

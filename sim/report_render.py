@@ -29,8 +29,9 @@ PLOTS = (VS_QUANT_PNG, LAYERS_PNG, OVER_TIME_PNG, SYNOPS_PNG, FINETUNE_PNG)
 OUTPUTS = (REPORT_JSON, REPORT_MD, REPORT_HTML, *PLOTS)
 
 SWEEP_TITLES = {"weights": "Weight mantissa bits", "decays": "Decay bits",
-                "thresholds": "Threshold mantissa bits"}
-AXIS_OF = {"weights": "weight_bits", "decays": "decay_bits", "thresholds": "threshold_bits"}
+                "thresholds": "Threshold mantissa bits", "states": "State bits"}
+AXIS_OF = {"weights": "weight_bits", "decays": "decay_bits", "thresholds": "threshold_bits",
+           "states": "state_bits"}
 #: A threshold width of None is each unit's own: 17 bits for the LIF's and adLIF's vth.
 UNIT_THRESHOLD_BITS = 17
 
@@ -127,7 +128,7 @@ def blocks(result: dict) -> list[tuple]:
                      "the float model's class, aligned by its pipeline latency. Clipped: weights "
                      "clipped to their mantissa; err. mean: the mean over layers of each "
                      "layer's mean |dequantized − float| weight over its largest |weight|."))
-    for sweep in ("weights", "decays", "thresholds"):
+    for sweep in ("weights", "decays", "thresholds", "states"):
         rows = _sweep_rows(result, sweep)
         if len(rows) <= 1:
             continue
@@ -303,7 +304,7 @@ def _png(fig) -> bytes:
 def plot_accuracy_vs_quantization(result: dict) -> bytes:
     """Top-1 at the reference time against each sweep's width (one panel per sweep; the
     weights panel has a line per percentile), the float model dashed."""
-    sweeps = [s for s in ("weights", "decays", "thresholds") if len(_sweep_rows(result, s)) > 1]
+    sweeps = [s for s in ("weights", "decays", "thresholds", "states") if len(_sweep_rows(result, s)) > 1]
     fig = _figure(4.0 * max(1, len(sweeps)), 3.6)
     axes = fig.subplots(1, max(1, len(sweeps)), squeeze=False)[0]
     flt = 100 * _float_row(result)["top1_at_reference"]

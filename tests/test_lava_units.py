@@ -198,14 +198,15 @@ def test_our_process_models_check_their_vars_against_the_ir_ranges():
 
     ok = SimpleNamespace(dv=np.array([4095]), dw=np.array([0]), ka=np.array([-2048, 2047]),
                          kb=np.array([0]), bias=np.array([2 ** 23 - 1]), vth=np.array([131071]),
-                         same_step=np.array([1]))
+                         same_step=np.array([1]), state_bits=np.array([24]))
     check_parameters(ok, ADLIF)
-    for key, bad in (("ka", 2048), ("dv", 4096), ("vth", 131072), ("same_step", 2), ("bias", 2 ** 23)):
+    for key, bad in (("ka", 2048), ("dv", 4096), ("vth", 131072), ("same_step", 2), ("bias", 2 ** 23),
+                     ("state_bits", 25), ("state_bits", 11)):
         model = SimpleNamespace(**{**vars(ok), key: np.array([bad])})
         with pytest.raises(ValueError, match=f"ADLIF {key} outside"):
             check_parameters(model, ADLIF)
     egu = SimpleNamespace(gate_lo=np.array([0]), gate_shift=np.array([3]),
                           gate_table=np.array([0, 4097]), bias_u=np.array([0]), bias_z=np.array([0]),
-                          vth=np.array([0]), event_shift=np.array([0]))
+                          vth=np.array([0]), event_shift=np.array([0]), state_bits=np.array([24]))
     with pytest.raises(ValueError, match=r"EGU gate_table outside \[0, 4096\]"):
         check_parameters(egu, EGU)

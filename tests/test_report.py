@@ -68,11 +68,13 @@ def test_weight_bits_outside_2_to_8_is_input_error(bits):
 
 def test_cli_constants_agree_with_the_quantizer():
     from eevact.quantize import widths
+    from eevact.quantize import ir
     from eevact.quantize.ir import DECAY_BITS, VTH_BITS
     from eevact.sim import report, report_cli
     assert report_cli.WEIGHT_BITS_RANGE == (WEIGHT_BITS_MIN, WEIGHT_BITS) == (2, 8)
     assert report_cli.DECAY_BITS_RANGE == (widths.DECAY_BITS_MIN, DECAY_BITS)
     assert report_cli.THRESHOLD_BITS_RANGE == (widths.THRESHOLD_BITS_MIN, VTH_BITS)
+    assert report_cli.STATE_BITS_RANGE == (ir.STATE_BITS_MIN, ir.STATE_BITS)
     assert report_cli.OBSERVE_CHOICES == report.OBSERVE_CHOICES
 
 
@@ -85,13 +87,14 @@ def test_report_help_explains_every_flag_and_imports_no_torch():
                          text=True, timeout=60)
     assert run.returncode == 0
     for flag in ("MODEL", "--data", "--out", "--format", "--weight-bits", "--percentiles",
-                 "--decay-bits", "--threshold-bits", "--layer-bits", "--observe", "--jobs",
+                 "--decay-bits", "--threshold-bits", "--state-bits", "--layer-bits", "--observe",
+                 "--jobs",
                  "--fresh", "--readout", "--batch-size"):
         assert flag in run.stdout, flag
 
 
 GRID = ["--weight-bits", "8,4", "--percentiles", "100,99", "--decay-bits", "6",
-        "--threshold-bits", "6", "--layer-bits", "2"]
+        "--threshold-bits", "6", "--state-bits", "14", "--layer-bits", "2"]
 LAYERS = ["common", "ventral.0", "ventral.1", "ventral.2", "ventral.3", "dorsal.0", "dorsal.1",
           "dorsal.2", "dorsal.3", "fusion", "readout"]
 
@@ -114,17 +117,20 @@ def test_report_writes_every_output(setup):
     labels = [r["label"] for r in report["rows"]]
     assert labels == ["float", "8 bits, P100", "8 bits, P99", "4 bits, P100", "4 bits, P99",
                       "8 bits, P100, decays 6", "8 bits, P100, thresholds 6",
+                      "8 bits, P100, states 14",
                       *[f"8 bits, P100, {layer} 2" for layer in LAYERS]]
-    assert report["rows"][1]["sweeps"] == ["baseline", "weights", "decays", "thresholds", "layers"]
+    assert report["rows"][1]["sweeps"] == ["baseline", "weights", "decays", "thresholds",
+                                           "states", "layers"]
     assert report["grid"] == {"weight_bits": [8, 4], "percentiles": [100.0, 99.0],
-                              "decay_bits": [6], "threshold_bits": [6], "layer_bits": 2}
+                              "decay_bits": [6], "threshold_bits": [6], "state_bits": [14],
+                              "layer_bits": 2}
     assert report["layers"] == LAYERS
     assert list(root.joinpath("rep").glob(".*.tmp")) == []
     assert not (root / "rep" / ".report-partial").exists()      # removed once complete
     md = (root / "rep" / "report.md").read_text()
     tables = [line for line in md.splitlines() if line.startswith("| ")]
     # three sweeps (header, float, baseline, each other row), the layer table, the observed one
-    assert len([t for t in tables if t.startswith("| row |")]) == 3
+    assert len([t for t in tables if t.startswith("| row | 0.3 s |")]) == 4
     row = next(r for r in report["rows"] if r["label"] == "4 bits, P99")
     cell = " / ".join(f"{100 * row['table']['0.3'][k]:.1f}" for k in ("1", "5"))
     assert f"| 4 bits, P99 | {cell} |" in md
@@ -262,6 +268,8 @@ def test_bad_inputs_exit_2_without_output(setup, tmp_path, capsys):
         ([model, "--decay-bits", "12,12"], "--decay-bits"),
         ([model, "--threshold-bits", "1"], "--threshold-bits"),
         ([model, "--threshold-bits", "18"], "--threshold-bits"),
+        ([model, "--state-bits", "11"], "--state-bits"),
+        ([model, "--state-bits", "25"], "--state-bits"),
         ([model, "--layer-bits", "4,5"], "--layer-bits"),
         ([model, "--layer-bits", "9"], "--layer-bits"),
         ([model, "--jobs", "0"], "--jobs"),
@@ -296,7 +304,11 @@ def test_observed_counts_agree_with_a_recorded_run(setup):
 
     _, data, model_path, report = setup
     observed = report["rows"][1]["observed"]
-    assert [r["observed"] is not None for r in report["rows"]].count(True) == 1  # baseline only
+    # the baseline and the narrower state are observed; at 14 bits states saturate
+    observed_rows = [r for r in report["rows"] if r["observed"] is not None]
+    assert [r["label"] for r in observed_rows] == ["8 bits, P100", "8 bits, P100, states 14"]
+    narrow = observed_rows[1]["observed"]
+    assert sum(v for c in narrow.values() for k, v in c.items() if k.endswith("saturations")) > 0
     net, _ = quantize_checkpoint(model_path)
     frames, _, lengths = next(iter(DataLoader(open_test_split(net, data), batch_size=64,
                                               collate_fn=collate_padded)))
@@ -327,7 +339,7 @@ def test_interrupted_report_resumes_and_jobs_give_identical_rows(setup, tmp_path
 
     root, data, model_path, full = setup
     grid = report_module.Grid(weight_bits=(8, 4), percentiles=(100.0, 99.0), decay_bits=(6,),
-                              threshold_bits=(6,), layer_bits=2)
+                              threshold_bits=(6,), state_bits=(14,), layer_bits=2)
     calls = []
     real = report_module._evaluate_point
 
@@ -388,8 +400,8 @@ def test_html_opens_in_a_real_browser_with_every_plot_and_table(setup, tmp_path)
     for img in images:
         w, h = map(int, re.search(r'data-natural="(\d+)x(\d+)"', img).groups())
         assert w > 300 and h > 200, img[:200]
-    # the three sweeps, the layer table, the observed table (and none lost in rendering)
-    assert dom.count("<table") == 5
+    # four sweeps, the layer table, the observed table and the observed rows' totals
+    assert dom.count("<table") == 7
     assert dom.count("<tr>") == (page.count("<tr>"))
     for layer in LAYERS:
         assert f"<td><code>{layer}</code></td>" in dom

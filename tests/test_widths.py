@@ -94,3 +94,50 @@ def test_narrowed_network_is_bit_exact_on_lava_with_every_node_active(tmp_path, 
     assert code == 0 and report["bit_exact"] and report["mismatches"] == 0
     assert report["silent_nodes"] == [] and report["values_compared"] > 1_000_000
     assert report["activity"]["fusion.egu"]["events"] > 0
+
+
+def _observed_saturations(model, widths, data, steps):
+    """The observer's counts on the first test recording's first ``steps`` steps (what
+    ``verify --samples 1 --steps steps`` runs)."""
+    from torch.utils.data import DataLoader
+
+    from eevact.eventdata.dataset import collate_padded
+    from eevact.quantize.convert import quantize_checkpoint
+    from eevact.sim.evaluate_cli import open_test_split
+    from eevact.sim.observe import Observer
+    from eevact.sim.reference import run_reference
+
+    net, _ = quantize_checkpoint(model, widths=widths)
+    frames, _, lengths = next(iter(DataLoader(open_test_split(net, data), batch_size=1,
+                                              collate_fn=collate_padded)))
+    observer = Observer(net, lengths.clamp(max=steps))
+    run_reference(net, frames[:steps], observe=observer)
+    return net, observer.result()
+
+
+@pytest.mark.parametrize("variant, key", [("plif", "e8d0f976"), ("adlif+egu", "ee77e351")])
+def test_narrow_states_saturate_and_stay_bit_exact_on_lava(variant, key, tmp_path, single_threaded):
+    """16-bit states (no Loihi 2 setting: the report's what-if) on Lava, the stock LIF model at
+    that width and our units', against the reference, in a window where the states do
+    saturate and the LIF current does wrap (counted by the observer, so the clip and the
+    wrap are what is compared)."""
+    from eevact.cli import export_lava_main, main
+    from eevact.eventdata.synth import generate
+
+    model = next((ROOT / "docs/results/integer-tiny/models").glob(f"{key}*/model.pt"))
+    data = generate(tmp_path / "data", seed=0)
+    net, counts = _observed_saturations(model, Widths.of(state_bits=16), data, 400)
+    assert all(int(n.state_bits) == 16 for n in net.nodes.values() if hasattr(n, "state_bits"))
+    assert counts["readout.li"]["v_saturations"] > 0
+    if variant == "plif":
+        assert counts["common.lif"]["u_wraps"] > 0 and counts["fusion.lif"]["v_saturations"] > 0
+    else:
+        assert counts["common.adlif"]["v_saturations"] > 0
+        assert counts["common.adlif"]["w_saturations"] > 0
+        assert counts["fusion.egu"]["c_saturations"] > 0
+    assert export_lava_main([str(model), "--out", str(tmp_path / "net.h5"), "--state-bits", "16"]) == 0
+    code = main(["verify", str(tmp_path / "net.h5"), "--data", str(data), "--samples", "1",
+                 "--steps", "400", "--json", str(tmp_path / "verify.json"), "--fast"])
+    report = json.loads((tmp_path / "verify.json").read_text())
+    assert code == 0 and report["bit_exact"] and report["mismatches"] == 0
+    assert report["silent_nodes"] == [] and report["values_compared"] > 1_000_000

@@ -41,7 +41,7 @@ def mulshift(x: np.ndarray, k: np.ndarray, n: int) -> np.ndarray:
 
 def adlif_step(a: np.ndarray, v: np.ndarray, w: np.ndarray, dv: np.ndarray, dw: np.ndarray,
                ka: np.ndarray, kb: np.ndarray, bias: np.ndarray, vth: np.ndarray,
-               same_step: np.ndarray):
+               same_step: np.ndarray, limit: int = V_MAX):
     """One ADLIF step: ``(a, state=(v, w), params) -> (s, v, w)``.
 
     ``a``: synaptic input; ``v``, ``w``: 24-bit states; ``dv``, ``dw`` 12-bit, ``ka`` signed
@@ -53,11 +53,11 @@ def adlif_step(a: np.ndarray, v: np.ndarray, w: np.ndarray, dv: np.ndarray, dw: 
     v = v.astype(np.int64)
     w = w.astype(np.int64)
     v_hat = np.clip(mulshift(v, DECAY_UNITY - dv, DECAY_SHIFT) - mulshift(w, dv, DECAY_SHIFT)
-                    + np.left_shift(a, ACT_SHIFT) + bias, -V_MAX, V_MAX)
+                    + np.left_shift(a, ACT_SHIFT) + bias, -limit, limit)
     s = v_hat > np.left_shift(vth, VTH_SHIFT)
     coupling = v_hat if int(same_step.reshape(-1)[0]) else v
     w_new = np.clip(mulshift(w, DECAY_UNITY - dw, DECAY_SHIFT) + mulshift(coupling, ka, KA_SHIFT)
-                    + kb * s, -V_MAX, V_MAX)
+                    + kb * s, -limit, limit)
     v_new = np.where(s, 0, v_hat)
     return s, v_new, w_new
 
@@ -79,12 +79,14 @@ class PyADLIFModelFixed(PyLoihiProcessModel):
     bias: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
     vth: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=17)
     same_step: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=1)
+    state_bits: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=5)
 
     def run_spk(self) -> None:
         a = self.a_in.recv()
         check_parameters(self, ir.ADLIF)
         s, v, w = adlif_step(a, self.v, self.w, self.dv, self.dw, self.ka, self.kb,
-                             self.bias, self.vth, self.same_step)
+                             self.bias, self.vth, self.same_step,
+                             (1 << (int(self.state_bits[0]) - 1)) - 1)
         # In-place: the Var arrays are what probes and .get() read.
         self.v[:] = v
         self.w[:] = w

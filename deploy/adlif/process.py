@@ -22,6 +22,9 @@ Ports and variables (all integers, ``shape`` in Lava's layout: ``(W, H, C)`` beh
 * ``ka``: ``shape``, signed 12-bit coupling (units of 2⁻¹⁵). ``kb``, ``bias``: ``shape``,
   signed 24-bit, in state units.
 * ``vth``: ``(1,)`` unsigned 17-bit, compared as ``vth << 6``. ``same_step``: ``(1,)``, 0 or 1.
+
+* ``state_bits``: ``(1,)``, the width its states saturate at (24, Loihi 2's; narrower only
+  for the report's what-if sweep, ``eevact.quantize.ir.state_limit``).
 """
 from __future__ import annotations
 
@@ -56,6 +59,7 @@ class ADLIF(AbstractProcess):
                  same_step: int = 0,
                  v_init: ty.Union[int, np.ndarray] = 0,
                  w_init: ty.Union[int, np.ndarray] = 0,
+                 state_bits: int = 24,
                  name: ty.Optional[str] = None,
                  log_config: ty.Optional[LogConfig] = None) -> None:
         shape = tuple(int(n) for n in shape)
@@ -63,6 +67,7 @@ class ADLIF(AbstractProcess):
                       for k, x in (("dv", dv), ("dw", dw), ("ka", ka), ("kb", kb),
                                    ("bias", bias), ("v", v_init), ("w", w_init))}
         super().__init__(shape=shape, name=name, log_config=log_config)
+        self.state_bits = Var(shape=(1,), init=np.array([int(state_bits)], dtype=np.int64))
         self.a_in = InPort(shape=shape)
         self.s_out = OutPort(shape=shape)
         for key, value in per_neuron.items():

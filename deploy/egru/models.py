@@ -32,7 +32,7 @@ HALF = 1 << (GATE_SHIFT - 1)
 
 
 def egru_step(a, h, c, gate_lo, gate_shift, gate_table, tanh_lo, tanh_shift, tanh_table,
-              bias_u, bias_r, bias_z, bias_hz, vth, event_shift):
+              bias_u, bias_r, bias_z, bias_hz, vth, event_shift, limit=STATE_MAX):
     """One step: ``a``, ``h`` ``(3n,)``, state ``c`` ``(n,)`` → ``(s, c', e')`` (new int64 arrays)."""
     a = np.asarray(a).astype(np.int64)
     h = np.asarray(h).astype(np.int64)
@@ -43,7 +43,7 @@ def egru_step(a, h, c, gate_lo, gate_shift, gate_table, tanh_lo, tanh_shift, tan
     reset = np.right_shift(g_r * (h[2 * n:] + bias_hz) + HALF, GATE_SHIFT)
     z = pwl(a[2 * n:] + bias_z + reset, int(tanh_lo), int(tanh_shift), tanh_table)
     c_hat = np.clip(np.right_shift(g_u * c + (GATE_ONE - g_u) * z + HALF, GATE_SHIFT),
-                    -STATE_MAX, STATE_MAX)
+                    -limit, limit)
     fired = c_hat >= vth
     e = np.where(fired, c_hat, 0).astype(np.int64)
     c = np.where(fired, c_hat - vth, c_hat).astype(np.int64)
@@ -73,6 +73,7 @@ class PyEGRUModelFixed(PyLoihiProcessModel):
     bias_hz: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
     vth: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
     event_shift: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=5)
+    state_bits: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=5)
 
     def run_spk(self) -> None:
         check_parameters(self, ir.EGRU)
@@ -81,7 +82,7 @@ class PyEGRUModelFixed(PyLoihiProcessModel):
         s, c, e = egru_step(a, h, self.c, self.gate_lo[0], self.gate_shift[0], self.gate_table,
                             self.tanh_lo[0], self.tanh_shift[0], self.tanh_table, self.bias_u,
                             self.bias_r, self.bias_z, self.bias_hz, self.vth,
-                            self.event_shift[0])
+                            self.event_shift[0], (1 << (int(self.state_bits[0]) - 1)) - 1)
         self.c[:] = c      # in place: the Var arrays are what probes and .get() read
         self.e[:] = e
         self.s_out.send(s)

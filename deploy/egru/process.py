@@ -10,6 +10,9 @@
   broadcast); ``e`` ``(n,)`` this step's event, state units, starting at 0.
 * ``gate_*`` / ``tanh_*``: the piecewise-linear sigmoid ([0, 4096]) and tanh (state units);
   ``bias_u``, ``bias_r``, ``bias_z``, ``bias_hz``, ``vth``: ``(n,)``; ``event_shift`` ``(1,)``.
+
+* ``state_bits``: ``(1,)``, the width its states saturate at (24, Loihi 2's; narrower only
+  for the report's what-if sweep, ``eevact.quantize.ir.state_limit``).
 """
 from __future__ import annotations
 
@@ -30,6 +33,7 @@ class EGRU(AbstractProcess):
     def __init__(self, *, shape: tuple[int], gate_lo: int, gate_shift: int, gate_table,
                  tanh_lo: int, tanh_shift: int, tanh_table, bias_u, bias_r, bias_z, bias_hz,
                  vth, event_shift: int = 0, c_init: ty.Union[int, np.ndarray] = 0,
+                 state_bits: int = 24,
                  name: ty.Optional[str] = None,
                  log_config: ty.Optional[LogConfig] = None) -> None:
         shape = tuple(int(n) for n in shape)
@@ -40,6 +44,7 @@ class EGRU(AbstractProcess):
                      tanh_shift=tanh_shift, event_shift=event_shift, bias_u=bias_u,
                      bias_r=bias_r, bias_z=bias_z, bias_hz=bias_hz, vth=vth)
         super().__init__(shape=shape, name=name, log_config=log_config)
+        self.state_bits = Var(shape=(1,), init=np.array([int(state_bits)], dtype=np.int64))
         self.a_in = InPort(shape=(3 * n,))
         self.r_in = InPort(shape=(3 * n,))
         self.s_out = OutPort(shape=shape)

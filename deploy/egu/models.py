@@ -31,14 +31,15 @@ from eevact.quantize.ir import ACT_SHIFT, GATE_ONE, GATE_SHIFT, STATE_MAX
 HALF = 1 << (GATE_SHIFT - 1)
 
 
-def egu_step(a, c, e, gate_lo, gate_shift, gate_table, bias_u, bias_z, vth, event_shift):
+def egu_step(a, c, e, gate_lo, gate_shift, gate_table, bias_u, bias_z, vth, event_shift,
+             limit=STATE_MAX):
     """One step: ``a (2n,)``, state ``c``, ``e`` ``(n,)`` → ``(s, c', e')`` (new int64 arrays)."""
     a = np.asarray(a).astype(np.int64)
     n = c.shape[0]
     g = pwl(a[:n] + bias_u, int(gate_lo), int(gate_shift), gate_table)
     z = np.left_shift(a[n:], ACT_SHIFT) + bias_z
     blend = np.right_shift(g * c.astype(np.int64) + (GATE_ONE - g) * z + HALF, GATE_SHIFT)
-    c = np.clip(blend - e.astype(np.int64), -STATE_MAX, STATE_MAX)
+    c = np.clip(blend - e.astype(np.int64), -limit, limit)
     e = np.where(c >= vth, c, 0).astype(np.int64)
     s = np.right_shift(e, int(event_shift))
     return s, c, e
@@ -61,13 +62,14 @@ class PyEGUModelFixed(PyLoihiProcessModel):
     bias_z: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
     vth: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
     event_shift: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=5)
+    state_bits: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=5)
 
     def run_spk(self) -> None:
         check_parameters(self, ir.EGU)
         a = self.a_in.recv()
         s, c, e = egu_step(a, self.c, self.e, self.gate_lo[0], self.gate_shift[0],
                            self.gate_table, self.bias_u, self.bias_z, self.vth,
-                           self.event_shift[0])
+                           self.event_shift[0], (1 << (int(self.state_bits[0]) - 1)) - 1)
         self.c[:] = c      # in place: the Var arrays are what probes and .get() read
         self.e[:] = e
         self.s_out.send(s)

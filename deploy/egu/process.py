@@ -12,6 +12,9 @@ Ports and variables (integers; widths as the IR's docstring gives them):
 * ``gate_lo`` ``(1,)``, ``gate_shift`` ``(1,)``, ``gate_table`` ``(K+1,)`` values in
   [0, 4096]: the piecewise-linear sigmoid. ``bias_u``, ``bias_z``, ``vth``: ``(n,)``.
   ``event_shift`` ``(1,)``.
+
+* ``state_bits``: ``(1,)``, the width its states saturate at (24, Loihi 2's; narrower only
+  for the report's what-if sweep, ``eevact.quantize.ir.state_limit``).
 """
 from __future__ import annotations
 
@@ -32,7 +35,8 @@ class EGU(AbstractProcess):
 
     def __init__(self, *, shape: tuple[int], gate_lo: int, gate_shift: int,
                  gate_table: np.ndarray, bias_u, bias_z, vth, event_shift: int = 0,
-                 c_init: ty.Union[int, np.ndarray] = 0, name: ty.Optional[str] = None,
+                 c_init: ty.Union[int, np.ndarray] = 0, state_bits: int = 24,
+                 name: ty.Optional[str] = None,
                  log_config: ty.Optional[LogConfig] = None) -> None:
         shape = tuple(int(n) for n in shape)
         if len(shape) != 1:
@@ -43,6 +47,7 @@ class EGU(AbstractProcess):
                                  ("c", c_init))}
         table = np.asarray(gate_table, dtype=np.int64).reshape(-1)
         super().__init__(shape=shape, name=name, log_config=log_config)
+        self.state_bits = Var(shape=(1,), init=np.array([int(state_bits)], dtype=np.int64))
         self.a_in = InPort(shape=(2 * n,))
         self.s_out = OutPort(shape=shape)
         self.c = Var(shape=shape, init=per_unit["c"])

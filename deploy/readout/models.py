@@ -38,7 +38,8 @@ V_MAX = (1 << (STATE_BITS - 1)) - 1     # 2²³−1: the membrane saturates at �
 
 def li_readout_step(a: np.ndarray, v: np.ndarray, S: np.ndarray, M: np.ndarray,
                     dv: np.ndarray, bias: np.ndarray, vth_early: np.ndarray,
-                    vth_mean: np.ndarray, early_on: np.ndarray, mean_on: np.ndarray):
+                    vth_mean: np.ndarray, early_on: np.ndarray, mean_on: np.ndarray,
+                    limit: int = V_MAX):
     """One readout step: ``(a, state=(v, S, M), params) -> (early, mean, v, S, M)``.
 
     ``a``: synaptic input (n,). ``v``: 24-bit membrane (n,); ``S``: 64-bit sum (n,);
@@ -51,7 +52,7 @@ def li_readout_step(a: np.ndarray, v: np.ndarray, S: np.ndarray, M: np.ndarray,
     keep = DECAY_UNITY - dv
     decayed = v.astype(np.int64) * keep
     decayed = np.sign(decayed) * np.right_shift(np.abs(decayed), DECAY_SHIFT)
-    v = np.clip(decayed + np.left_shift(a, ACT_SHIFT) + bias, -V_MAX, V_MAX)
+    v = np.clip(decayed + np.left_shift(a, ACT_SHIFT) + bias, -limit, limit)
     S = S + v
     M = M + vth_mean
     early = (v > np.left_shift(vth_early, VTH_SHIFT)) & (early_on != 0)
@@ -77,13 +78,15 @@ class PyLIReadoutModelFixed(PyLoihiProcessModel):
     vth_mean: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=24)
     early_on: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=1)
     mean_on: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=1)
+    state_bits: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=5)
 
     def run_spk(self) -> None:
         a = self.a_in.recv()
         check_parameters(self, ir.LIReadout)
         early, mean, v, S, M = li_readout_step(a, self.v, self.S, self.M, self.dv,
                                                self.bias, self.vth_early, self.vth_mean,
-                                               self.early_on, self.mean_on)
+                                               self.early_on, self.mean_on,
+                                               (1 << (int(self.state_bits[0]) - 1)) - 1)
         # In-place: the Var arrays are what Monitors and .get() read.
         self.v[:] = v
         self.S[:] = S

@@ -23,6 +23,9 @@ Ports and variables (all integers; widths as on Loihi 2 where the unit maps to h
   ``vth_mean``: ``(1,)`` unsigned 23-bit, in state units.
 * ``early_on``, ``mean_on``: ``(1,)`` 0 or 1; 0 switches that trigger off (no level can:
   a saturated membrane exceeds every 17-bit ``vth_early << 6``).
+
+* ``state_bits``: ``(1,)``, the width its states saturate at (24, Loihi 2's; narrower only
+  for the report's what-if sweep, ``eevact.quantize.ir.state_limit``).
 """
 from __future__ import annotations
 
@@ -57,6 +60,7 @@ class LIReadout(AbstractProcess):
                  v_init: ty.Union[int, np.ndarray] = 0,
                  S_init: ty.Union[int, np.ndarray] = 0,
                  M_init: int = 0,
+                 state_bits: int = 24,
                  name: ty.Optional[str] = None,
                  log_config: ty.Optional[LogConfig] = None) -> None:
         shape = tuple(int(n) for n in shape)
@@ -65,6 +69,7 @@ class LIReadout(AbstractProcess):
         per_class = {k: np.broadcast_to(np.asarray(x, dtype=np.int64), shape).copy()
                      for k, x in (("dv", dv), ("bias", bias), ("v", v_init), ("S", S_init))}
         super().__init__(shape=shape, name=name, log_config=log_config)
+        self.state_bits = Var(shape=(1,), init=np.array([int(state_bits)], dtype=np.int64))
         self.a_in = InPort(shape=shape)
         self.early_out = OutPort(shape=shape)
         self.mean_out = OutPort(shape=shape)

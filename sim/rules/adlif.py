@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import torch
 
-from eevact.quantize.ir import ACT_SHIFT, ADLIF, DECAY_SHIFT, KA_SHIFT, STATE_BITS, VTH_SHIFT
+from eevact.quantize.ir import (ACT_SHIFT, ADLIF, DECAY_SHIFT, KA_SHIFT, STATE_BITS, VTH_SHIFT,
+                                state_limit)
 from eevact.sim.reference import NeuronRule, _as_long, _per_neuron, register_rule
 
 #: ±(2²³ − 1): both states saturate there.
@@ -78,6 +79,7 @@ class ADLIFConstants:
     bias: torch.Tensor
     vth: int
     same_step: bool
+    limit: int = STATE_LIMIT     # ±(2^(state_bits − 1) − 1): both states saturate there
 
     @classmethod
     def of(cls, p: ADLIF) -> "ADLIFConstants":
@@ -89,7 +91,8 @@ class ADLIFConstants:
         dv, dw = per(p.dv, "dv"), per(p.dw, "dw")
         return cls(keep_v=DECAY_UNITY - dv, dv=dv, keep_w=DECAY_UNITY - dw, ka=per(p.ka, "ka"),
                    kb=per(p.kb, "kb"), bias=per(p.bias, "bias"),
-                   vth=int(p.vth) << VTH_SHIFT, same_step=bool(int(p.same_step)))
+                   vth=int(p.vth) << VTH_SHIFT, same_step=bool(int(p.same_step)),
+                   limit=state_limit(p))
 
 
 def membrane_before_clip(a: torch.Tensor, v: torch.Tensor, w: torch.Tensor,
@@ -110,11 +113,11 @@ def adlif_step(a: torch.Tensor, state: ADLIFState, consts: ADLIFConstants
     """
     c = consts
     v, w = state.v, state.w
-    v_hat = membrane_before_clip(a, v, w, c).clamp_(-STATE_LIMIT, STATE_LIMIT)
+    v_hat = membrane_before_clip(a, v, w, c).clamp_(-c.limit, c.limit)
     s = v_hat > c.vth
     coupling = v_hat if c.same_step else v
     w_new = (mulshift(w, c.keep_w, DECAY_SHIFT) + mulshift(coupling, c.ka, KA_SHIFT)
-             + c.kb * s).clamp_(-STATE_LIMIT, STATE_LIMIT)
+             + c.kb * s).clamp_(-c.limit, c.limit)
     v_new = v_hat.masked_fill(s, 0)
     return s.to(torch.int64), ADLIFState(v_new, w_new)
 
@@ -145,7 +148,7 @@ def _run(program, name, node, a, state, consts, record, recurrent):
                 _flat(c.keep_w, shape, DECAY_UNITY), _flat(c.ka, shape, 1 << KA_SHIFT),
                 _flat(c.kb, shape), _flat(c.bias, shape), float(c.vth), bool(c.same_step),
                 spikes.reshape(steps, -1).numpy(), v_out.reshape(v_out.shape[0], -1).numpy(),
-                w_out.reshape(w_out.shape[0], -1).numpy(), bool(record))
+                w_out.reshape(w_out.shape[0], -1).numpy(), bool(record), c.limit)
     new_state = ADLIFState(v.to(torch.int64).reshape(shape), w.to(torch.int64).reshape(shape))
     if not record:
         return spikes, {"s": spikes}, new_state

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import torch
 
-from eevact.quantize.ir import EGRU, GATE_ONE, GATE_SHIFT, STATE_MAX
+from eevact.quantize.ir import EGRU, GATE_ONE, GATE_SHIFT, STATE_MAX, state_limit
 from eevact.sim.reference import NeuronRule, _as_long, register_rule
 from eevact.sim.rules.egu import initial_state
 from eevact.sim.rules.pwl import pwl
@@ -46,13 +46,15 @@ class EGRUConstants:
     bias_hz: torch.Tensor
     vth: torch.Tensor
     event_shift: int
+    limit: int = STATE_MAX       # ±(2^(state_bits − 1) − 1): where ĉ saturates
 
     @classmethod
     def of(cls, p: EGRU) -> "EGRUConstants":
         vec = lambda x: _as_long(x).reshape(-1)  # noqa: E731
         return cls(int(p.n), int(p.gate_lo), int(p.gate_shift), vec(p.gate_table),
                    int(p.tanh_lo), int(p.tanh_shift), vec(p.tanh_table), vec(p.bias_u),
-                   vec(p.bias_r), vec(p.bias_z), vec(p.bias_hz), vec(p.vth), int(p.event_shift))
+                   vec(p.bias_r), vec(p.bias_z), vec(p.bias_hz), vec(p.vth), int(p.event_shift),
+                   state_limit(p))
 
 
 def gate_and_candidate(a: torch.Tensor, h: torch.Tensor, k: EGRUConstants
@@ -69,7 +71,7 @@ def gate_and_candidate(a: torch.Tensor, h: torch.Tensor, k: EGRUConstants
 def egru_step(a: torch.Tensor, h: torch.Tensor, c: torch.Tensor, k: EGRUConstants):
     """One EGRU step: ``a``, ``h`` ``(B, 3n)``, state ``c`` ``(B, n)`` int64 → ``(s, c', e')``."""
     g_u, z = gate_and_candidate(a, h, k)
-    c_hat = ((g_u * c + (GATE_ONE - g_u) * z + HALF) >> GATE_SHIFT).clamp_(-STATE_MAX, STATE_MAX)
+    c_hat = ((g_u * c + (GATE_ONE - g_u) * z + HALF) >> GATE_SHIFT).clamp_(-k.limit, k.limit)
     fired = c_hat >= k.vth
     e = torch.where(fired, c_hat, torch.zeros_like(c_hat))
     c = torch.where(fired, c_hat - k.vth, c_hat)
@@ -102,7 +104,7 @@ def _run(program, name, node, a, state, consts, record, recurrent):
         egru_cell((x_u[t] + h_u).reshape(-1).numpy(), (x_r[t] + h_r).reshape(-1).numpy(),
                   x_z[t].reshape(-1).numpy(), h_z.contiguous().reshape(-1).numpy(), bias_hz, vth,
                   k.gate_lo, k.gate_shift, gate, k.tanh_lo, k.tanh_shift, tanh, c.numpy(),
-                  c_all[t].reshape(-1).numpy(), e_all[t].reshape(-1).numpy())
+                  c_all[t].reshape(-1).numpy(), e_all[t].reshape(-1).numpy(), k.limit)
         e = e_all[t]
     s = e_all >> k.event_shift
     return s, {"c": c_all, "e": e_all, "s": s}, (c.reshape(batch, n), e.clone())

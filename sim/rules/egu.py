@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from eevact.quantize.ir import ACT_SHIFT, EGU, GATE_ONE, GATE_SHIFT, STATE_MAX
+from eevact.quantize.ir import ACT_SHIFT, EGU, GATE_ONE, GATE_SHIFT, STATE_MAX, state_limit
 from eevact.sim.reference import NeuronRule, _as_long, register_rule
 from eevact.sim.rules.pwl import pwl
 
@@ -37,12 +37,13 @@ class EGUConstants:
     bias_z: torch.Tensor
     vth: torch.Tensor
     event_shift: int
+    limit: int = STATE_MAX       # ±(2^(state_bits − 1) − 1): where c saturates
 
     @classmethod
     def of(cls, p: EGU) -> "EGUConstants":
         return cls(int(p.n), int(p.gate_lo), int(p.gate_shift), _as_long(p.gate_table).reshape(-1),
                    _as_long(p.bias_u).reshape(-1), _as_long(p.bias_z).reshape(-1),
-                   _as_long(p.vth).reshape(-1), int(p.event_shift))
+                   _as_long(p.vth).reshape(-1), int(p.event_shift), state_limit(p))
 
 
 def gate_and_candidate(a: torch.Tensor, k: EGUConstants) -> tuple[torch.Tensor, torch.Tensor]:
@@ -56,7 +57,7 @@ def gate_and_candidate(a: torch.Tensor, k: EGUConstants) -> tuple[torch.Tensor, 
 def egu_step(a: torch.Tensor, c: torch.Tensor, e: torch.Tensor, k: EGUConstants):
     """One EGU step: ``a (B, 2n)``, state ``c``, ``e`` ``(B, n)`` int64 → ``(s, c', e')``."""
     g, z = gate_and_candidate(a, k)
-    c = (((g * c + (GATE_ONE - g) * z + HALF) >> GATE_SHIFT) - e).clamp_(-STATE_MAX, STATE_MAX)
+    c = (((g * c + (GATE_ONE - g) * z + HALF) >> GATE_SHIFT) - e).clamp_(-k.limit, k.limit)
     e = torch.where(c >= k.vth, c, torch.zeros_like(c))
     s = e >> k.event_shift
     return s, c, e
@@ -78,7 +79,7 @@ def _run(program, name, node, a, state, consts, record, recurrent):
     e_all = torch.empty_like(c_all)
     egu_chunk(g.reshape(steps, -1).numpy(), z.reshape(steps, -1).numpy(),
               k.vth.repeat(batch).numpy(), c.numpy(), e.numpy(),
-              c_all.reshape(steps, -1).numpy(), e_all.reshape(steps, -1).numpy())
+              c_all.reshape(steps, -1).numpy(), e_all.reshape(steps, -1).numpy(), k.limit)
     s = e_all >> k.event_shift
     return s, {"c": c_all, "e": e_all, "s": s}, (c.reshape(batch, n), e.reshape(batch, n))
 
