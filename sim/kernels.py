@@ -33,13 +33,14 @@ _DRIVE = float(1 << ACT_SHIFT)                 # a << 6, as a float factor (exac
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def plif_chunk(a, bias, v, keep_v, vth, spikes, limit):
+def plif_chunk(a, bias, v, keep_v, vth, spikes, v_out, record, limit):
     """In-range steps of a LIF with ``du = 4095`` (every PLIF), in place.
 
     ``a``: synaptic input ``(T, N)`` (float32, float64 or int64; integers, ``|a << 6| < 2²³``);
     ``bias``: ``bias_mant << bias_exp`` per neuron ``(N,)`` float64; ``v``: voltage ``(N,)``
     float64, updated; ``keep_v = (4096 − dv) / 4096``; ``vth = vth << 6``; ``spikes``:
-    ``(T, N)`` bool, written. Per step and neuron (all values exact integers in float64)::
+    ``(T, N)`` bool, written; with ``record``, ``v_out (T, N)`` float64 gets the voltage after
+    each step (after its reset). Per step and neuron (all values exact integers in float64)::
 
         v = clip(trunc(v · keep_v) + (a << 6) + bias, ±limit);  s = v > vth;  v = 0 where s
     """
@@ -56,6 +57,8 @@ def plif_chunk(a, bias, v, keep_v, vth, spikes, limit):
                 fired = x > vth
                 st[i] = fired
                 vb[i] = 0.0 if fired else x
+            if record:
+                v_out[t, lo:hi] = vb
 
 
 # --- time loops of our own units (exact integers) ----------------------------------------

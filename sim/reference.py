@@ -890,6 +890,9 @@ def _lif_run(program, name, node, a, state, consts, record, recurrent):
     if in_range and not record:
         s, state = lif_chunk_in_range(a, state, consts)
         return s, {"s": s}, state
+    if in_range and consts.keep_u == 0:  # a PLIF recorded: the same compiled pass
+        s, state, trace = lif_chunk_in_range(a, state, consts, record=True)
+        return s, trace, state
     n_steps = a.shape[0]
     s = torch.empty_like(a)
     u, v = (torch.empty_like(a), torch.empty_like(a)) if record else (None, None)
@@ -924,8 +927,8 @@ register_rule(LIReadout, NeuronRule(prepare=lambda program, name, node: ReadoutC
                                     run=_readout_run))
 
 
-def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants
-                       ) -> tuple[torch.Tensor, LIFState]:
+def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants, record: bool = False
+                       ) -> tuple[torch.Tensor, LIFState] | tuple[torch.Tensor, LIFState, dict]:
     """:func:`lif_step` with ``in_range=True`` over a chunk of steps ``a (n, B, *shape)``, in
     float64: returns the spikes ``(n, B, *shape)`` (bool: the synapses downstream convert
     them once, to the float type they compute in) and the final state.
@@ -937,7 +940,8 @@ def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants
     ``sign(x)·((|x|·keep) >> 12)`` (both round toward zero). With ``du = 4095``
     (``keep_u = 0``, every PLIF) ``u_t = a_t << 6`` needs no recursion and the loop is
     :func:`eevact.sim.kernels.plif_chunk`, one compiled pass over the chunk; otherwise five
-    element-wise torch operations per step.
+    element-wise torch operations per step. ``record`` (``du = 4095`` only): also return the
+    chunk's trace ``{"u", "v", "s"}`` (int64), ``u = a << 6`` and ``v`` from the same pass.
     """
     n, batch = a.shape[:2]
     keep_v = c.keep_v / DECAY_UNITY
@@ -947,10 +951,15 @@ def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants
         spikes = torch.empty(a.shape, dtype=torch.bool)
         bias = torch.broadcast_to(c.bias, v.shape).to(torch.float64).contiguous()
         v = v.contiguous()
+        v_out = torch.empty(a.shape if record else (1, 1), dtype=torch.float64)
         plif_chunk(a.contiguous().reshape(n, -1).numpy(), bias.reshape(-1).numpy(),
                    v.reshape(-1).numpy(), keep_v, float(c.vth), spikes.reshape(n, -1).numpy(),
-                   c.v_limit)
+                   v_out.reshape(v_out.shape[0], -1).numpy(), record, c.v_limit)
         u_last = a[-1].to(torch.int64) << ACT_SHIFT
+        if record:
+            s = spikes.to(torch.int64)
+            trace = {"u": a.to(torch.int64) << ACT_SHIFT, "v": v_out.to(torch.int64), "s": s}
+            return s, LIFState(u_last, v.to(torch.int64)), trace
         return spikes, LIFState(u_last, v.to(torch.int64))
     drive = a.to(torch.float64).mul_(1 << ACT_SHIFT)            # a << 6, exact (< 2²³)
     bias = c.bias.to(torch.float64)

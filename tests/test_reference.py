@@ -151,6 +151,31 @@ def test_lif_float64_chunk_equals_the_integer_steps(du):
     assert 0 < int(spikes.sum()) < spikes.numel() and int((final.v < 0).sum()) > 0
 
 
+@pytest.mark.parametrize("state_bits", [24, 16])
+def test_recorded_plif_chunk_equals_the_integer_steps(state_bits):
+    # A recorded PLIF chunk (the fine-tuning forward pass and verify record every node) runs
+    # the same compiled pass and keeps u = a << 6 and v after each step: the step rule's
+    # trace, through the clip at a narrower state width too.
+    rng = np.random.default_rng(4)
+    p = LIF(shape=(3, 4, 4), du=4095, dv=300, vth=200, bias_mant=rng.integers(-4096, 4096, 3),
+            bias_exp=3, state_bits=state_bits)
+    consts = LIFConstants.of(p)
+    state = LIFState(torch.zeros(2, 3, 4, 4, dtype=torch.int64),
+                     torch.from_numpy(rng.integers(-2 ** 14, 2 ** 14, (2, 3, 4, 4))))
+    a = torch.from_numpy(rng.integers(-500, 400, (30, 2, 3, 4, 4)))
+    spikes, final, trace = lif_chunk_in_range(a, state, consts, record=True)
+    step_state, u, v, s = state, [], [], []
+    for t in range(a.shape[0]):
+        st, step_state = lif_step(a[t], step_state, p, consts)
+        u.append(step_state.u), v.append(step_state.v), s.append(st)
+    assert torch.equal(trace["u"], torch.stack(u)) and torch.equal(trace["v"], torch.stack(v))
+    assert torch.equal(trace["s"], torch.stack(s)) and torch.equal(spikes, trace["s"])
+    assert torch.equal(final.v, step_state.v)
+    assert int(trace["s"].sum()) > 0
+    if state_bits == 16:  # the negative clip was reached
+        assert int((trace["v"] == -((1 << 15) - 1)).sum()) > 0
+
+
 def test_lif_float64_chunk_threshold_is_strict():
     # By hand: no decay (dv = 0), no bias, vth << 6 = 320. Step 0: v = [5·64, 6·64] =
     # [320, 384] -> spikes [0, 1] (320 is not above 320), neuron 1 resets. Step 1: v =
