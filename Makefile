@@ -4,7 +4,7 @@ VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.stack-installed
 OUT     ?= out
 
-.PHONY: venv browser test demo bench bench-lava bench-variants bench-kernels bench-train clean
+.PHONY: venv browser test demo bench bench-lava bench-variants bench-kernels bench-train bench-report bench-targets clean
 
 venv: $(STAMP)
 
@@ -28,7 +28,7 @@ browser:
 demo: venv
 	$(VPY) -m eevact.demo --out $(OUT)/demo
 
-bench: bench-lava bench-variants bench-kernels bench-train
+bench: bench-lava bench-variants bench-kernels bench-train bench-report
 
 # reference vs Lava throughput and memory (about 10 minutes)
 bench-lava: venv
@@ -46,6 +46,16 @@ bench-kernels: venv
 # training throughput and per-variant cost of the float model family (a few minutes)
 bench-train: venv
 	$(VPY) benchmarks/train_bench.py --out benchmarks/results
+
+# eevact report's default grid on a tiny model, and a fine-tuning step against a training
+# step for every variant (about 6 minutes)
+bench-report: venv
+	$(VPY) benchmarks/quantization_bench.py --out benchmarks/results
+
+# the accuracy-vs-quantization targets of the tiny family: fine-tunes at 6 and 4 bits and a
+# full report per variant (about 50 minutes; resumes) -> docs/results/finetune-tiny
+bench-targets: venv
+	$(VPY) benchmarks/finetune_targets.py --out docs/results/finetune-tiny
 
 clean:
 	rm -rf $(VENV) $(OUT)

@@ -51,7 +51,7 @@ DESCRIPTION = (
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "report", help="accuracy-vs-quantization report (markdown + JSON + PNG)",
+        "report", help="accuracy vs quantization: sweeps of widths, per-layer sensitivity, before/after fine-tuning (markdown, HTML, JSON, PNG)",
         description=DESCRIPTION)
     p.add_argument("model", metavar="MODEL", type=Path,
                    help="float checkpoint (model.pt written by 'eevact train'); an exported .h5 "
@@ -59,8 +59,9 @@ def register(subparsers) -> None:
     p.add_argument("--data", type=Path, required=True, metavar="DIR",
                    help="dataset root; its test split is evaluated (see --format)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
-                   help="output folder for report.json, report.md and the two PNG plots "
-                        "(created; existing files of these names are replaced)")
+                   help="output folder for report.json, report.md, report.html and the PNG "
+                        "plots (created; existing files of these names are replaced; finished "
+                        "grid points wait in DIR/.report-partial until the report is complete)")
     p.add_argument("--format", default="folder", metavar="F", help=FORMAT_HELP)
     p.add_argument("--weight-bits", default=DEFAULT_WEIGHT_BITS, metavar="B[,B...]",
                    help=f"comma-separated weight mantissa widths in bits, each "
