@@ -51,7 +51,8 @@ DESCRIPTION = (
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "report", help="accuracy vs quantization: sweeps of widths, per-layer sensitivity, before/after fine-tuning (markdown, HTML, JSON, PNG)",
+        "report", help="accuracy vs quantization: sweeps of widths, per-layer sensitivity, "
+                       "before/after fine-tuning (markdown, HTML, JSON, PNG)",
         description=DESCRIPTION)
     p.add_argument("model", metavar="MODEL", type=Path,
                    help="float checkpoint (model.pt written by 'eevact train'); an exported .h5 "
