@@ -11,8 +11,11 @@ model with the default grid and both fine-tuned models (``--finetuned``), and ch
 * 4 bits fine-tuned: Top-1 within 5 points of float at 2.0 s;
 * the decay and threshold sweeps: the narrowest width that keeps Top-1 within 1 point.
 
-A target missed names what limits it, from the same report: the layer whose low-width
-weights cost the most (the per-layer sensitivity), and the agreement. Writes, per variant,
+A target missed names what limits it, measured: for the 8-bit agreement, the parameter group
+whose float twin (only that group quantized) agrees least with the float model
+(``benchmarks/quantization_budget.py``, ``docs/results/integer-tiny/budget-<variant>.json``);
+for the fine-tuned widths, the layer whose low-width weights cost the most in the report's
+per-layer sensitivity. Writes, per variant,
 ``OUT/<variant>/ft6``, ``ft4`` (the fine-tuned runs, resumable) and ``report/``, then
 ``OUT/targets.json`` and ``OUT/README.md``. Every step resumes: a finished fine-tuning
 or report is kept.
@@ -101,8 +104,25 @@ def judge(variant: str, report: dict, seconds: dict) -> dict:
             entry["limited_by"] = limit
         out[f"finetuned_{bits}_bits"] = entry
     if not out["no_finetune_8_bits"]["met"]:
-        out["no_finetune_8_bits"]["limited_by"] = limit
+        out["no_finetune_8_bits"]["limited_by"] = budget_limit(variant)
     return out
+
+
+#: Budget rows that are not one parameter group (the whole network, start-up variants).
+NOT_A_GROUP = ("no integer group", "all parameters", "integer network", "start-up")
+
+
+def budget_limit(variant: str) -> str:
+    """The parameter group whose float twin agrees least with the float model (the
+    committed quantization budget of the variant's model)."""
+    path = ROOT / "docs/results/integer-tiny" / f"budget-{variant.replace('+', '-')}.json"
+    rows = json.loads(path.read_text())["agreement"]
+    groups = {k: v for k, v in rows.items() if not k.startswith(NOT_A_GROUP)}
+    group = min(groups, key=groups.get)
+    return (f"{group}: the float twin with only that group quantized (8 bits) agrees "
+            f"{100 * groups[group]:.2f} %, every parameter {100 * rows['all parameters']:.2f} %, "
+            f"the integer network {100 * rows['integer network']:.2f} % "
+            f"({path.relative_to(ROOT)})")
 
 
 def write_readme(results: list[dict], out: Path) -> None:

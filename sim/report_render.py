@@ -106,11 +106,11 @@ def blocks(result: dict) -> list[tuple]:
               f"row's widths, exactly as `export-lava` with the same flags quantizes it."),
         ("h2", "Summary"),
     ]
-    drop = 100 * (flt["top1_at_reference"] - base["top1_at_reference"])
+    delta = 100 * (base["top1_at_reference"] - flt["top1_at_reference"])
     summary = [f"At Loihi 2's widths (8-bit weights, 12-bit decays, 17-bit thresholds, 24-bit "
                f"states) the integer network's Top-1 at {ref} is "
                f"{100 * base['top1_at_reference']:.1f} % against the float model's "
-               f"{100 * flt['top1_at_reference']:.1f} % ({drop:+.1f} points lost), and it "
+               f"{100 * flt['top1_at_reference']:.1f} % ({delta:+.1f} points), and it "
                f"predicts the float model's class at "
                f"{_num(None if base['agreement'] is None else 100 * base['agreement'], '.2f')} % "
                f"of all (recording, step) pairs."]
