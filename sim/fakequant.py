@@ -120,7 +120,7 @@ class FakeQuantNet(nn.Module):
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         from eevact.sim.reference import run_reference
 
-        net, report = self.quantize()
+        net, _ = self.quantize()
         self.last_network = net
         counts = frames.detach().cpu()
         if counts.is_floating_point():  # the training loop hands event counts over as floats
