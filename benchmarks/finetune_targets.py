@@ -131,9 +131,16 @@ def write_readme(results: list[dict], out: Path) -> None:
              "synthetic benchmark's test split. Each variant's full report (every sweep, the "
              "per-layer sensitivity, the observed saturations and SynOps, before and after "
              "fine-tuning) is `<variant>/report/report.html` (and `.md`).", "",
+             "Targets: 8 bits without fine-tuning, agreement with float ≥ 98 % and Top-1 within 3 "
+             "points at every table time; fine-tuned (`eevact finetune`, 4 epochs), Top-1 at "
+             "2.0 s within 2 points of float at 6 bits and within 5 at 4 bits. Differences are in "
+             "points of Top-1 (one recording of the 72 is 1.4 points); \"before\" is the same "
+             "model quantized at that width without fine-tuning. Narrowest: the narrowest "
+             "width whose Top-1 at 2.0 s, and every wider one's, stays within 1 point of float "
+             "(– where the Loihi 2 width itself is more than a point below float).", "",
              "| variant | float Top-1 2.0 s | 8 bits: agreement | 8 bits: worst Top-1 − float | "
              "6 bits FT: Top-1 − float (before) | 4 bits FT: Top-1 − float (before) | narrowest "
-             "decays / thresholds |", "|---|---|---|---|---|---|---|"]
+             "decays / thresholds / states |", "|---|---|---|---|---|---|---|"]
     for r in results:
         nf = r["no_finetune_8_bits"]
         cells = [r["variant"], f"{r['float_top1_2s']:.1f} %",
@@ -145,10 +152,10 @@ def write_readme(results: list[dict], out: Path) -> None:
             cells.append(f"{e['after_minus_float']:+.1f} ({e['before_top1_2s'] - r['float_top1_2s']:+.1f}) "
                          f"{'✓' if e['met'] else '✗'}")
         n = r["narrowest_within_1_point"]
-        cells.append(f"{n['decays'] if n['decays'] is not None else '–'} / "
-                     f"{n['thresholds'] if n['thresholds'] is not None else '–'} bits")
+        cells.append(" / ".join("–" if n[k] is None else str(n[k])
+                                for k in ("decays", "thresholds", "states")) + " bits")
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "What limits each missed target, measured in the same report:", ""]
+    lines += ["", "What limits each missed target, measured:", ""]
     for r in results:
         for key in ("no_finetune_8_bits", *[f"finetuned_{b}_bits" for b, _ in FINETUNE_TARGETS]):
             if not r[key]["met"]:
@@ -162,8 +169,15 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "docs/results/finetune-tiny")
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default 4)")
+    p.add_argument("--render", action="store_true",
+                   help="also write each report's documents again from its report.json")
     args = p.parse_args(argv)
     results = [run_variant(v, args.data, args.out, args.epochs) for v in args.variants.split(",")]
+    if args.render:  # the documents again from each report.json (after a change of wording)
+        from eevact.sim.report_render import write_outputs
+        for v in args.variants.split(","):
+            report_dir = args.out / v / "report"
+            write_outputs(json.loads((report_dir / "report.json").read_text()), report_dir)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "targets.json").write_text(json.dumps(results, indent=2) + "\n")
     write_readme(results, args.out)
