@@ -3,7 +3,7 @@ the cost of a fine-tuning step against a plain training step. Written to
 ``<out>/quantization.json``.
 
 * ``report``: :func:`eevact.sim.report.run_report` with the default grid (7 weight widths ×
-  2 percentiles, 3 decay and 4 threshold widths, 2 state widths, 11 layers: 33 points, the
+  2 percentiles, 3 decay and 4 threshold widths, 2 state widths, 11 layers: 34 points, the
   baseline and the two state rows observed) on the committed tiny PLIF model and the
   synthetic benchmark's test split (72 recordings), one process. Target: under 5 minutes on
   2 cores.
@@ -17,7 +17,8 @@ the cost of a fine-tuning step against a plain training step. Written to
 Expected before measuring (a tiny PLIF batch, throwaway timings): the float step is about
 1.0 s; the fake-quant step runs the quantizer (0.03 s), a recorded reference pass (0.7 s
 with the compiled recorded PLIF loop, 1.3 s before it) and the float backward (0.85 s), so
-about 1.6x; adLIF nets record through their compiled loop already.
+about 1.6x; adLIF nets record through their compiled loop already. Measured (committed
+``quantization.json``, 2 cores): 1.40x (PLIF) to 1.66x (adLIF + EGRU); the report 216 s.
 """
 from __future__ import annotations
 
