@@ -852,6 +852,10 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     b.add("readout.dense", readout_dense, src)
     b._record("readout", report)
     b.add("readout.li", li_node, "readout.dense")
+    if widths.state_bits != STATE_BITS:
+        b.report.warnings.append(f"states at {widths.state_bits} bits: no Loihi 2 setting (its "
+                                 f"states are {STATE_BITS}-bit); a what-if that the reference "
+                                 f"and eevact's Lava graph run, not a chip")
     unknown = sorted(set(dict(widths.layer_weight_bits)) - set(b.report.layers))
     if unknown:
         raise InputError(f"no layer named {', '.join(unknown)} (this network's layers: "
