@@ -4,7 +4,7 @@ VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.stack-installed
 OUT     ?= out
 
-.PHONY: venv browser test demo bench bench-lava bench-variants bench-kernels bench-train bench-report bench-targets bench-stream bench-netx stream-results resources-table clean
+.PHONY: venv browser test demo bench bench-lava bench-variants bench-kernels bench-train bench-report bench-targets bench-stream bench-netx stream-results resources-table report-artifact-results clean
 
 venv: $(STAMP)
 
@@ -71,6 +71,11 @@ stream-results: venv
 # every variant, tiny and paper size (about 10 minutes) -> docs/results/loihi2-resources
 resources-table: venv
 	$(VPY) benchmarks/resources_table.py --out docs/results/loihi2-resources
+
+# eevact report on an exported tiny PLIF (its own integers narrowed, as for a netx import)
+# beside the report on its float model (data/synth from 'eevact data synth'; about 5 minutes)
+report-artifact-results: venv
+	$(VPY) benchmarks/artifact_report.py --out docs/results/report-artifact-tiny
 
 # a published netx network (lava-dl's PilotNet LIF): netx on Lava against the reference, and
 # bit-exact over the Lava steps (a few minutes)

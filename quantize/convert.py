@@ -84,7 +84,7 @@ from eevact.train.neurons import ADLIF, LI, PLIF
 from eevact.quantize import gated
 from eevact.quantize.startup import cancel_startup
 from eevact.quantize.widths import (WEIGHT_BITS_MIN, Widths, check_bits, checkpoint_widths,
-                                    decay_mantissa, threshold_mantissa)
+                                    decay_mantissa, states_warning, threshold_mantissa)
 
 W_MAX = 2 ** (WEIGHT_BITS - 1) - 1                  # 127: the largest mantissa at 8 bits
 W_MIN = -(2 ** (WEIGHT_BITS - 1))                   # -128
@@ -853,9 +853,7 @@ def quantize_model(model: nn.Module, *, class_names: list[str], encoding: dict, 
     b._record("readout", report)
     b.add("readout.li", li_node, "readout.dense")
     if widths.state_bits != STATE_BITS:
-        b.report.warnings.append(f"states at {widths.state_bits} bits: no Loihi 2 setting (its "
-                                 f"states are {STATE_BITS}-bit); a what-if that the reference "
-                                 f"and eevact's Lava graph run, not a chip")
+        b.report.warnings.append(states_warning(widths.state_bits))
     unknown = sorted(set(dict(widths.layer_weight_bits)) - set(b.report.layers))
     if unknown:
         raise InputError(f"no layer named {', '.join(unknown)} (this network's layers: "

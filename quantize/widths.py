@@ -113,6 +113,12 @@ class Widths:
         return ", ".join(parts)
 
 
+def states_warning(state_bits: int) -> str:
+    """The warning of every row whose states are narrower than Loihi 2's."""
+    return (f"states at {state_bits} bits: no Loihi 2 setting (its states are {STATE_BITS}-bit); "
+            f"a what-if that the reference and eevact's Lava graph run, not a chip")
+
+
 def decay_mantissa(keep_fraction, decay_bits: int = DECAY_BITS):
     """``dv = m << (12 − D)``, ``m = clip(rint(x·2^D), 0, 2^D − 1)`` for ``x = 1 − α`` (numpy;
     the module docstring's decay rule)."""

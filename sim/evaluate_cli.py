@@ -132,7 +132,7 @@ def open_test_split(net, data_dir: Path, data_format: str = "folder", source: st
 
 def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", progress: bool = True,
                   info: dict | None = None, float_scores=None, observe: bool = False,
-                  device: str = "cpu") -> dict:
+                  device: str = "cpu", scores_out: dict | None = None) -> dict:
     """Early-recognition report of an :class:`~eevact.quantize.ir.IntNetwork` on ``dataset``.
 
     Runs the batched integer reference (:func:`eevact.sim.reference.run_reference`) over
@@ -149,7 +149,8 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
     inside (:class:`eevact.sim.observe.Observer`: saturations, wraps, event rates, SynOps per
     node) as ``observed`` (else None); the integers are the same, the run several times
     slower. ``device``: where the reference computes (:func:`eevact.sim.reference.run_reference`;
-    the same integers). Writes nothing; the one scoring loop of ``eevact evaluate --backend fixed`` and
+    the same integers). ``scores_out``: a dict that receives the scores ``(T, N, n)`` as
+    ``"scores"``, for another row to be compared with. Writes nothing; the one scoring loop of ``eevact evaluate --backend fixed`` and
     ``eevact report``.
     """
     import torch
@@ -191,6 +192,8 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
     report["agreement"] = (None if float_scores is None else
                            prediction_agreement(float_scores, scores, torch.cat(lengths), latency))
     report["observed"] = None if observer is None else observer.result()
+    if scores_out is not None:
+        scores_out["scores"] = scores
     return report
 
 

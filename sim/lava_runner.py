@@ -73,6 +73,8 @@ from eevact.sim.reference import trace_vars, wrap_int32
 POLL_S = 0.005
 #: Seconds to wait for a failed child's traceback after its runtime service reported it.
 FAILURE_REPORT_S = 5.0
+#: How long the last probe values may take to arrive after the run is DONE (:func:`_wait`).
+DELIVERY_GRACE_S = 5.0
 #: Arrays an I/O channel holds before its sender waits for this process to drain it.
 CHANNEL_BUFFER = 32
 
@@ -220,7 +222,8 @@ def run_graph(graph: LavaGraph, *, record: bool = True) -> LavaRun:
         signals.check()
         t_run = time.perf_counter()
         proc.run(condition=RunSteps(num_steps=graph.steps, blocking=False))
-        _wait(proc.runtime, [p for ps in probes.values() for p in ps], signals.check)
+        _wait(proc.runtime, [p for ps in probes.values() for p in ps], signals.check,
+              expected=graph.steps)
         run_s = time.perf_counter() - t_run
         finished()
 
@@ -464,10 +467,15 @@ def _message(failures: list[str]) -> str:
     return (f"{len(failures)} Lava process(es) failed:\n" + "\n".join(failures)).rstrip()
 
 
-def _wait(runtime, probes: list[_Probe], check_signals=lambda: None) -> None:
+def _wait(runtime, probes: list[_Probe], check_signals=lambda: None,
+          expected: int | None = None) -> None:
     """Waits for the non-blocking run to finish, draining the probes as it goes (their
     senders block on a full channel), or raises LavaRunError on a failure;
-    ``check_signals()`` is called at every look (it raises on an interruption)."""
+    ``check_signals()`` is called at every look (it raises on an interruption).
+    ``expected``: the values each probe must hold at the end; the last ones may still be on
+    their way when the runtime answers DONE (a channel's receiving end is filled by a thread
+    of its own: seen once on a loaded machine, 29 of 30 steps), so they are waited for up to
+    :data:`DELIVERY_GRACE_S`."""
     ports = runtime.service_to_runtime
     while not all(port.probe() for port in ports):
         check_signals()
@@ -491,8 +499,14 @@ def _wait(runtime, probes: list[_Probe], check_signals=lambda: None) -> None:
                            f"Lava's runtime answered {[int(r[0]) for r in responses]} "
                            f"instead of DONE")
     runtime.wait()  # every service answered DONE: returns at once
-    for p in probes:
-        p.drain()
+    deadline = time.monotonic() + DELIVERY_GRACE_S
+    while True:
+        for p in probes:
+            p.drain()
+        if expected is None or all(len(p.values) >= expected for p in probes) \
+                or time.monotonic() > deadline:
+            return
+        time.sleep(POLL_S)
 
 
 def _shutdown(runtime, clean: bool) -> None:

@@ -98,7 +98,8 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames, layers: list[str]
             network.create_runtime(run_cfg=_run_cfg())
             t_run = time.perf_counter()
             network.run(condition=RunSteps(num_steps=steps, blocking=False))
-            _wait(network.runtime, [p for ps in probes.values() for p in ps], signals.check)
+            _wait(network.runtime, [p for ps in probes.values() for p in ps], signals.check,
+                  expected=steps)
             run_s = time.perf_counter() - t_run
             finished()
     trace: dict[str, dict[str, torch.Tensor]] = {}

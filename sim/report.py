@@ -22,6 +22,12 @@ relative weight errors, scale-capped layers, warnings). The baseline row, and wi
 happen inside (:mod:`eevact.sim.observe`: saturations and wraps counted exactly, event
 rates, SynOps next to the float model's per layer).
 
+An exported network (``FILE.h5`` of ``export-lava`` or ``import-netx``) has no float model to
+quantize again: its report (``mode = "artifact"``) has no float row, and every grid point
+narrows the artifact's own integers (:func:`eevact.quantize.narrow.narrow_network`); the
+baseline is the artifact itself, the reference that ``agreement`` (at the same step) and
+``narrowest`` compare with, and the per-layer sensitivity names its synapse nodes.
+
 ``narrowest`` gives, per sweep of widths, the narrowest width at which Top-1 at the
 reference time stays within 1 point of the float model's at that width and every wider one
 (the weights sweep takes each width's best percentile); ``None`` where even the widest one
@@ -217,29 +223,54 @@ def _set_context(model: str, data_dir: str, data_format: str, readout: str, batc
         torch.set_num_threads(threads)
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     _CONTEXT.update(model=model, data_dir=data_dir, data_format=data_format, readout=readout,
-                    batch_size=batch_size, float_scores=float_scores, device=device, dataset=None)
+                    batch_size=batch_size, float_scores=float_scores, device=device, dataset=None,
+                    artifact=None)
+
+
+def is_artifact(path) -> bool:
+    """Whether the report's MODEL is an exported integer network (the artifact mode)."""
+    from eevact.sim.evaluate_cli import ARTIFACT_SUFFIXES
+    return Path(path).suffix in ARTIFACT_SUFFIXES
+
+
+def _network_at(widths: Widths, model: str | None = None):
+    """``(IntNetwork, quantization columns)`` of the report's model (or ``model``) at
+    ``widths``: quantized from the float model, or an artifact's integers narrowed
+    (:mod:`eevact.quantize.narrow`)."""
+    from eevact import __version__
+    from eevact.quantize.convert import quantize_checkpoint
+    from eevact.quantize.narrow import narrow_network
+
+    c = _CONTEXT
+    if model is None and is_artifact(c["model"]):
+        if c["artifact"] is None:
+            from eevact.deploy.artifact import read_artifact
+            c["artifact"] = read_artifact(Path(c["model"]))
+        return narrow_network(c["artifact"], widths)
+    net, qreport = quantize_checkpoint(model or c["model"], widths=widths,
+                                       provenance={"created_by": f"eevact {__version__} report"})
+    return net, quantization_summary(qreport)
 
 
 def _evaluate_point(widths_dict: dict, sweeps: list[str], observe: bool,
-                    model: str | None = None, label: str | None = None) -> dict:
-    """One integer row: quantize at the widths, score on the test split (module docstring);
-    ``model``: another checkpoint than the report's (a fine-tuned one)."""
-    from eevact import __version__
-    from eevact.quantize.convert import quantize_checkpoint
+                    model: str | None = None, label: str | None = None,
+                    scores_out: dict | None = None) -> dict:
+    """One integer row: quantize (or narrow) at the widths, score on the test split (module
+    docstring); ``model``: another checkpoint than the report's (a fine-tuned one);
+    ``scores_out`` receives the row's scores (:func:`~eevact.sim.evaluate_cli.score_network`)."""
     from eevact.sim.evaluate_cli import open_test_split, score_network
 
     c = _CONTEXT
     widths = Widths.from_dict(widths_dict)
-    net, qreport = quantize_checkpoint(model or c["model"], widths=widths,
-                                       provenance={"created_by": f"eevact {__version__} report"})
+    net, quantization = _network_at(widths, model)
     if c["dataset"] is None:
         c["dataset"] = open_test_split(net, Path(c["data_dir"]), c["data_format"], source=c["model"])
     evaluation = score_network(net, c["dataset"], c["batch_size"], readout=c["readout"],
                                progress=False, float_scores=c["float_scores"], observe=observe,
-                               device=c["device"],
+                               device=c["device"], scores_out=scores_out,
                                info={"model": c["model"], "data": c["data_dir"],
                                      "widths": widths.to_dict()})
-    row = make_row(evaluation, widths, sweeps, quantization_summary(qreport), label=label)
+    row = make_row(evaluation, widths, sweeps, quantization, label=label)
     row["model"] = model
     return row
 
@@ -320,7 +351,11 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     """The whole report (module docstring): evaluates, then writes
     :data:`eevact.sim.report_render.OUTPUTS` into ``out_dir``; returns the ``report.json`` dict.
 
-    Rows: the float model first, then :func:`grid_points`. ``observe``: ``"baseline"``
+    Rows: the float model first, then :func:`grid_points`. For an exported ``.h5`` (the
+    artifact mode: an ``export-lava`` or ``import-netx`` network without its float model) the
+    rows are the grid's points only, each the artifact's integers narrowed
+    (:mod:`eevact.quantize.narrow`), the baseline being the artifact itself and the reference
+    that ``agreement`` and ``narrowest`` compare with. ``observe``: ``"baseline"``
     (default), ``"all"`` or ``"none"``: which integer rows also count what happened inside.
     ``jobs``: processes evaluating grid points (1: this one). ``fresh``: ignore finished
     points of an interrupted run. ``finetuned``: models written by ``eevact finetune`` from
@@ -334,7 +369,7 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     from eevact import __version__
     from eevact.early.evaluate import TABLE_TIMES_S
     from eevact.quantize.convert import quantize_checkpoint, sha256_of
-    from eevact.sim.evaluate_cli import ARTIFACT_SUFFIXES, READOUT_CHOICES, open_test_split
+    from eevact.sim.evaluate_cli import READOUT_CHOICES, open_test_split
     from eevact.sim.report_render import OUTPUTS, write_outputs
     from eevact.train.float_eval import evaluate_checkpoint
 
@@ -348,17 +383,26 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     if jobs < 1:
         raise InputError(f"jobs must be positive, got {jobs}")
     grid = grid.check()
-    if model.suffix in ARTIFACT_SUFFIXES:
-        raise InputError(f"{model} is an exported integer network: the report quantizes the "
-                         "float model.pt itself")
+    artifact = is_artifact(model)
+    if artifact and finetuned:
+        raise InputError(f"{model} is an exported integer network: a before/after fine-tuning "
+                         "comparison needs the float model.pt it was exported from")
     if not model.is_file():
         raise InputError(f"model file not found: {model}")
     check_output_dir(out_dir, "--out", files=OUTPUTS)
 
-    # the model quantizes and the dataset fits it before anything runs
-    base_net, base_report = quantize_checkpoint(model)
-    open_test_split(base_net, data_dir, data_format, source=model)
-    points = grid_points(grid, list(base_report.layers))
+    # the model quantizes (or the artifact reads) and the dataset fits it before anything runs
+    _set_context(str(model), str(data_dir), data_format, readout, batch_size, None, str(device),
+                 threads=None)
+    if artifact:
+        from eevact.quantize.narrow import synapse_layers
+        base_net, _ = _network_at(Widths())
+        layers = synapse_layers(base_net)
+    else:
+        base_net, base_report = quantize_checkpoint(model)
+        layers = list(base_report.layers)
+    n_samples = len(open_test_split(base_net, data_dir, data_format, source=model))
+    points = grid_points(grid, layers)
     tuned = _finetuned_models(finetuned, base_net)
     for _, widths in tuned:
         found = next((sweeps for w, sweeps in points if w == widths), None)
@@ -367,7 +411,7 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
         elif "before" not in found:
             found.append("before")
     for widths, _ in points:  # every point quantizes: a bad one fails before any evaluation
-        quantize_checkpoint(model, widths=widths)
+        _network_at(widths)
     for path, widths in tuned:
         quantize_checkpoint(path, widths=widths)
 
@@ -375,40 +419,53 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     partial = _Partial(out_dir, {"model_sha256": model_sha, "data": data_fingerprint(data_dir),
                                  "format": data_format, "readout": readout,
                                  "eevact": __version__}, fresh)
-    bar = tqdm(total=1 + len(points), desc="report", unit="point", disable=not progress)
+    # the baseline, and every narrower state (what that sweep is about), are observed
+    keys = [{"widths": w.to_dict(), "observe": observe != "none" and (
+                observe == "all" or s[0] == "baseline" or "states" in s)} for w, s in points]
+    tasks = [(None, "artifact" if artifact and s[0] == "baseline" else None) for _, s in points]
+    for path, widths in tuned:
+        points.append((widths, ["after"]))
+        keys.append({"widths": widths.to_dict(), "observe": observe == "all",
+                     "model": sha256_of(path)})
+        tasks.append((str(path), f"fine-tuned {path.parent.name}: {widths.label()}"))
+    rows = [partial.get(k) for k in keys]
+    scores_path = partial.dir / ("reference_scores.pt" if artifact else "float_scores.pt")
+    bar = tqdm(total=len(points) + (not artifact), desc="report", unit="point",
+               disable=not progress)
     try:
-        bar.set_postfix_str("float")
-        float_row = partial.get({"float": True})
-        scores_path = partial.dir / "float_scores.pt"
-        if float_row is None or not scores_path.is_file():
-            scores: dict = {}
-            float_eval = evaluate_checkpoint(model, data_dir, readouts=(readout,),
-                                             batch_size=batch_size, progress=False,
-                                             data_format=data_format, scores_out=scores)[readout]
-            float_scores = scores[readout]
-            from eevact.atomic import atomic_path
-            with atomic_path(scores_path) as tmp:
-                torch.save(float_scores, tmp)
-            float_row = make_row(float_eval)
-            partial.put({"float": True}, float_row)
+        float_row = None
+        if artifact:
+            # the artifact itself (the baseline, first) is what every other row is compared with
+            bar.set_postfix_str("artifact")
+            if rows[0] is None or not scores_path.is_file():
+                out: dict = {}
+                rows[0] = _evaluate_point(keys[0]["widths"], points[0][1], keys[0]["observe"],
+                                          *tasks[0], scores_out=out)
+                rows[0]["agreement"] = 1.0  # the reference, compared with itself
+                _save_scores(scores_path, out["scores"])
+                partial.put(keys[0], rows[0])
+            # prediction_agreement shifts the row by the pipeline latency, as it does for an
+            # integer row against the float model; the reference already lags by as much
+            latency = base_net.latency()[base_net.output_name]
+            reference_scores = torch.load(scores_path, weights_only=True)[latency:]
         else:
-            float_scores = torch.load(scores_path, weights_only=True)
-        bar.update()
+            bar.set_postfix_str("float")
+            float_row = partial.get({"float": True})
+            if float_row is None or not scores_path.is_file():
+                scores: dict = {}
+                float_eval = evaluate_checkpoint(model, data_dir, readouts=(readout,),
+                                                 batch_size=batch_size, progress=False,
+                                                 data_format=data_format, scores_out=scores)[readout]
+                _save_scores(scores_path, scores[readout])
+                float_row = make_row(float_eval)
+                partial.put({"float": True}, float_row)
+            reference_scores = torch.load(scores_path, weights_only=True)
+            bar.update()
 
-        # the baseline, and every narrower state (what that sweep is about), are observed
-        keys = [{"widths": w.to_dict(), "observe": observe != "none" and (
-                    observe == "all" or s[0] == "baseline" or "states" in s)} for w, s in points]
-        tasks = [(None, None) for _ in points]
-        for path, widths in tuned:
-            points.append((widths, ["after"]))
-            keys.append({"widths": widths.to_dict(), "observe": observe == "all",
-                         "model": sha256_of(path)})
-            tasks.append((str(path), f"fine-tuned {path.parent.name}: {widths.label()}"))
-        bar.total += len(tuned)
-        rows = [partial.get(k) for k in keys]
         bar.update(sum(r is not None for r in rows))
         todo = [i for i, r in enumerate(rows) if r is None]
-        args = (str(model), str(data_dir), data_format, readout, batch_size, float_scores, str(device))
+        args = (str(model), str(data_dir), data_format, readout, batch_size, reference_scores,
+                str(device))
 
         def finished(i: int, row: dict) -> None:
             rows[i] = row
@@ -448,33 +505,44 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     finally:
         bar.close()
 
-    float_top1 = float_row["top1_at_reference"]
-    key = reference_key(float_row)
+    reference_row = rows[0] if artifact else float_row
+    reference_top1 = reference_row["top1_at_reference"]
+    key = reference_key(reference_row)
     axes = {"weights": "weight_bits", "decays": "decay_bits", "thresholds": "threshold_bits",
             "states": "state_bits"}
     result = {
         "format": REPORT_FORMAT,
         "created_by": f"eevact {__version__} report",
+        "mode": "artifact" if artifact else "model",
         "model": str(model),
         "model_sha256": model_sha,
         "data": str(data_dir),
         "data_format": data_format,
         "split": "test",
         "readout": readout,
-        "n_samples": len(open_test_split(base_net, data_dir, data_format, source=model)),
+        "n_samples": n_samples,
         "dt_s": base_net.dt_us * 1e-6,
         "table_times_s": [float(t) for t in TABLE_TIMES_S],
         "reference_time_s": float(key) if key is not None else None,
         "grid": grid.to_dict(),
-        "layers": list(base_report.layers),
+        "layers": layers,
         "observe": observe,
         "class_names": list(base_net.class_names),
         "observation_times_s": [(t + 1) * (base_net.dt_us * 1e-6)
-                                for t in range(len(float_row["topk"]["1"]))],
-        "narrowest": {sweep: narrowest(rows, float_top1, sweep, axes[sweep]) for sweep in WIDTH_SWEEPS},
+                                for t in range(len(reference_row["topk"]["1"]))],
+        "narrowest": {sweep: narrowest(rows, reference_top1, sweep, axes[sweep])
+                      for sweep in WIDTH_SWEEPS},
         "finetuned": [{"model": str(p), "widths": w.to_dict()} for p, w in tuned],
-        "rows": [float_row, *rows, *tuned_floats],
+        "rows": [*([] if artifact else [float_row]), *rows, *tuned_floats],
     }
     write_outputs(result, out_dir)
     partial.remove()
     return result
+
+
+def _save_scores(path: Path, scores) -> None:
+    import torch
+
+    from eevact.atomic import atomic_path
+    with atomic_path(path) as tmp:
+        torch.save(scores, tmp)

@@ -44,7 +44,11 @@ DESCRIPTION = (
     "at the end, agreement with the float model over all (recording, step) pairs, weights "
     "clipped, weight errors, warnings, SynOps; what was observed inside the network: "
     "saturations, wraps, spike rates, SynOps per layer float vs integer), OUT/report.md and a "
-    "self-contained OUT/report.html (the tables and the plots), and the PNG plots. Finished "
+    "self-contained OUT/report.html (the tables and the plots), and the PNG plots. MODEL may "
+    "also be an exported network (FILE.h5 from export-lava or import-netx) without its float "
+    "model: then every row rounds the artifact's own integers to the row's widths (weight "
+    "mantissas at each layer's own scale, decays, threshold mantissas, state widths), the "
+    "artifact itself is the reference row, and agreement is with it. Finished "
     "grid points are kept in OUT/.report-partial: an interrupted report resumes where it "
     "stopped. Nothing else is written before every row has been computed.")
 
@@ -55,8 +59,9 @@ def register(subparsers) -> None:
                        "before/after fine-tuning (markdown, HTML, JSON, PNG)",
         description=DESCRIPTION)
     p.add_argument("model", metavar="MODEL", type=Path,
-                   help="float checkpoint (model.pt written by 'eevact train'); an exported .h5 "
-                        "is refused, it holds one quantization already")
+                   help="float checkpoint (model.pt written by 'eevact train'), or an exported "
+                        "integer network (FILE.h5 from export-lava or import-netx): its own "
+                        "integers are narrowed (no --finetuned)")
     p.add_argument("--data", type=Path, required=True, metavar="DIR",
                    help="dataset root; its test split is evaluated (see --format)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
@@ -186,9 +191,10 @@ def report(args: argparse.Namespace) -> int:
                         finetuned=args.finetuned, device=args.device)
     at = result["reference_time_s"]
     where = f"at {at:g} s" if at is not None else "at the end"
-    cells = [f"{row['label']} {row['top1_at_reference']:.3f}" for row in result["rows"]]
+    cells = [f"{row['label']} {row['top1_at_reference']:.3f}" for row in result["rows"][:2]]
+    reference = "the artifact" if result["mode"] == "artifact" else "float"
     print(f"report: {len(result['rows'])} rows over {result['n_samples']} recordings, Top-1 "
-          f"{where}: {cells[0]}; {cells[1]}; narrowest within 1 point of float: "
+          f"{where}: {'; '.join(cells)}; narrowest within 1 point of {reference}: "
           + ", ".join(f"{k} {v if v is not None else '-'}" for k, v in result["narrowest"].items())
           + f" -> {args.out / REPORT_HTML}")
     return 0

@@ -56,8 +56,20 @@ def _times(result: dict) -> list[str]:
     return [t for t in times if any(t in r["table"] for r in result["rows"])]
 
 
-def _float_row(result: dict) -> dict:
+def _is_artifact(result: dict) -> bool:
+    """A report on an exported network (no float model; :func:`eevact.sim.report.run_report`)."""
+    return result.get("mode") == "artifact"
+
+
+def _reference_row(result: dict) -> dict:
+    """What every row is compared with: the float model, or an artifact report's artifact."""
+    if _is_artifact(result):
+        return _baseline(result)
     return next(r for r in result["rows"] if r["widths"] is None and not r["sweeps"])
+
+
+def _reference_name(result: dict) -> str:
+    return "the artifact" if _is_artifact(result) else "float"
 
 
 def _finetune_rows(result: dict, tuned: dict) -> tuple[dict, dict, dict]:
@@ -95,56 +107,79 @@ def blocks(result: dict) -> list[tuple]:
     times = _times(result)
     at = result["reference_time_s"]
     ref = f"{at:g} s" if at is not None else "the end"
-    flt, base = _float_row(result), _baseline(result)
+    flt, base = _reference_row(result), _baseline(result)
+    artifact = _is_artifact(result)
+    what = "Artifact" if artifact else "Model"
     out: list[tuple] = [
         ("h1", "Accuracy vs quantization"),
-        ("p", f"Model `{result['model']}` (SHA-256 `{result['model_sha256'][:12]}…`), data "
+        ("p", f"{what} `{result['model']}` (SHA-256 `{result['model_sha256'][:12]}…`), data "
               f"`{result['data']}` ({result['data_format']}, {result['split']} split, "
               f"{result['n_samples']} recordings, dt {1000 * result['dt_s']:g} ms), "
-              f"{result['readout']}-membrane readout, every recording from its start. Every "
-              f"integer row is the bit-exact integer reference of the model quantized at that "
-              f"row's widths, exactly as `export-lava` with the same flags quantizes it."),
+              f"{result['readout']}-membrane readout, every recording from its start. "
+              + ("An exported integer network, without its float model: every row is the "
+                 "bit-exact integer reference of the artifact with its own integers rounded to "
+                 "that row's widths (`eevact/quantize/narrow.py`: B-bit weight mantissas at each "
+                 "layer's own scale, decays to their D leading bits, thresholds to T-bit "
+                 "mantissas, states saturating at W bits); the row `artifact` is the file as "
+                 "it is, and every comparison is with it." if artifact else
+                 "Every integer row is the bit-exact integer reference of the model quantized "
+                 "at that row's widths, exactly as `export-lava` with the same flags quantizes "
+                 "it.")),
         ("h2", "Summary"),
     ]
-    delta = 100 * (base["top1_at_reference"] - flt["top1_at_reference"])
-    summary = [f"At Loihi 2's widths (8-bit weights, 12-bit decays, 17-bit thresholds, 24-bit "
-               f"states) the integer network's Top-1 at {ref} is "
-               f"{100 * base['top1_at_reference']:.1f} % against the float model's "
-               f"{100 * flt['top1_at_reference']:.1f} % ({delta:+.1f} points), and it "
-               f"predicts the float model's class at "
-               f"{_num(None if base['agreement'] is None else 100 * base['agreement'], '.2f')} % "
-               f"of all (recording, step) pairs."]
+    if artifact:
+        summary = [f"The artifact's Top-1 at {ref} is {100 * base['top1_at_reference']:.1f} %."]
+    else:
+        delta = 100 * (base["top1_at_reference"] - flt["top1_at_reference"])
+        summary = [f"At Loihi 2's widths (8-bit weights, 12-bit decays, 17-bit thresholds, "
+                   f"24-bit states) the integer network's Top-1 at {ref} is "
+                   f"{100 * base['top1_at_reference']:.1f} % against the float model's "
+                   f"{100 * flt['top1_at_reference']:.1f} % ({delta:+.1f} points), and it "
+                   f"predicts the float model's class at "
+                   f"{_num(None if base['agreement'] is None else 100 * base['agreement'], '.2f')}"
+                   f" % of all (recording, step) pairs."]
     for sweep, width in result["narrowest"].items():
         if not any(sweep in r["sweeps"] for r in result["rows"]):
             continue
         name = SWEEP_TITLES[sweep].lower()
-        summary.append(f"Narrowest {name} within 1 point of float at {ref}: "
+        summary.append(f"Narrowest {name} within 1 point of {_reference_name(result)} at {ref}: "
                        + ("none in the grid" if width is None else f"{width}") + ".")
     out.append(("p", " ".join(summary)))
     head = ["row", *[f"{t} s" for t in times], "final", "agreement", "clipped", "err. mean",
             "warnings"]
-    out.append(("p", "Accuracy cells: Top-1 / Top-5 in % at each table time. Agreement: the "
-                     "fraction of (recording, step) pairs where the integer network predicts "
-                     "the float model's class, aligned by its pipeline latency. Clipped: weights "
-                     "clipped to their mantissa; err. mean: the mean over layers of each "
-                     "layer's mean |dequantized − float| weight over its largest |weight|."))
+    if artifact:
+        out.append(("p", "Accuracy cells: Top-1 / Top-5 in % at each table time. Agreement: the "
+                         "fraction of (recording, step) pairs where the row predicts the "
+                         "artifact's class at the same step. Clipped: weights clipped to their "
+                         "mantissa; err. mean: the mean over layers of each layer's mean "
+                         "|narrowed − artifact| weight over its largest |weight|."))
+    else:
+        out.append(("p", "Accuracy cells: Top-1 / Top-5 in % at each table time. Agreement: the "
+                         "fraction of (recording, step) pairs where the integer network predicts "
+                         "the float model's class, aligned by its pipeline latency. Clipped: "
+                         "weights clipped to their mantissa; err. mean: the mean over layers of "
+                         "each layer's mean |dequantized − float| weight over its largest "
+                         "|weight|."))
     for sweep in ("weights", "decays", "thresholds", "states"):
         rows = _sweep_rows(result, sweep)
         if len(rows) <= 1:
             continue
         out.append(("h2", SWEEP_TITLES[sweep]))
-        out.append(("table", head, [_row_cells(flt, times)] + [_row_cells(r, times) for r in rows]))
+        first = [] if artifact else [_row_cells(flt, times)]  # an artifact's is the baseline
+        out.append(("table", head, first + [_row_cells(r, times) for r in rows]))
     out.append(("img", VS_QUANT_PNG, f"Top-1 at {ref} against each width"))
     layer_rows = [r for r in _sweep_rows(result, "layers") if _layer_of(r) is not None]
     if layer_rows:
         bits = result["grid"]["layer_bits"]
-        out.append(("h2", f"Per-layer sensitivity: one layer at {bits} bits, the rest at 8"))
-        lhead = ["layer", f"Top-1 at {ref} (%)", "lost vs 8 bits (points)", "lost vs float (points)",
-                 "agreement"]
+        out.append(("h2", f"Per-layer sensitivity: one layer at {bits} bits, {_rest(result)}"))
+        lhead = ["layer", f"Top-1 at {ref} (%)",
+                 *([] if artifact else ["lost vs 8 bits (points)"]),
+                 f"lost vs {_reference_name(result)} (points)", "agreement"]
         cells = []
         for r in sorted(layer_rows, key=lambda r: (r["agreement"] or 0.0, r["top1_at_reference"])):
             cells.append([f"`{_layer_of(r)}`", f"{100 * r['top1_at_reference']:.1f}",
-                          f"{100 * (base['top1_at_reference'] - r['top1_at_reference']):+.1f}",
+                          *([] if artifact else [
+                              f"{100 * (base['top1_at_reference'] - r['top1_at_reference']):+.1f}"]),
                           f"{100 * (flt['top1_at_reference'] - r['top1_at_reference']):+.1f}",
                           _num(None if r["agreement"] is None else 100 * r["agreement"], ".2f")])
         out.append(("table", lhead, cells))
@@ -172,10 +207,10 @@ def blocks(result: dict) -> list[tuple]:
                          "(`eevact/sim/observe.py`): saturations and wraps are exact counts of "
                          "(step, unit) pairs where a state met its clip or Lava's wrap rule "
                          "(0 means it never happened on this data, not that it cannot); rate: "
-                         "non-zero outputs per unit and step; SynOps per sample, the float "
-                         "model's counted on its own spikes."))
-        out.append(("table", *_observed_table(base, flt)))
-        out.append(("img", SYNOPS_PNG, "SynOps per layer, float vs integer"))
+                         "non-zero outputs per unit and step; SynOps per sample"
+                         + ("." if artifact else ", the float model's counted on its own spikes.")))
+        out.append(("table", *_observed_table(base, None if artifact else flt)))
+        out.append(("img", SYNOPS_PNG, "SynOps per layer" + ("" if artifact else ", float vs integer")))
         if len(observed) > 1:
             out.append(("p", "Saturations and wraps of every observed row, summed over nodes:"))
             out.append(("table", ["row", "saturations", "wraps"],
@@ -201,9 +236,16 @@ def _row_cells(r: dict, times: list[str]) -> list[str]:
 FLOAT_SYNAPSE = {"fusion.dense": "fusion.linear", "readout.dense": "readout.linear"}
 
 
-def _observed_table(base: dict, flt: dict) -> tuple[list[str], list[list[str]]]:
-    head = ["node", "type", "saturations", "wraps", "rate", "SynOps integer (M)", "SynOps float (M)"]
-    float_layers = flt.get("float_synops_layers") or {}
+def _rest(result: dict) -> str:
+    return "the rest as exported" if _is_artifact(result) else "the rest at 8"
+
+
+def _observed_table(base: dict, flt: dict | None) -> tuple[list[str], list[list[str]]]:
+    """The baseline's observed counts per node, beside the float model's SynOps (``flt``;
+    None: no float column)."""
+    head = ["node", "type", "saturations", "wraps", "rate", "SynOps integer (M)",
+            *([] if flt is None else ["SynOps float (M)"])]
+    float_layers = (flt or {}).get("float_synops_layers") or {}
     rows = []
     for name, c in base["observed"].items():
         if c["type"] in ("Flatten", "Concat", "Input"):
@@ -216,7 +258,8 @@ def _observed_table(base: dict, flt: dict) -> tuple[list[str], list[list[str]]]:
                      "–" if wraps is None else str(wraps),
                      f"{100 * c['rate']:.2f} %" if "rate" in c else "–",
                      f"{c['synops_per_sample'] / 1e6:.3f}" if "synops" in c else "–",
-                     "–" if fl is None else f"{(fl['macs'] + fl['acs']) / 1e6:.3f}"])
+                     *([] if flt is None else
+                       ["–" if fl is None else f"{(fl['macs'] + fl['acs']) / 1e6:.3f}"])])
     return head, rows
 
 
@@ -307,7 +350,7 @@ def plot_accuracy_vs_quantization(result: dict) -> bytes:
     sweeps = [s for s in ("weights", "decays", "thresholds", "states") if len(_sweep_rows(result, s)) > 1]
     fig = _figure(4.0 * max(1, len(sweeps)), 3.6)
     axes = fig.subplots(1, max(1, len(sweeps)), squeeze=False)[0]
-    flt = 100 * _float_row(result)["top1_at_reference"]
+    flt = 100 * _reference_row(result)["top1_at_reference"]
     at = result["reference_time_s"]
     for ax, sweep in zip(axes, sweeps):
         rows = _sweep_rows(result, sweep)
@@ -319,7 +362,8 @@ def plot_accuracy_vs_quantization(result: dict) -> bytes:
         else:
             pts = sorted((_width(r, sweep), 100 * r["top1_at_reference"]) for r in rows)
             ax.plot([b for b, _ in pts], [a for _, a in pts], "o-", label="integer")
-        ax.axhline(flt, color="k", linestyle="--", linewidth=1.0, label="float")
+        ax.axhline(flt, color="k", linestyle="--", linewidth=1.0,
+                   label="artifact" if _is_artifact(result) else "float")
         ax.set_xlabel(SWEEP_TITLES[sweep].lower())
         ax.set_ylim(0, 100)
         ax.grid(True, alpha=0.3)
@@ -345,27 +389,31 @@ def plot_layer_sensitivity(result: dict) -> bytes:
                     if result["reference_time_s"] is not None else "final Top-1 lost (points)")
     right.barh(names, [100 * ((base["agreement"] or 0.0) - (r["agreement"] or 0.0)) for r in rows],
                color="tab:purple")
-    right.set_xlabel("agreement with float lost (points)")
+    right.set_xlabel(f"agreement with {_reference_name(result)} lost (points)")
     for ax in (left, right):
         ax.axvline(0, color="k", linewidth=0.8)
         ax.grid(True, axis="x", alpha=0.3)
-    fig.suptitle(f"one layer at {result['grid']['layer_bits']} bits, the rest at 8")
+    fig.suptitle(f"one layer at {result['grid']['layer_bits']} bits, {_rest(result)}")
     return _png(fig)
 
 
 def plot_synops(result: dict) -> bytes:
-    """SynOps per sample of every synapse layer, float model vs integer baseline."""
-    base, flt = _baseline(result), _float_row(result)
-    float_layers = flt.get("float_synops_layers") or {}
+    """SynOps per sample of every synapse layer, float model vs integer baseline (an artifact
+    report: the artifact's alone)."""
+    base = _baseline(result)
     names = [n for n, c in (base.get("observed") or {}).items() if "synops" in c]
     fig = _figure(7.2, 3.8)
     ax = fig.add_subplot()
     xs = range(len(names))
-    ax.bar([x - 0.2 for x in xs], [base["observed"][n]["synops_per_sample"] / 1e6 for n in names],
-           0.4, label="integer (8 bits)")
-    fl = [float_layers.get(FLOAT_SYNAPSE.get(n, n)) for n in names]
-    ax.bar([x + 0.2 for x in xs], [0 if f is None else (f["macs"] + f["acs"]) / 1e6 for f in fl],
-           0.4, label="float")
+    integer = [base["observed"][n]["synops_per_sample"] / 1e6 for n in names]
+    if _is_artifact(result):
+        ax.bar(list(xs), integer, 0.6, label="artifact")
+    else:
+        float_layers = _reference_row(result).get("float_synops_layers") or {}
+        ax.bar([x - 0.2 for x in xs], integer, 0.4, label="integer (8 bits)")
+        fl = [float_layers.get(FLOAT_SYNAPSE.get(n, n)) for n in names]
+        ax.bar([x + 0.2 for x in xs], [0 if f is None else (f["macs"] + f["acs"]) / 1e6 for f in fl],
+               0.4, label="float")
     ax.set_xticks(list(xs), names, rotation=45, ha="right", fontsize="small")
     ax.set_ylabel("SynOps per sample (M)")
     ax.legend(fontsize="small")
@@ -374,11 +422,12 @@ def plot_synops(result: dict) -> bytes:
 
 
 def plot_over_time(result: dict) -> bytes:
-    """Top-1 over observation time: float, the baseline and each weight width at P100."""
+    """Top-1 over observation time: float (not in an artifact report), the baseline and each
+    weight width at P100."""
     times = result["observation_times_s"]
     fig = _figure(7.2, 4.2)
     ax = fig.add_subplot()
-    shown = [_float_row(result), _baseline(result)] + [
+    shown = [*([] if _is_artifact(result) else [_reference_row(result)]), _baseline(result)] + [
         r for r in _sweep_rows(result, "weights")
         if r["widths"]["weight_percentile"] == 100.0 and r["widths"]["weight_bits"] in (6, 4, 2)]
     for r in shown:
@@ -402,7 +451,7 @@ def plot_finetuning(result: dict) -> bytes:
     times = result["observation_times_s"]
     fig = _figure(7.2, 4.2)
     ax = fig.add_subplot()
-    ax.plot(times, [100 * a for a in _float_row(result)["topk"]["1"]], color="k", linewidth=1.2,
+    ax.plot(times, [100 * a for a in _reference_row(result)["topk"]["1"]], color="k", linewidth=1.2,
             label="float")
     for i, tuned in enumerate(result["finetuned"]):
         before, after, _ = _finetune_rows(result, tuned)

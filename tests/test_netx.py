@@ -7,6 +7,7 @@ fire, so that the comparison cannot pass on silence. Published networks come fro
 wheel (its netx tests); one more is written here by hand with h5py in netx's layout.
 """
 import importlib.util
+import json
 from pathlib import Path
 
 import h5py
@@ -179,13 +180,9 @@ def test_import_then_export_gives_back_the_published_file(tmp_path):
                 assert a[f"layer/{i}/neuron/{key}"][()] == b[f"layer/{i}/neuron/{key}"][()]
 
 
-def test_import_netx_with_a_dataset_runs_evaluate_simulate_and_verify(tmp_path, capsys):
-    from eevact.eventdata.synth import generate
-
-    data = generate(tmp_path / "data", seed=2, n_subjects=2, test_subjects=1, repeats=1,
-                    frame_size=32)
-    path = tmp_path / "stream.net"
-    with h5py.File(path, "w") as f:  # (2, 32, 32) -> conv 2->8 k5 s2 p2 -> flatten -> dense 12
+def _write_stream_netx(path: Path) -> Path:
+    """A netx file for synthetic data: (2, 32, 32) -> conv 2->8 k5 s2 p2 -> flatten -> dense 12."""
+    with h5py.File(path, "w") as f:
         rng = np.random.default_rng(9)
         layers = f.create_group("layer")
         g = layers.create_group("0")
@@ -203,8 +200,24 @@ def test_import_netx_with_a_dataset_runs_evaluate_simulate_and_verify(tmp_path, 
         g["weight"] = rng.integers(-3, 8, size=(12, 8 * 16 * 16)).astype(np.float32)
         n = g.create_group("neuron")
         n["type"], n["iDecay"], n["vDecay"], n["vThMant"] = np.array(b"CUBA", dtype=object), 4096, 200, 200
-    artifact = tmp_path / "net.h5"
-    assert main(["import-netx", str(path), "--out", str(artifact), "--data", str(data)]) == 0
+    return path
+
+
+@pytest.fixture(scope="module")
+def netx_stream(tmp_path_factory):
+    """Synthetic data and a netx network for it, imported with ``--data``: ``(tmp, data, .h5)``."""
+    from eevact.eventdata.synth import generate
+
+    tmp = tmp_path_factory.mktemp("netx_stream")
+    data = generate(tmp / "data", seed=2, n_subjects=2, test_subjects=1, repeats=1, frame_size=32)
+    artifact = tmp / "net.h5"
+    assert main(["import-netx", str(_write_stream_netx(tmp / "stream.net")), "--out", str(artifact),
+                 "--data", str(data)]) == 0
+    return tmp, data, artifact
+
+
+def test_import_netx_with_a_dataset_runs_evaluate_simulate_and_verify(netx_stream, capsys):
+    tmp_path, data, artifact = netx_stream
     net = read_artifact(artifact)
     assert net.nodes["input"].max_count == 15 and net.dt_us == 2000
     assert net.nodes["layer1.synapse"].stride == (2, 2)
@@ -216,6 +229,105 @@ def test_import_netx_with_a_dataset_runs_evaluate_simulate_and_verify(tmp_path, 
     code = main(["verify", str(artifact), "--data", str(data), "--samples", "1", "--steps", "30",
                  "--json", str(tmp_path / "verify.json")])
     assert code == 0, capsys.readouterr().out  # bit-exact, and every spiking node fired
+
+
+def test_report_on_an_imported_network_narrows_its_own_integers(netx_stream, capsys):
+    """``eevact report FILE.h5``: each row is the artifact's integers narrowed; the rows equal
+    ``evaluate`` of the narrowed networks written to disk, the narrowed integers are the ones
+    worked out by hand, agreement is recounted here, and a narrowed network stays bit-exact on
+    Lava (``verify``)."""
+    from eevact.early.evaluate import predicted_classes
+    from eevact.eventdata.dataset import EventDataset, collate_padded
+    from eevact.eventdata.events import Encoding
+    from eevact.eventdata.formats import open_dataset
+    from eevact.quantize.narrow import narrow_network
+    from eevact.quantize.widths import Widths
+    from eevact.sim.reference import scores_mean
+
+    tmp, data, artifact = netx_stream
+    out = tmp / "rep"
+    assert main(["report", str(artifact), "--data", str(data), "--out", str(out),
+                 "--weight-bits", "8,4", "--percentiles", "100", "--decay-bits", "6",
+                 "--threshold-bits", "4", "--state-bits", "16", "--layer-bits", "2",
+                 "--batch-size", "4"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    layers = ["layer1.synapse", "layer3.synapse", "decoder.dense"]
+    assert report["mode"] == "artifact" and report["layers"] == layers
+    rows = {r["label"]: r for r in report["rows"]}
+    assert list(rows) == ["artifact", "4 bits, P100", "8 bits, P100, decays 6",
+                          "8 bits, P100, thresholds 4", "8 bits, P100, states 16",
+                          *[f"8 bits, P100, {layer} 2" for layer in layers]]
+
+    # the narrowed integers, by hand: the conv weights lie in -4..11 (q = 11, 4 bits: k = 1)
+    base = read_artifact(artifact)
+    w = base.nodes["layer1.synapse"].weight
+    four, _ = narrow_network(base, Widths.of(weight_bits=4))
+    assert np.array_equal(four.nodes["layer1.synapse"].weight, 2 * np.rint(w / 2))
+    assert {11, -3, 5, 1} <= set(w.ravel().tolist())  # 11 -> 12, -3 -> -4, 5 -> 4, 1 -> 0
+    decays, _ = narrow_network(base, Widths.of(decay_bits=6))  # dv = rint(dv·64/4096) << 6
+    assert (decays.nodes["layer1"].dv, decays.nodes["layer3"].dv) == (320, 192)
+    assert decays.nodes["layer1"].du == 4095 and decays.nodes["decoder"].dv.tolist() == [4095] * 12
+    thresholds, _ = narrow_network(base, Widths.of(threshold_bits=4))  # 200 = 12.5·16 -> 12·16
+    assert (thresholds.nodes["layer1"].vth, thresholds.nodes["layer3"].vth) == (30, 192)
+    states, summary = narrow_network(base, Widths.of(state_bits=12))
+    assert all(states.nodes[n].state_bits == 12 for n in ("layer1", "layer3", "decoder"))
+    assert any("layer3: vth << 6 = 12800" in m for m in summary["warnings"])  # 12800 > 2047
+
+    # every row is what evaluate reports on the narrowed network, written as an artifact
+    narrowed = {"artifact": base, "4 bits, P100": four, "8 bits, P100, decays 6": decays,
+                "8 bits, P100, thresholds 4": thresholds,
+                "8 bits, P100, states 16": narrow_network(base, Widths.of(state_bits=16))[0]}
+    for label, net in narrowed.items():
+        path = tmp / f"narrowed-{len(label)}.h5"
+        write_artifact(path, net, report=None)
+        assert main(["evaluate", str(path), "--data", str(data), "--backend", "fixed",
+                     "--out", str(tmp / "narrowed-eval"), "--batch-size", "4"]) == 0
+        evaluation = json.loads((tmp / "narrowed-eval" / "eval.json").read_text())
+        for key in ("table", "final"):
+            assert rows[label][key] == evaluation[key], (label, key)
+        assert rows[label]["topk"] == {k: [round(a, 6) for a in c]
+                                       for k, c in evaluation["topk"].items()}, label
+    # the narrowings change what the network does: they are not the artifact again
+    assert len({json.dumps(rows[label]["topk"]) for label in narrowed}) == len(narrowed)
+    assert len(set(rows["artifact"]["topk"]["5"])) > 1 and max(rows["artifact"]["topk"]["5"]) > 0
+
+    # agreement, recounted: same step, every step from the pipeline latency on
+    encoding = Encoding.from_dict(base.encoding)
+    frames, _, lengths = collate_padded(list(EventDataset(open_dataset(data), "test", encoding)))
+    latency = base.latency()[base.output_name]
+    pred = {label: predicted_classes(scores_mean(run_reference(narrowed[label], frames)))
+            for label in ("artifact", "4 bits, P100")}
+    agree = pairs = 0
+    for b, n in enumerate(lengths.tolist()):
+        agree += int((pred["artifact"][latency:n, b] == pred["4 bits, P100"][latency:n, b]).sum())
+        pairs += n - latency
+    assert rows["4 bits, P100"]["agreement"] == agree / pairs
+    assert 0 < agree < pairs and rows["artifact"]["agreement"] == 1.0
+
+    # what happened inside: every layer fired, the 16-bit states saturated (and said so)
+    observed = rows["artifact"]["observed"]
+    assert observed["layer1"]["rate"] > 0 and observed["layer3"]["rate"] > 0
+    sixteen = rows["8 bits, P100, states 16"]
+    assert sum(v for c in sixteen["observed"].values() for k, v in c.items()
+               if k.endswith("_saturations")) > 0
+    assert "states at 16 bits" in sixteen["warnings"][0]
+    md = (out / "report.md").read_text()
+    assert "Artifact `" in md and "| artifact |" in md and "SynOps float" not in md
+    assert "within 1 point of the artifact" in md
+
+    # a narrowed network is still one Lava runs bit-exactly
+    path = tmp / "narrowed-all.h5"
+    write_artifact(path, narrow_network(base, Widths.of(weight_bits=4, decay_bits=6,
+                                                        threshold_bits=4))[0], report=None)
+    code = main(["verify", str(path), "--data", str(data), "--samples", "1", "--steps", "30",
+                 "--json", str(tmp / "verify-narrowed.json")])
+    assert code == 0, capsys.readouterr().out
+
+    # a before/after fine-tuning comparison needs the float model
+    capsys.readouterr()
+    assert main(["report", str(artifact), "--data", str(data), "--out", str(tmp / "rep2"),
+                 "--finetuned", str(PLIF_MODEL)]) == 2
+    assert "needs the float model.pt" in _error_line(capsys)
 
 
 def _error_line(capsys) -> str:
