@@ -27,7 +27,7 @@ from finetune_targets import VARIANTS, model_of  # noqa: E402
 def compare(artifact_report: dict, model_report: dict) -> list[dict]:
     """One entry per artifact row: its widths' row in the model report, side by side."""
     by_widths = {json.dumps(r["widths"], sort_keys=True): r for r in model_report["rows"]
-                 if r["widths"] is not None and not {"before", "after"} & set(r["sweeps"])}
+                 if r["widths"] is not None and "after" not in r["sweeps"]}  # not fine-tuned
     out = []
     for row in artifact_report["rows"]:
         twin = by_widths.get(json.dumps(row["widths"], sort_keys=True))
@@ -77,7 +77,25 @@ def readme(variant: str, model: Path, artifact_report: dict, model_report: dict,
         lines.append(f"| {r['label']} | {_pct(r['narrowed_top1'])} | "
                      f"{_pct(r['narrowed_agreement_with_artifact'])} | {_pct(r['quantized_top1'])} | "
                      f"{_pct(r['quantized_agreement_with_float'])} |")
-    lines += ["", "Narrowest width within 1 point of the reference: "
+    best = {}
+    for r in rows:
+        if r["sweeps"] and "weights" in r["sweeps"] and not r["widths"]["layer_weight_bits"]:
+            b = best.setdefault(r["widths"]["weight_bits"], [0.0, 0.0])
+            b[0] = max(b[0], r["narrowed_top1"])
+            b[1] = max(b[1], r["quantized_top1"] or 0.0)
+    same = all(r["narrowed_top1"] == next(
+        q["narrowed_top1"] for q in rows if q["widths"] == {**r["widths"], "weight_percentile": 100.0})
+        for r in rows if r["widths"]["weight_percentile"] != 100.0)
+    lines += ["", "Best Top-1 of each weight width over the percentiles, narrowed / quantized "
+              "from float: " + ", ".join(f"{bits} bits {_pct(n)} / {_pct(q)}"
+                                          for bits, (n, q) in sorted(best.items(), reverse=True))
+              + ". Narrowing can only round what the export rounded already, at a power-of-two "
+              "step (each layer keeps its scale), where the quantizer gives every width a scale "
+              "of its own. The percentile moves a narrowed layer's step only where it takes the "
+              "largest kept weight below a power of two"
+              + ("; on this network it never does (every P < 100 row has its P100 row's Top-1)."
+                 if same else "."),
+              "", "Narrowest width within 1 point of the reference: "
               + ", ".join(f"{k} {v if v is not None else '–'} (from float: "
                           f"{model_report['narrowest'][k] if model_report['narrowest'][k] is not None else '–'})"
                           for k, v in artifact_report["narrowest"].items()) + ".", ""]

@@ -361,7 +361,8 @@ def plot_accuracy_vs_quantization(result: dict) -> bytes:
                 ax.plot([b for b, _ in pts], [a for _, a in pts], "o-", label=f"P{pct:g}")
         else:
             pts = sorted((_width(r, sweep), 100 * r["top1_at_reference"]) for r in rows)
-            ax.plot([b for b, _ in pts], [a for _, a in pts], "o-", label="integer")
+            ax.plot([b for b, _ in pts], [a for _, a in pts], "o-",
+                    label="narrowed" if _is_artifact(result) else "integer")
         ax.axhline(flt, color="k", linestyle="--", linewidth=1.0,
                    label="artifact" if _is_artifact(result) else "float")
         ax.set_xlabel(SWEEP_TITLES[sweep].lower())
