@@ -16,8 +16,10 @@ $(STAMP): requirements/stack.txt requirements/lava.txt pyproject.toml setup.py
 	$(VPY) -m pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
+# two workers, whole files each: Lava's runs leave a core idle much of the time (a verify run
+# uses 1.2 of 2 cores), so the suite takes about half as long as in one process
 test: venv browser
-	$(VPY) -m pytest -q
+	$(VPY) -m pytest -q -n 2 --dist loadfile
 
 # Debian's Chromium: the report's HTML is checked in a real headless browser
 browser:

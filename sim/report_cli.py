@@ -93,7 +93,8 @@ def register(subparsers) -> None:
                         f"are always observed (default {DEFAULT_STATE_BITS}; 'none' skips it)")
     p.add_argument("--layer-bits", default=DEFAULT_LAYER_BITS, metavar="B",
                    help=f"per-layer sensitivity: each layer alone at B-bit weights, the rest "
-                        f"at 8 (default {DEFAULT_LAYER_BITS}; 'none' skips it)")
+                        f"at 8 (for an exported .h5: each synapse node, the rest as exported; "
+                        f"default {DEFAULT_LAYER_BITS}; 'none' skips it)")
     p.add_argument("--observe", default="baseline", metavar="{" + ",".join(OBSERVE_CHOICES) + "}",
                    help="which integer rows also count saturations, wraps, spike rates and "
                         "SynOps per layer on the test split (a few times slower per row): "

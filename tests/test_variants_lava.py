@@ -6,8 +6,10 @@ the same model every run on one machine), so that training → export → verify
 end; the other five are the trained tiny models committed in
 ``docs/results/integer-tiny/models`` (16 epochs on the same benchmark), which have a trained
 network's weights and batch-norm statistics without a minute of training each. One test
-recording then runs for 400 steps, long enough for the deepest layer of each variant to
-fire. The check is verify's own verdict: every value of every node bit-exact, the fast
+recording then runs long enough for every layer of the variant to fire repeatedly: 200 steps
+for the committed PLIF + EGU / EGRU nets (their sparsest layer fires 256-266 times in 200
+steps, counted by the reference), 400 for the adLIF nets (the committed adLIF's dorsal.2
+fires once in its first 200 steps) and for the PLIF trained here for 3 epochs only. The check is verify's own verdict: every value of every node bit-exact, the fast
 (unrecorded) reference's readout bit-exact, and no silent spiking node.
 """
 from pathlib import Path
@@ -25,7 +27,9 @@ VARIANTS = {
     "adlif+egu": {"neuron": "adlif", "fusion_unit": "egu"},
     "adlif+egru": {"neuron": "adlif", "fusion_unit": "egru"},
 }
-STEPS = 400
+#: steps verified per variant (module docstring)
+STEPS = {"plif": 400, "plif+egu": 200, "plif+egru": 200, "adlif": 400, "adlif+egu": 400,
+         "adlif+egru": 400}
 #: the committed trained model of each variant but the one trained here
 COMMITTED = {"plif+egu": "8df6dc83", "plif+egru": "ac179ecf", "adlif": "71dc10a5",
              "adlif+egu": "ee77e351", "adlif+egru": "c36712fc"}
@@ -56,7 +60,7 @@ def test_trained_variant_verifies_bit_exact_with_every_node_active(variant, benc
                             log=lambda s: None)
     assert export_lava_main([str(model), "--out", str(tmp_path / "net.h5")]) == 0
     code = main(["verify", str(tmp_path / "net.h5"), "--data", str(benchmark), "--samples", "1",
-                 "--steps", str(STEPS), "--json", str(tmp_path / "verify.json"), "--fast"])
+                 "--steps", str(STEPS[variant]), "--json", str(tmp_path / "verify.json"), "--fast"])
     report = json.loads((tmp_path / "verify.json").read_text())
     assert report["bit_exact"] and report["mismatches"] == 0, report["first_divergence"]
     assert report["fast"]["bit_exact"] and report["fast"]["values_compared"] > 0

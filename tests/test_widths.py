@@ -81,11 +81,18 @@ def test_quantizer_applies_every_width():
         quantize_checkpoint(ADLIF_EGU, widths=Widths.of(layer_weight_bits={"fusio": 4}))
 
 
-def test_narrowed_network_is_bit_exact_on_lava_with_every_node_active(tmp_path, single_threaded):
-    from eevact.cli import export_lava_main, main
+@pytest.fixture(scope="module")
+def benchmark(tmp_path_factory):
+    """The synthetic benchmark (seed 0) the committed tiny models were trained on."""
     from eevact.eventdata.synth import generate
+    return generate(tmp_path_factory.mktemp("synth") / "data", seed=0)
 
-    data = generate(tmp_path / "data", seed=0)
+
+def test_narrowed_network_is_bit_exact_on_lava_with_every_node_active(benchmark, tmp_path,
+                                                                      single_threaded):
+    from eevact.cli import export_lava_main, main
+
+    data = benchmark
     assert export_lava_main([str(ADLIF_EGU), "--out", str(tmp_path / "net.h5"), "--decay-bits", "6",
                              "--threshold-bits", "8", "--layer-bits", "fusion=4,readout=5"]) == 0
     code = main(["verify", str(tmp_path / "net.h5"), "--data", str(data), "--samples", "1",
@@ -115,18 +122,20 @@ def _observed_saturations(model, widths, data, steps):
     return net, observer.result()
 
 
-@pytest.mark.parametrize("variant, key", [("plif", "e8d0f976"), ("adlif+egu", "ee77e351")])
-def test_narrow_states_saturate_and_stay_bit_exact_on_lava(variant, key, tmp_path, single_threaded):
+@pytest.mark.parametrize("variant, key, steps", [("plif", "e8d0f976", 200),
+                                                 ("adlif+egu", "ee77e351", 400)])
+def test_narrow_states_saturate_and_stay_bit_exact_on_lava(variant, key, steps, benchmark,
+                                                          tmp_path, single_threaded):
     """16-bit states (no Loihi 2 setting: the report's what-if) on Lava, the stock LIF model at
     that width and our units', against the reference, in a window where the states do
     saturate and the LIF current does wrap (counted by the observer, so the clip and the
-    wrap are what is compared)."""
+    wrap are what is compared; the adLIF's ``w`` and the EGU's ``c`` first clip after 300
+    steps, the PLIF's clips and wraps number hundreds by step 200)."""
     from eevact.cli import export_lava_main, main
-    from eevact.eventdata.synth import generate
 
     model = next((ROOT / "docs/results/integer-tiny/models").glob(f"{key}*/model.pt"))
-    data = generate(tmp_path / "data", seed=0)
-    net, counts = _observed_saturations(model, Widths.of(state_bits=16), data, 400)
+    data = benchmark
+    net, counts = _observed_saturations(model, Widths.of(state_bits=16), data, steps)
     assert all(int(n.state_bits) == 16 for n in net.nodes.values() if hasattr(n, "state_bits"))
     assert counts["readout.li"]["v_saturations"] > 0
     if variant == "plif":
@@ -137,7 +146,7 @@ def test_narrow_states_saturate_and_stay_bit_exact_on_lava(variant, key, tmp_pat
         assert counts["fusion.egu"]["c_saturations"] > 0
     assert export_lava_main([str(model), "--out", str(tmp_path / "net.h5"), "--state-bits", "16"]) == 0
     code = main(["verify", str(tmp_path / "net.h5"), "--data", str(data), "--samples", "1",
-                 "--steps", "400", "--json", str(tmp_path / "verify.json"), "--fast"])
+                 "--steps", str(steps), "--json", str(tmp_path / "verify.json"), "--fast"])
     report = json.loads((tmp_path / "verify.json").read_text())
     assert code == 0 and report["bit_exact"] and report["mismatches"] == 0
     assert report["silent_nodes"] == [] and report["values_compared"] > 1_000_000
