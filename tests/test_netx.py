@@ -330,6 +330,48 @@ def test_report_on_an_imported_network_narrows_its_own_integers(netx_stream, cap
     assert "needs the float model.pt" in _error_line(capsys)
 
 
+def test_interrupted_artifact_report_resumes_with_its_reference(netx_stream, tmp_path, monkeypatch):
+    """An artifact report interrupted after its reference row (the artifact) and one more
+    resumes with the kept rows and reference scores: only the points not yet done run, and
+    the rows (agreement included) equal an uninterrupted report's and a two-process one's."""
+    from eevact.sim import report as report_module
+
+    _, data, artifact = netx_stream
+    grid = report_module.Grid(weight_bits=(8, 4), percentiles=(100.0,), decay_bits=(6,),
+                              threshold_bits=(), state_bits=(), layer_bits=None)
+    full = report_module.run_report(artifact, data, tmp_path / "full", grid=grid, batch_size=4,
+                                    progress=False)
+    assert [r["label"] for r in full["rows"]] == ["artifact", "4 bits, P100",
+                                                  "8 bits, P100, decays 6"]
+    assert all(0 < r["agreement"] < 1 for r in full["rows"][1:])
+    real = report_module._evaluate_point
+    calls = []
+
+    def interrupted(*args, **kwargs):
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        calls.append(args)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(report_module, "_evaluate_point", interrupted)
+    out = tmp_path / "rep"
+    with pytest.raises(KeyboardInterrupt):
+        report_module.run_report(artifact, data, out, grid=grid, batch_size=4, progress=False)
+    assert not (out / "report.json").exists()
+    assert (out / ".report-partial" / "reference_scores.pt").is_file()
+    counted = []
+    monkeypatch.setattr(report_module, "_evaluate_point",
+                        lambda *a, **k: counted.append(a) or real(*a, **k))
+    resumed = report_module.run_report(artifact, data, out, grid=grid, batch_size=4,
+                                       progress=False)
+    assert len(counted) == 1                                    # the one point not yet done
+    assert resumed["rows"] == full["rows"]
+    monkeypatch.setattr(report_module, "_evaluate_point", real)
+    both = report_module.run_report(artifact, data, tmp_path / "jobs", grid=grid, batch_size=4,
+                                    jobs=2, progress=False)
+    assert both["rows"] == full["rows"]
+
+
 def _error_line(capsys) -> str:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1, err
