@@ -32,6 +32,10 @@ formatted traceback, the same text Lava logs): on a failure it raises
 processes and frees Lava's shared memory. A good run is stopped with ``runtime.stop()``;
 either way no simulator process outlives the call.
 
+The supervision of a run (:class:`Probe`, :func:`supervised`, :func:`wait_for_run`,
+:func:`simulator_cfg`, :func:`lava_root_handlers_removed`) is public: :mod:`eevact.sim.netx_lava`
+runs lava-dl's own netx networks under it.
+
 Interruptions: a terminal's Ctrl-C sends SIGINT to the whole process group, so every
 simulator process would get it too and print its own KeyboardInterrupt traceback (dozens
 of them); SIGTERM sent to the group would kill Lava's shared-memory servers before they
@@ -73,7 +77,8 @@ from eevact.sim.reference import trace_vars, wrap_int32
 POLL_S = 0.005
 #: Seconds to wait for a failed child's traceback after its runtime service reported it.
 FAILURE_REPORT_S = 5.0
-#: How long the last probe values may take to arrive after the run is DONE (:func:`_wait`).
+#: How long the last probe values may take to arrive after the run is DONE
+#: (:func:`wait_for_run`).
 DELIVERY_GRACE_S = 5.0
 #: Arrays an I/O channel holds before its sender waits for this process to drain it.
 CHANNEL_BUFFER = 32
@@ -203,7 +208,7 @@ def run_lava(net: IntNetwork, frames, *, steps: int | None = None,
     t0 = time.perf_counter()
     if steps is not None:
         frames = fit_steps(frames, steps)
-    with _lava_root_handlers_removed():
+    with lava_root_handlers_removed():
         run = run_graph(build_lava_graph(net, frames), record=record)
     run.wall_s = time.perf_counter() - t0
     return run
@@ -213,17 +218,17 @@ def run_graph(graph: LavaGraph, *, record: bool = True) -> LavaRun:
     """Runs a built graph for its ``graph.steps`` steps and reads back the probes."""
     t0 = time.perf_counter()
     proc = graph.readout
-    cfg = _run_cfg()
-    probes: dict[tuple[str, str], list[_Probe]] = {}
-    with _supervised(proc, probes) as (signals, finished):
+    cfg = simulator_cfg()
+    probes: dict[tuple[str, str], list[Probe]] = {}
+    with supervised(proc, probes) as (signals, finished):
         _attach_probes(graph, record, probes)  # fills `probes` as it goes: all get closed
         signals.check()
         proc.create_runtime(run_cfg=cfg)
         signals.check()
         t_run = time.perf_counter()
         proc.run(condition=RunSteps(num_steps=graph.steps, blocking=False))
-        _wait(proc.runtime, [p for ps in probes.values() for p in ps], signals.check,
-              expected=graph.steps)
+        wait_for_run(proc.runtime, [p for ps in probes.values() for p in ps], signals.check,
+                     expected=graph.steps)
         run_s = time.perf_counter() - t_run
         finished()
 
@@ -252,11 +257,11 @@ def stream_lava(net: IntNetwork, windows, steps: int, on_readout) -> LavaRun:
 
     t0 = time.perf_counter()
     steps = int(steps)
-    with _lava_root_handlers_removed():
+    with lava_root_handlers_removed():
         graph = build_lava_graph(net, None, steps=steps)
         proc, source = graph.readout, graph.source
-        cfg = _run_cfg()
-        probes: dict[tuple[str, str], list[_Probe]] = {}
+        cfg = simulator_cfg()
+        probes: dict[tuple[str, str], list[Probe]] = {}
         zeros = np.zeros(lava_shape(net.nodes[net.input_name].shape), dtype=np.int32)
         pending, chunks = iter(()), iter(windows)
         sent = delivered = 0
@@ -271,7 +276,7 @@ def stream_lava(net: IntNetwork, windows, steps: int, on_readout) -> LavaRun:
                 pending = iter(prepare_frames(net, window))
             return frame
 
-        with _supervised(proc, probes) as (signals, finished):
+        with supervised(proc, probes) as (signals, finished):
             _attach_probes(graph, False, probes)
             signals.check()
             proc.create_runtime(run_cfg=cfg)
@@ -299,7 +304,7 @@ def stream_lava(net: IntNetwork, windows, steps: int, on_readout) -> LavaRun:
                 time.sleep(POLL_S / 5)
             if next_frame() is not None:
                 raise InputError(f"the input holds more than the {steps} steps to run")
-            _wait(proc.runtime, flat, signals.check)
+            wait_for_run(proc.runtime, flat, signals.check)
             run_s = time.perf_counter() - t_run
             finished()
     return LavaRun(readout={}, trace=None, steps=steps, run_s=run_s,
@@ -308,7 +313,7 @@ def stream_lava(net: IntNetwork, windows, steps: int, on_readout) -> LavaRun:
 
 
 @contextlib.contextmanager
-def _supervised(proc, probes: dict):
+def supervised(proc, probes: dict):
     """Both runners' supervision of a run: signals deferred and the simulator's children
     quiet (module docstring); an exception inside Lava becomes a :class:`LavaRunError`
     with the child tracebacks; whatever happens, the runtime is shut down (cleanly once
@@ -333,7 +338,7 @@ def _supervised(proc, probes: dict):
                     p.close()
 
 
-def _run_cfg() -> Loihi2SimCfg:
+def simulator_cfg() -> Loihi2SimCfg:
     """Lava's CPU simulator, fixed-point models; the I/O processes have a Loihi and an async
     model each, both untagged: name the ones we want."""
     return Loihi2SimCfg(select_tag="fixed_pt",
@@ -379,7 +384,7 @@ def _targets(graph: LavaGraph, name: str) -> dict[str, list]:
     return found
 
 
-class _Probe:
+class Probe:
     """One recorded Lava Var or OutPort: a ``VarWire`` or an ``Extractor`` and the arrays
     it has delivered so far (one per step)."""
 
@@ -422,13 +427,13 @@ class _Probe:
 
 
 def _attach_probes(graph: LavaGraph, record: bool,
-                   probes: dict[tuple[str, str], list[_Probe]]) -> None:
+                   probes: dict[tuple[str, str], list[Probe]]) -> None:
     """Adds one probe per recorded target to ``probes`` (every node, or the readout)."""
     for name in (graph.order if record else [graph.net.output_name]):
         for var, targets in _targets(graph, name).items():
             parts = probes.setdefault((name, var), [])
             for target in targets:
-                parts.append(_Probe(target))
+                parts.append(Probe(target))
 
 
 def _to_trace(graph: LavaGraph, probes) -> dict[str, dict[str, torch.Tensor]]:
@@ -467,8 +472,8 @@ def _message(failures: list[str]) -> str:
     return (f"{len(failures)} Lava process(es) failed:\n" + "\n".join(failures)).rstrip()
 
 
-def _wait(runtime, probes: list[_Probe], check_signals=lambda: None,
-          expected: int | None = None) -> None:
+def wait_for_run(runtime, probes: list[Probe], check_signals=lambda: None,
+                 expected: int | None = None) -> None:
     """Waits for the non-blocking run to finish, draining the probes as it goes (their
     senders block on a full channel), or raises LavaRunError on a failure;
     ``check_signals()`` is called at every look (it raises on an interruption).
@@ -537,7 +542,7 @@ def _shutdown(runtime, clean: bool) -> None:
 
 
 @contextlib.contextmanager
-def _lava_root_handlers_removed():
+def lava_root_handlers_removed():
     """Removes the console handlers that Lava adds to the root logger (one per Process it
     creates, never removed) once the run is over, leaving the root logger as it was."""
     root = logging.getLogger()

@@ -22,8 +22,8 @@ import torch
 import eevact.deploy  # noqa: F401  (Python 3.11 shim before lava)
 from eevact.errors import InputError
 from eevact.quantize.ir import Input, IntNetwork
-from eevact.sim.lava_runner import (LavaRunError, _lava_root_handlers_removed, _Probe, _run_cfg,
-                                    _supervised, _wait)
+from eevact.sim.lava_runner import (LavaRunError, Probe, lava_root_handlers_removed,
+                                    simulator_cfg, supervised, wait_for_run)
 
 #: The neuron variables compared, as the IR's LIF trace names them.
 NEURON_VARS = ("u", "v", "s")
@@ -81,7 +81,7 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames, layers: list[str]
     steps = frames.shape[0]
     bits = 0 if int(inp.max_count) <= 1 else int(inp.max_count).bit_length()
     shapes = net.output_shapes()
-    with _lava_root_handlers_removed():
+    with lava_root_handlers_removed():
         network = netx.hdf5.Network(net_config=str(path), input_message_bits=bits)
         blocks = list(network.layers)
         # an input layer of neurons gets the counts as its a_in (its own inp goes nowhere)
@@ -89,17 +89,17 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames, layers: list[str]
         target = network.in_layer.neuron.a_in if input_neurons else network.inp
         source = RingBuffer(data=_to_netx_layout(frames, tuple(target.shape)).astype(np.int32))
         source.s_out.connect(target)
-        probes: dict[tuple[str, str], list[_Probe]] = {}
-        with _supervised(network, probes) as (signals, finished):
+        probes: dict[tuple[str, str], list[Probe]] = {}
+        with supervised(network, probes) as (signals, finished):
             for name, block in zip(layers, blocks):
                 for var, port in (("u", block.neuron.u), ("v", block.neuron.v),
                                   ("s", block.neuron.s_out)):
-                    probes[(name, var)] = [_Probe(port)]
-            network.create_runtime(run_cfg=_run_cfg())
+                    probes[(name, var)] = [Probe(port)]
+            network.create_runtime(run_cfg=simulator_cfg())
             t_run = time.perf_counter()
             network.run(condition=RunSteps(num_steps=steps, blocking=False))
-            _wait(network.runtime, [p for ps in probes.values() for p in ps], signals.check,
-                  expected=steps)
+            wait_for_run(network.runtime, [p for ps in probes.values() for p in ps],
+                         signals.check, expected=steps)
             run_s = time.perf_counter() - t_run
             finished()
     trace: dict[str, dict[str, torch.Tensor]] = {}
