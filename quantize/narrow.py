@@ -83,11 +83,12 @@ def _narrow_threshold(value, bits: int | None, hi: int):
     return int(out[0]) if np.ndim(value) == 0 else out.astype(np.int64)
 
 
-def narrow_network(net: IntNetwork, widths: Widths) -> tuple[IntNetwork, dict]:
-    """A copy of ``net`` with its integers narrowed to ``widths`` (module docstring), and what
-    happened: the quantization columns of a report row (``weights_clipped``, ``weights_total``,
-    relative errors against the artifact's own weights, ``layers`` per synapse node,
-    ``warnings``). InputError for a ``layer_weight_bits`` name that is no synapse node."""
+def narrow_network(net: IntNetwork,
+                   widths: Widths) -> tuple[IntNetwork, dict[str, dict], list[str]]:
+    """A copy of ``net`` with its integers narrowed to ``widths`` (module docstring), what
+    happened to each synapse node's weights (the report's per-layer fields: ``scale`` as
+    ``2^−k``, ``weights_clipped``, relative errors against the artifact's own weights), and
+    the warnings. InputError for a ``layer_weight_bits`` name that is no synapse node."""
     layers = synapse_layers(net)
     unknown = sorted(set(dict(widths.layer_weight_bits)) - set(layers))
     if unknown:
@@ -116,20 +117,9 @@ def narrow_network(net: IntNetwork, widths: Widths) -> tuple[IntNetwork, dict]:
             node.state_bits = min(int(node.state_bits), widths.state_bits)
             if isinstance(node, (LIF, ADLIF)) and (int(node.vth) << VTH_SHIFT) >= state_limit(node):
                 warnings.append(f"{name}: vth << 6 = {int(node.vth) << VTH_SHIFT} is not below the "
-                                f"{widths.state_bits}-bit state limit {state_limit(node)}: it "
+                                f"{node.state_bits}-bit state limit {state_limit(node)}: it "
                                 f"cannot fire")
     if widths.state_bits != STATE_BITS:
         warnings.insert(0, states_warning(widths.state_bits))
     out.validate()
-    summary = {
-        "weights_clipped": sum(r["weights_clipped"] for r in per_layer.values()),
-        "weights_total": sum(r["weights_total"] for r in per_layer.values()),
-        "biases_saturated": 0,
-        "weight_rel_error_max": max((r["weight_rel_error_max"] for r in per_layer.values()), default=0.0),
-        "weight_rel_error_mean": (sum(r["weight_rel_error_mean"] for r in per_layer.values())
-                                  / len(per_layer) if per_layer else 0.0),
-        "scale_capped_layers": [],
-        "layers": per_layer,
-        "warnings": warnings,
-    }
-    return out, summary
+    return out, per_layer, warnings

@@ -140,17 +140,26 @@ def grid_points(grid: Grid, layers: list[str]) -> list[tuple[Widths, list[str]]]
 def quantization_summary(qreport) -> dict:
     """The quantization columns of an integer row from a
     :class:`~eevact.quantize.convert.QuantReport`."""
-    layers = qreport.layers
+    layers = {name: {f: getattr(r, f) for f in LAYER_FIELDS} for name, r in qreport.layers.items()}
+    return quantization_columns(layers, qreport.weights_clipped, qreport.biases_saturated,
+                                qreport.warnings)
+
+
+def quantization_columns(layers: dict[str, dict], weights_clipped: int, biases_saturated: int,
+                         warnings) -> dict:
+    """The quantization columns of an integer row: ``layers`` maps each layer to its
+    :data:`LAYER_FIELDS` (from the quantizer, or from :func:`eevact.quantize.narrow.narrow_network`)."""
     return {
-        "weights_clipped": int(qreport.weights_clipped),
-        "weights_total": int(sum(r.weights_total for r in layers.values())),
-        "biases_saturated": int(qreport.biases_saturated),
-        "weight_rel_error_max": max((float(r.weight_rel_error_max) for r in layers.values()), default=0.0),
-        "weight_rel_error_mean": (sum(float(r.weight_rel_error_mean) for r in layers.values()) / len(layers)
-                                  if layers else 0.0),
-        "scale_capped_layers": [name for name, r in layers.items() if r.scale_capped_by_threshold],
-        "layers": {name: {f: getattr(r, f) for f in LAYER_FIELDS} for name, r in layers.items()},
-        "warnings": list(qreport.warnings),
+        "weights_clipped": int(weights_clipped),
+        "weights_total": int(sum(r["weights_total"] for r in layers.values())),
+        "biases_saturated": int(biases_saturated),
+        "weight_rel_error_max": max((float(r["weight_rel_error_max"]) for r in layers.values()),
+                                    default=0.0),
+        "weight_rel_error_mean": (sum(float(r["weight_rel_error_mean"]) for r in layers.values())
+                                  / len(layers) if layers else 0.0),
+        "scale_capped_layers": [name for name, r in layers.items() if r["scale_capped_by_threshold"]],
+        "layers": layers,
+        "warnings": list(warnings),
     }
 
 
@@ -246,7 +255,9 @@ def _network_at(widths: Widths, model: str | None = None):
         if c["artifact"] is None:
             from eevact.deploy.artifact import read_artifact
             c["artifact"] = read_artifact(Path(c["model"]))
-        return narrow_network(c["artifact"], widths)
+        net, layers, warnings = narrow_network(c["artifact"], widths)
+        return net, quantization_columns(layers, sum(r["weights_clipped"] for r in layers.values()),
+                                         0, warnings)
     net, qreport = quantize_checkpoint(model or c["model"], widths=widths,
                                        provenance={"created_by": f"eevact {__version__} report"})
     return net, quantization_summary(qreport)

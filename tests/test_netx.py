@@ -261,17 +261,17 @@ def test_report_on_an_imported_network_narrows_its_own_integers(netx_stream, cap
     # the narrowed integers, by hand: the conv weights lie in -4..11 (q = 11, 4 bits: k = 1)
     base = read_artifact(artifact)
     w = base.nodes["layer1.synapse"].weight
-    four, _ = narrow_network(base, Widths.of(weight_bits=4))
+    four, _, _ = narrow_network(base, Widths.of(weight_bits=4))
     assert np.array_equal(four.nodes["layer1.synapse"].weight, 2 * np.rint(w / 2))
     assert {11, -3, 5, 1} <= set(w.ravel().tolist())  # 11 -> 12, -3 -> -4, 5 -> 4, 1 -> 0
-    decays, _ = narrow_network(base, Widths.of(decay_bits=6))  # dv = rint(dv·64/4096) << 6
+    decays, _, _ = narrow_network(base, Widths.of(decay_bits=6))  # dv = rint(dv·64/4096) << 6
     assert (decays.nodes["layer1"].dv, decays.nodes["layer3"].dv) == (320, 192)
     assert decays.nodes["layer1"].du == 4095 and decays.nodes["decoder"].dv.tolist() == [4095] * 12
-    thresholds, _ = narrow_network(base, Widths.of(threshold_bits=4))  # 200 = 12.5·16 -> 12·16
+    thresholds, _, _ = narrow_network(base, Widths.of(threshold_bits=4))  # 200 = 12.5·16 -> 12·16
     assert (thresholds.nodes["layer1"].vth, thresholds.nodes["layer3"].vth) == (30, 192)
-    states, summary = narrow_network(base, Widths.of(state_bits=12))
+    states, _, warnings = narrow_network(base, Widths.of(state_bits=12))
     assert all(states.nodes[n].state_bits == 12 for n in ("layer1", "layer3", "decoder"))
-    assert any("layer3: vth << 6 = 12800" in m for m in summary["warnings"])  # 12800 > 2047
+    assert any("layer3: vth << 6 = 12800" in m for m in warnings)  # 12800 > 2047
 
     # every row is what evaluate reports on the narrowed network, written as an artifact
     narrowed = {"artifact": base, "4 bits, P100": four, "8 bits, P100, decays 6": decays,
