@@ -372,7 +372,12 @@ def test_float_and_integer_adlif_agree(order):
 
 def test_quantized_adlif_network_on_lava_matches_the_reference():
     """End to end: a small two-stream adLIF model (sparch order), quantized, then run on Lava
-    and in the reference for 20 steps: every trace bit-exact, and the common layer fires."""
+    and in the reference for 30 steps: every trace bit-exact, with every adLIF layer firing.
+    BN gain 4 and bias 2θ, fusion weights ×3 and bias 2θ: adaptation and the (1 − α) input
+    factor hold a membrane well below its bias, and with less (gain 3, bias 0.2 θ) the
+    stream and fusion layers stay silent. Measured with the reference: the sparsest layer,
+    fusion.adlif, fires 15 times; dorsal.0 19, ventral.0 87, common 799."""
+    from eevact.sim.verify import silent_nodes, trace_activity
     from eevact.train.network import NetworkConfig, TwoStreamNet
     torch.manual_seed(7)
     config = NetworkConfig(n_classes=3, input_size=(6, 6), common=2, ventral=(2,), dorsal=(2,),
@@ -381,15 +386,20 @@ def test_quantized_adlif_network_on_lava_matches_the_reference():
     with torch.no_grad():
         for m in model.modules():
             if isinstance(m, torch.nn.BatchNorm2d):
-                m.weight.fill_(3.0)          # strong enough input that the layers fire
-                m.bias.fill_(0.2)
+                m.weight.fill_(4.0)
+                m.bias.fill_(2.0)
+        model.fusion.linear.weight.mul_(3.0)
+        model.fusion.linear.bias.fill_(2.0)
     net, _ = _quantize_small(model)
-    frames = np.random.default_rng(3).integers(0, 4, size=(20, 2, 6, 6))
-    lava = run_lava(net, frames)
+    frames = np.random.default_rng(3).integers(0, 4, size=(30, 2, 6, 6))
     ref = run_reference(net, torch.as_tensor(frames)[:, None], record=True)
+    activity = trace_activity(ref.trace, net.topological_order(), inputs=[net.input_name])
+    spiking = {n: a["events"] for n, a in activity.items() if a["spiking"]}
+    assert sorted(spiking) == ["common.adlif", "dorsal.0.adlif", "fusion.adlif", "ventral.0.adlif"]
+    assert not silent_nodes(activity) and min(spiking.values()) >= 10, spiking
+    lava = run_lava(net, frames)
     result = compare_traces(ref.trace, lava.trace, order=net.topological_order())
     assert result["bit_exact"], result["first_divergence"]
-    assert int(ref.trace["common.adlif"]["s"].sum()) > 0
 
 
 def _quantize_small(model):

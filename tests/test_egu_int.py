@@ -203,7 +203,11 @@ ENC = {"sensor_size": [24, 16], "crop_size": [16, 16], "downsample": 2, "bin_us"
        "max_count": 9}
 
 
-def tiny_gated_model(unit: str, seed: int = 0):
+def tiny_gated_model(unit: str, seed: int = 0, active: bool = False):
+    """The untrained tiny two-stream net on 8×8 input with ``unit`` fusion. ``active``: every
+    conv layer's BN gain ×4 with BN bias 0.85·θ (a membrane resting just below threshold),
+    so that on :func:`random_frames` every LIF layer of both streams fires (untrained, the
+    spikes die out after the first stream layer)."""
     from eevact.train.network import TwoStreamNet, preset_config
     torch.manual_seed(seed)
     cfg = preset_config("tiny").replace(fusion_unit=unit, input_size=[8, 8], common_stride=1)
@@ -213,12 +217,22 @@ def tiny_gated_model(unit: str, seed: int = 0):
         if hasattr(model.fusion, "recurrent"):
             model.fusion.recurrent.bias.uniform_(-0.5, 0.5)
         model.readout.linear.bias.uniform_(-0.2, 0.2)
+        if active:
+            for layer in [model.common, *model.ventral, *model.dorsal]:
+                layer.bn.weight.mul_(4.0)
+                layer.bn.bias.fill_(0.85 * float(layer.neuron.theta))
     return model
 
 
-def quantize_tiny(unit: str):
+def random_frames(steps: int, seed: int = 5) -> np.ndarray:
+    """``(steps, 2, 8, 8)`` counts 0-3, half of them zero."""
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, 4, (steps, 2, 8, 8)) * (rng.random((steps, 2, 8, 8)) < 0.5)
+
+
+def quantize_tiny(unit: str, active: bool = False):
     from eevact.quantize.convert import quantize_model
-    model = tiny_gated_model(unit)
+    model = tiny_gated_model(unit, active=active)
     net, report = quantize_model(model, class_names=[f"c{i}" for i in range(model.config.n_classes)],
                                  encoding=ENC, dt_us=2000, provenance={}, early_threshold=0.5)
     return model, net, report
@@ -324,15 +338,25 @@ def test_egu_float_vs_int_error_is_small():
     assert r["err_max_in_step"] < BOUND_IN_STEP
 
 
-def lava_matches_reference_on_quantized_tiny(unit: str, steps: int = 12) -> dict:
-    """The quantized tiny model, whole network, one recording, Lava against the reference."""
+#: fewest events of the sparsest spiking node of the active tiny nets over
+#: :data:`LAVA_STEPS` steps of :func:`random_frames` (measured with the reference: 20 in
+#: ``ventral.3.lif`` for both units; ``fusion.egu`` 151, ``fusion.egru`` 179)
+LAVA_STEPS, MIN_EVENTS = 40, 10
+
+
+def lava_matches_reference_on_quantized_tiny(unit: str, steps: int = LAVA_STEPS) -> dict:
+    """The quantized active tiny model (:func:`tiny_gated_model`), whole network, one
+    recording, Lava against the reference; every spiking node fires at least
+    :data:`MIN_EVENTS` times in the reference's trace, the gated unit included."""
     from eevact.sim.lava_runner import run_lava
-    from eevact.sim.verify import compare_traces
-    _, net, _ = quantize_tiny(unit)
-    rng = np.random.default_rng(5)
-    frames = rng.integers(0, 4, (steps, 2, 8, 8)) * (rng.random((steps, 2, 8, 8)) < 0.5)
+    from eevact.sim.verify import compare_traces, silent_nodes, trace_activity
+    _, net, _ = quantize_tiny(unit, active=True)
+    frames = random_frames(steps)
     ref = run_reference(net, torch.from_numpy(frames)[:, None], record=True)
-    assert (ref.trace[f"fusion.{unit}"]["e"] > 0).sum() > 0
+    activity = trace_activity(ref.trace, net.topological_order(), inputs=[net.input_name])
+    spiking = {n: a["events"] for n, a in activity.items() if a["spiking"]}
+    assert f"fusion.{unit}" in spiking and len(spiking) == 10, spiking  # 9 LIF + the unit
+    assert not silent_nodes(activity) and min(spiking.values()) >= MIN_EVENTS, spiking
     return compare_traces(ref.trace, run_lava(net, frames).trace, net.topological_order())
 
 
