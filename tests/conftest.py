@@ -67,6 +67,12 @@ def _float_activity(model, frames, lengths):
     return spikes, [int(total[int(n) - 1, b].argmax()) for b, n in enumerate(lengths)]
 
 
+#: what :func:`active_tiny_model` must show on its 12 test recordings, well below what it
+#: has (measured: sparsest layer 810 spikes in the float model, 771 in the integer one; 9
+#: float and 7 integer distinct final classes)
+MIN_LAYER_SPIKES, MIN_CLASSES = 100, 4
+
+
 @pytest.fixture(scope="module")
 def active_tiny_model(tmp_path_factory, single_threaded):
     """A small synthetic dataset under ``root/data`` and an untrained tiny model for it made
@@ -74,9 +80,11 @@ def active_tiny_model(tmp_path_factory, single_threaded):
     runs single-threaded. ``(root, data, model_path, model, encoding)``; what was measured
     is in ``root/activity.json``.
 
-    Checked here, on the whole test split: every PLIF layer of the float model and every LIF
-    node of its integer network (8 bits, percentile 100, run on the integer reference) emits
-    spikes, and the final predictions differ between recordings in both."""
+    Checked here, on the whole test split (12 recordings): every PLIF layer of the float
+    model and every LIF node of its integer network (8 bits, percentile 100, run on the
+    integer reference) emits at least :data:`MIN_LAYER_SPIKES` spikes, and the final
+    predictions take at least :data:`MIN_CLASSES` distinct values in both, so that a
+    regression that nearly silences the model or collapses it onto one class fails here."""
     from eevact.eventdata.dataset import EventDataset, collate_padded, read_meta
     from eevact.eventdata.events import Encoding
     from eevact.eventdata.synth import generate
@@ -100,16 +108,16 @@ def active_tiny_model(tmp_path_factory, single_threaded):
                                  encoding.to_dict(), {"seed": 0})
 
     float_spikes, float_predicted = _float_activity(model, frames, lengths)
-    assert len(float_spikes) == 10 and all(float_spikes.values()), float_spikes
-    assert len(set(float_predicted)) > 1, float_predicted
+    assert len(float_spikes) == 10 and min(float_spikes.values()) >= MIN_LAYER_SPIKES, float_spikes
+    assert len(set(float_predicted)) >= MIN_CLASSES, float_predicted
     net, _ = quantize_checkpoint(model_path)
     result = run_reference(net, frames, record=True)
     lifs = [n for n, node in net.nodes.items() if isinstance(node, LIF)]
     spikes = {n: int((result.trace[n]["s"] != 0).sum()) for n in lifs}
-    assert len(spikes) == 10 and all(spikes.values()), spikes
+    assert len(spikes) == 10 and min(spikes.values()) >= MIN_LAYER_SPIKES, spikes
     S = result.readout["S"]
     predicted = [int(S[int(n) - 1, b].argmax()) for b, n in enumerate(lengths)]
-    assert len(set(predicted)) > 1, predicted
+    assert len(set(predicted)) >= MIN_CLASSES, predicted
     (root / "activity.json").write_text(json.dumps(
         {"float_spikes": float_spikes, "float_predicted": float_predicted,
          "spikes": spikes, "predicted": predicted}, indent=1))
