@@ -136,7 +136,9 @@ def export_lava(args: argparse.Namespace) -> int:
 
     for flag, target in (("--out", args.out), ("--report-json", args.report_json)):
         if target is not None:
-            check_output_file(target, flag)
+            check_output_file(target, flag, inputs=[("MODEL", args.model)])
+    if args.report_json is not None:
+        check_output_file(args.report_json, "--report-json", inputs=[("--out", args.out)])
     provenance = {"command": _command(args),
                   "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                   "created_by": f"eevact {__version__} export-lava"}

@@ -60,9 +60,9 @@ def import_netx(args: argparse.Namespace) -> int:
     from eevact.deploy.artifact import write_artifact
     from eevact.deploy.netx_import import read_netx
     from eevact.errors import InputError
-    from eevact.paths import check_output_file
+    from eevact.paths import check_output_file, dataset_inputs
 
-    check_output_file(args.out, "--out")
+    check_output_file(args.out, "--out", inputs=[("NET", args.net), *dataset_inputs("--data", args.data)])
     if args.max_count is not None and args.max_count < 1:
         raise InputError(f"--max-count must be at least 1, got {args.max_count}")
     if args.dt_us is not None and args.dt_us < 1:
@@ -135,9 +135,10 @@ def export_netx(args: argparse.Namespace) -> int:
             f"{n}: {r}" for n, r in list(skipped.items())[:3]) + ")")
     paths = [part_path(args.out, p.name) for p in parts]
     for path in paths:
-        check_output_file(path, "--out")
+        check_output_file(path, "--out", inputs=[("ARTIFACT", args.artifact)])
     if args.as_artifact:
-        check_output_file(args.as_artifact, "--as-artifact")
+        check_output_file(args.as_artifact, "--as-artifact",
+                          inputs=[("ARTIFACT", args.artifact), *(("--out", p) for p in paths)])
     netx_net, costs = netx_semantics(net, parts)
     inp = net.nodes[net.input_name]
     bits = 0 if int(inp.max_count) <= 1 else message_bits(inp.max_count)

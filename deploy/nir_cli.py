@@ -31,7 +31,7 @@ def export_nir(args: argparse.Namespace) -> int:
     from eevact.paths import check_output_file
     from eevact.train.network import load_checkpoint
 
-    check_output_file(args.out, "--out")
+    check_output_file(args.out, "--out", inputs=[("MODEL", args.model)])
     model, checkpoint = load_checkpoint(args.model)
     graph = export_graph(model, checkpoint, source=args.model)
     write_graph(graph, args.out)

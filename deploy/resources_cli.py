@@ -47,10 +47,11 @@ def register(subparsers) -> None:
 
 def resources(args: argparse.Namespace) -> int:
     from eevact.errors import InputError
-    from eevact.paths import check_output_file
+    from eevact.paths import check_output_file, dataset_inputs
 
     if args.json is not None:
-        check_output_file(args.json, "--json")
+        check_output_file(args.json, "--json",
+                          inputs=[("ARTIFACT", args.artifact), *dataset_inputs("--data", args.data)])
     if args.data is None and args.samples is not None:
         raise InputError("--samples needs --data")
     if args.samples is not None and args.samples < 1:

@@ -47,12 +47,13 @@ def run_study_command(args: argparse.Namespace) -> int:
     from eevact.errors import InputError
     from eevact.eventdata.events import positive_int
     from eevact.early.study import TABLE_MD, dry_run, load_study, run_study
-    from eevact.paths import check_output_dir, check_output_file
+    from eevact.paths import check_output_dir, check_output_file, dataset_inputs
 
+    inputs = [("--config", args.config), *dataset_inputs("--data", args.data)]
     if args.json is not None:
-        check_output_file(args.json, "--json")
+        check_output_file(args.json, "--json", inputs=inputs)
     if args.out is not None:
-        check_output_dir(args.out, "--out")
+        check_output_dir(args.out, "--out", files=(TABLE_MD,), inputs=inputs)
     study = load_study(args.config, preset=args.preset)
     if args.dry_run:
         entries = dry_run(study, args.data, args.format)

@@ -279,7 +279,7 @@ def cmd_inspect(args) -> int:
     from eevact.atomic import write_text
 
     if args.json is not None:
-        check_output_file(args.json, "--json")
+        check_output_file(args.json, "--json", inputs=[("DIR", args.dir)])
     if not args.dir.is_dir():
         raise InputError(f"dataset folder {args.dir} does not exist")
     report = inspect_dataset(args.dir, args.format, limit=args.limit, workers=args.workers,
@@ -399,7 +399,7 @@ def convert_dataset(root, format: str, out, *, skip_bad: bool = False, force: bo
 
 
 def cmd_convert(args) -> int:
-    check_output_dir(args.out, "--out")
+    check_output_dir(args.out, "--out", inputs=[("DIR", args.dir)])
     result = convert_dataset(args.dir, args.format, args.out, skip_bad=args.skip_bad, force=args.force,
                              workers=args.workers, progress=not args.no_progress)
     print(f"converted {result['converted']} recordings ({result['kept']} already there) to "

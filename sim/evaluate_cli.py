@@ -17,7 +17,7 @@ import argparse
 from pathlib import Path
 
 from eevact.errors import InputError
-from eevact.paths import check_output_dir
+from eevact.paths import check_output_dir, dataset_inputs
 from eevact.eventdata.cli import add_format_argument
 
 #: eevact.early.evaluate.READOUTS, spelled out so that ``--help`` does not import torch
@@ -64,7 +64,8 @@ def add_device_argument(p) -> None:
 def evaluate(args: argparse.Namespace) -> int:
     from eevact.early.evaluate import EVAL_JSON, EVAL_PNG
 
-    check_output_dir(args.out, "--out", files=(EVAL_JSON, EVAL_PNG))
+    check_output_dir(args.out, "--out", files=(EVAL_JSON, EVAL_PNG),
+                     inputs=[("MODEL", args.model), *dataset_inputs("--data", args.data)])
     if args.batch_size < 1:
         raise InputError(f"--batch-size must be positive, got {args.batch_size}")
     if not args.model.is_file():

@@ -46,11 +46,12 @@ def register(subparsers) -> None:
 
 def run_finetune(args: argparse.Namespace) -> int:
     from eevact.deploy.cli import widths_from_args
-    from eevact.paths import check_output_dir
+    from eevact.paths import check_output_dir, dataset_inputs
     from eevact.sim.finetune import finetune
     from eevact.train.training import LOG_FILE, MODEL_FILE, STATE_FILE
 
-    check_output_dir(args.out, "--out", files=(MODEL_FILE, LOG_FILE, STATE_FILE))
+    check_output_dir(args.out, "--out", files=(MODEL_FILE, LOG_FILE, STATE_FILE),
+                     inputs=[("MODEL", args.model), *dataset_inputs("--data", args.data)])
     widths = widths_from_args(args)
 
     def log(msg: str) -> None:

@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 
 from eevact.errors import InputError
-from eevact.paths import check_output_dir
+from eevact.paths import check_output_dir, dataset_inputs
 from eevact.sim.evaluate_cli import READOUT_CHOICES, add_device_argument
 from eevact.eventdata.cli import FORMAT_CHOICES, FORMAT_HELP
 
@@ -161,7 +161,8 @@ def parse_bits(text: str, flag: str, bounds: tuple[int, int]) -> tuple[int, ...]
 def report(args: argparse.Namespace) -> int:
     from eevact.sim.report_render import OUTPUTS
 
-    check_output_dir(args.out, "--out", files=OUTPUTS)
+    check_output_dir(args.out, "--out", files=OUTPUTS,
+                     inputs=[("MODEL", args.model), *dataset_inputs("--data", args.data)])
     if args.format not in FORMAT_CHOICES:
         raise InputError(f"unknown dataset format {args.format!r} "
                          f"(choose from {', '.join(FORMAT_CHOICES)})")

@@ -47,6 +47,8 @@ TRIGGERS_FILE = "triggers.jsonl"
 READOUT_FILE = "readout.npz"
 PLOT_FILE = "readout.png"
 SUMMARY_FILE = "stream.json"
+#: every file ``stream`` writes into its output folder
+OUTPUT_FILES = (TRIGGERS_FILE, READOUT_FILE, PLOT_FILE, SUMMARY_FILE)
 #: Steps binned and run together by default: 100 ms of input at 2 ms bins.
 WINDOW_STEPS = 50
 #: Top-K of an early event unless the artifact's trigger metadata says otherwise.

@@ -8,11 +8,13 @@ import json
 from pathlib import Path
 
 from eevact.errors import InputError
-from eevact.paths import check_output_dir
+from eevact.paths import check_output_dir, check_output_file, dataset_inputs
 from eevact.sim.evaluate_cli import add_device_argument
 
 CAMERA_FORMAT_CHOICES = ("npy", "aedat4", "evt2", "evt3", "dat", "csv")  # eventdata.camera's
 STREAMS_JSON, STREAMS_MD, LATENCY_PNG = "streams.json", "streams.md", "latency.png"
+#: what calibrate-trigger writes beside its --out artifact (``--out`` with this suffix)
+CALIBRATION_PNG = ".calibration.png"
 
 
 def register(subparsers) -> None:
@@ -79,10 +81,15 @@ def calibrate_command(args) -> int:
     from eevact.sim.calibrate import (TriggerRule, apply_trigger, calibrate, collect_readout_input,
                                       readout_context, rest_floor_from_streams, rest_floor_zero_input,
                                       write_calibration_plot)
+    from eevact.eventdata.streams import META_FILE as STREAMS_INDEX
     from eevact.sim.evaluate_cli import open_test_split
 
     if args.batch_size < 1:
         raise InputError(f"--batch-size must be positive, got {args.batch_size}")
+    inputs = [("ARTIFACT", args.artifact), *dataset_inputs("--data", args.data),
+              ("--idle", None if args.idle is None else args.idle / STREAMS_INDEX)]
+    check_output_file(args.out, "--out", inputs=inputs)
+    check_output_file(args.out.with_suffix(CALIBRATION_PNG), "--out", inputs=inputs)
     net = _artifact(args.artifact)
     rule = TriggerRule(args.early_hit, args.final_hit, args.coverage, args.top_k,
                        args.rest_steps).check(len(net.class_names))
@@ -98,7 +105,7 @@ def calibrate_command(args) -> int:
     trigger["rule"]["data"] = str(args.data)
     apply_trigger(net, trigger)
     write_artifact(args.out, net, report=read_report(args.artifact))
-    plot = write_calibration_plot(trigger, args.out.with_suffix(".calibration.png"))
+    plot = write_calibration_plot(trigger, args.out.with_suffix(CALIBRATION_PNG))
     for key, name in (("early", "early level"), ("final", "mean level")):
         c = trigger[key]
         note = "" if c["met"] else "  (target not met: the best level found)"
@@ -155,11 +162,13 @@ def _segments_for(events: Path, given: Path | None, n_classes: int):
 def stream_command(args) -> int:
     from eevact.eventdata.camera import open_event_file
     from eevact.eventdata.events import Encoding
-    from eevact.sim.stream import SUMMARY_FILE, stream_events
+    from eevact.sim.stream import OUTPUT_FILES, SUMMARY_FILE, stream_events
 
     if args.window_steps < 1:
         raise InputError(f"--window-steps must be positive, got {args.window_steps}")
-    check_output_dir(args.out, "--out")
+    check_output_dir(args.out, "--out", files=OUTPUT_FILES,
+                     inputs=[("ARTIFACT", args.artifact), ("--events", args.events),
+                             ("--segments", args.segments)])
     net = _artifact(args.artifact)
     encoding = Encoding.from_dict(net.encoding)
     events = open_event_file(args.events, args.format, encoding.sensor_size)
@@ -210,14 +219,15 @@ def _register_evaluate(sub) -> None:
 def evaluate_streams_command(args) -> int:
     from eevact.atomic import write_text
     from eevact.eventdata.camera import open_event_file
-    from eevact.eventdata.streams import read_segments, read_streams
+    from eevact.eventdata.streams import META_FILE as STREAMS_INDEX, read_segments, read_streams
     from eevact.sim.stream import stream_events
     from eevact.sim.stream_metrics import (match_stream, plot_latency, summarize,
                                            summary_markdown)
 
     if args.grace_s < 0:
         raise InputError(f"--grace-s must be non-negative, got {args.grace_s}")
-    check_output_dir(args.out, "--out", files=(STREAMS_JSON, STREAMS_MD, LATENCY_PNG))
+    check_output_dir(args.out, "--out", files=(STREAMS_JSON, STREAMS_MD, LATENCY_PNG),
+                     inputs=[("ARTIFACT", args.artifact), ("--streams", args.streams / STREAMS_INDEX)])
     net = _artifact(args.artifact)
     meta, entries = read_streams(args.streams)
     if list(meta.get("class_names", [])) != list(net.class_names):

@@ -115,3 +115,93 @@ def test_atomic_write_refuses_a_folder_or_a_path_below_a_file(tmp_path):
     with pytest.raises(InputError, match=f"{tmp_path / 'file'} is not a directory"):
         write_text(tmp_path / "file" / "a" / "b.json", "text")
     assert _tree(tmp_path) == {"dir": None, "file": b"x"}
+
+
+# --- an output that would replace one of the command's inputs ----------------------------------
+# (command line with {tmp} for the test's folder, the flag, the output path it names, the
+# input's name in the message, the input's path). Every input here exists, with contents the
+# test checks are left as they were. The artifact, model and netx inputs are stand-ins: every
+# command refuses the output before it opens any input.
+SAME_AS_INPUT = [
+    # the issue's case: calibrate-trigger's output is its own input
+    (["calibrate-trigger", "{tmp}/trig.h5", "--data", "{tmp}/dataset", "--out", "{tmp}/trig.h5"],
+     "--out", "{tmp}/trig.h5", "ARTIFACT", "{tmp}/trig.h5"),
+    # ... or its plot lands on the dataset's index
+    (["calibrate-trigger", "{tmp}/trig.h5", "--data", "{tmp}/dataset", "--out",
+      "{tmp}/dataset/dataset.json"], "--out", "{tmp}/dataset/dataset.json", "--data",
+     "{tmp}/dataset/dataset.json"),
+    (["export-lava", "{tmp}/model.pt", "--out", "{tmp}/model.pt"], "--out", "{tmp}/model.pt",
+     "MODEL", "{tmp}/model.pt"),
+    (["export-lava", "{tmp}/model.pt", "--out", "{tmp}/net.h5", "--report-json", "{tmp}/net.h5"],
+     "--report-json", "{tmp}/net.h5", "--out", "{tmp}/net.h5"),
+    (["export-nir", "{tmp}/model.pt", "--out", "{tmp}/model.pt"], "--out", "{tmp}/model.pt",
+     "MODEL", "{tmp}/model.pt"),
+    (["import-netx", "{tmp}/net.net", "--out", "{tmp}/net.net"], "--out", "{tmp}/net.net",
+     "NET", "{tmp}/net.net"),
+    (["resources", "{tmp}/trig.h5", "--json", "{tmp}/trig.h5"], "--json", "{tmp}/trig.h5",
+     "ARTIFACT", "{tmp}/trig.h5"),
+    (["verify", "{tmp}/trig.h5", "--data", "{tmp}/dataset", "--samples", "1", "--steps", "1",
+      "--json", "{tmp}/dataset/index.csv"], "--json", "{tmp}/dataset/index.csv", "--data",
+     "{tmp}/dataset/index.csv"),
+    (["simulate", "{tmp}/trig.h5", "--data", "{tmp}/dataset", "--backend", "reference", "--out",
+      "{tmp}/trig.h5"],
+     "--out", "{tmp}/trig.h5", "FILE", "{tmp}/trig.h5"),
+    # a fine-tuned model written over the one it starts from
+    (["finetune", "{tmp}/run/model.pt", "--data", "{tmp}/dataset", "--out", "{tmp}/run"],
+     "--out", "{tmp}/run", "MODEL", "{tmp}/run/model.pt"),
+    (["train", "--data", "{tmp}/dataset", "--config", "{tmp}/run/model.pt", "--out", "{tmp}/run"],
+     "--out", "{tmp}/run", "--config", "{tmp}/run/model.pt"),
+    (["evaluate", "{tmp}/run/eval.json", "--data", "{tmp}/dataset", "--out", "{tmp}/run"],
+     "--out", "{tmp}/run", "MODEL", "{tmp}/run/eval.json"),
+    (["report", "{tmp}/run/report.json", "--data", "{tmp}/dataset", "--out", "{tmp}/run"],
+     "--out", "{tmp}/run", "MODEL", "{tmp}/run/report.json"),
+    (["study", "--config", "{tmp}/study.toml", "--dry-run", "--json", "{tmp}/study.toml"],
+     "--json", "{tmp}/study.toml", "--config", "{tmp}/study.toml"),
+    # a stream folder's own index is named like evaluate-streams' summary
+    (["evaluate-streams", "{tmp}/trig.h5", "--streams", "{tmp}/streams", "--out", "{tmp}/streams"],
+     "--out", "{tmp}/streams", "--streams", "{tmp}/streams/streams.json"),
+    (["stream", "{tmp}/trig.h5", "--events", "{tmp}/run/readout.npz", "--out", "{tmp}/run"],
+     "--out", "{tmp}/run", "--events", "{tmp}/run/readout.npz"),
+    # a folder read whole: nothing is written inside it
+    (["data", "convert", "{tmp}/dataset", "--out", "{tmp}/dataset"], "--out", "{tmp}/dataset",
+     "DIR", "{tmp}/dataset"),
+    (["data", "convert", "{tmp}/dataset", "--out", "{tmp}/dataset/npy"], "--out",
+     "{tmp}/dataset/npy", "DIR", "{tmp}/dataset"),
+    (["data", "inspect", "{tmp}/dataset", "--json", "{tmp}/dataset/inspect.json"], "--json",
+     "{tmp}/dataset/inspect.json", "DIR", "{tmp}/dataset"),
+]
+INPUT_FILES = ["trig.h5", "model.pt", "net.h5", "net.net", "study.toml", "dataset/index.csv",
+               "dataset/dataset.json", "run/model.pt", "run/eval.json", "run/report.json",
+               "run/readout.npz", "streams/streams.json"]
+
+
+@pytest.mark.parametrize("argv, flag, out, name, source", SAME_AS_INPUT,
+                         ids=[" ".join(a for a in c[0][:2] if not a.startswith("{")) + " " + c[1]
+                              + " = " + c[3] + " " + c[4].split("}/")[1] for c in SAME_AS_INPUT])
+def test_an_output_that_would_replace_an_input_is_refused(argv, flag, out, name, source,
+                                                          tmp_path, capsys):
+    for rel in INPUT_FILES:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(f"input {rel}\n")
+    fill = lambda a: a.format(tmp=tmp_path)  # noqa: E731
+    _fails_naming([fill(a) for a in argv], tmp_path, capsys, f"{flag} {fill(out)}",
+                  f"the input {name} {fill(source)}", "write the output elsewhere")
+
+
+def test_an_input_reached_through_a_link_is_the_same_file(tmp_path, capsys):
+    (tmp_path / "trig.h5").write_text("input\n")
+    (tmp_path / "alias.h5").symlink_to(tmp_path / "trig.h5")
+    _fails_naming(["calibrate-trigger", str(tmp_path / "trig.h5"), "--data", str(tmp_path / "d"),
+                   "--out", str(tmp_path / "alias.h5")], tmp_path, capsys,
+                  f"--out {tmp_path / 'alias.h5'} would replace the input ARTIFACT")
+
+
+def test_outputs_beside_or_below_an_input_are_allowed(tmp_path):
+    # the common layouts: the export beside its model, a run folder inside the dataset
+    (tmp_path / "run").mkdir()
+    model = tmp_path / "run" / "model.pt"
+    model.write_text("model\n")
+    inputs = [("MODEL", model), ("--data", tmp_path / "data" / "index.csv")]
+    assert check_output_file(tmp_path / "run" / "net.h5", "--out", inputs=inputs)
+    assert check_output_dir(tmp_path / "data" / "run", "--out", files=("model.pt",), inputs=inputs)
+    assert check_output_dir(tmp_path / "run" / "ft", "--out", files=("model.pt",), inputs=inputs)

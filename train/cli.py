@@ -72,10 +72,11 @@ def _bin_us(ms: float) -> int:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from eevact.paths import check_output_dir
+    from eevact.paths import check_output_dir, dataset_inputs
     from eevact.train.training import LOG_FILE, MODEL_FILE, STATE_FILE, load_train_config, train_model
 
-    check_output_dir(args.out, "--out", files=(MODEL_FILE, LOG_FILE, STATE_FILE))
+    check_output_dir(args.out, "--out", files=(MODEL_FILE, LOG_FILE, STATE_FILE),
+                     inputs=[("--config", args.config), *dataset_inputs("--data", args.data)])
 
     empty = {"name": None, "preset": None, "network": {}, "train": {}, "eval": {}, "encoding": {}}
     file_cfg = load_train_config(args.config) if args.config else empty
