@@ -1,7 +1,11 @@
 """`eevact stream`: windows of frames equal the whole recording's encoding, trigger events are
 named as documented, the reference and Lava (fed through its Injector) trigger identically
-on a stream with several actions, and interruptions and bad files leave valid output."""
+on a stream with several actions, and interruptions and bad files leave valid output.
+Through the command line, on a hand-made trigger whose schedule is worked out by hand
+(:func:`hand_net`): ``--backend lava``, ``--format``, ``--window-steps``, ``--segments``."""
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +21,10 @@ from eevact.sim.calibrate import apply_trigger
 from eevact.sim.reference import ReferenceStream
 from eevact.sim.stream import (READOUT_FILE, SUMMARY_FILE, TRIGGERS_FILE, WindowStats,
                                frame_windows, stream_events, trigger_events)
+
+sys.path.insert(0, str(Path(__file__).parent))
+# one error line, exit 2, nothing written (every command's check of its input)
+from test_output_paths import _fails_naming as _fails  # noqa: E402
 
 SHORT = dict(gap_s=(0.3, 0.5), action_us=(400_000, 500_000))
 
@@ -155,8 +163,6 @@ def test_stream_command_and_its_bad_input(trigger_net, tmp_path, capsys):
 @pytest.mark.parametrize("key", ["c36712fc", "ee77e351"])  # adLIF + EGRU, adLIF + EGU
 def test_a_stream_fed_in_pieces_is_the_whole_run(key):
     """Every state carries across feeds: gated units, adaptation, recurrence, the readout."""
-    from pathlib import Path
-
     from eevact.sim.reference import run_reference
 
     model = next((Path(__file__).parents[1] / "docs/results/integer-tiny/models").glob(f"{key}*/model.pt"))
@@ -175,3 +181,180 @@ def test_a_stream_fed_in_pieces_is_the_whole_run(key):
             assert torch.equal(got, values), (node, var)
     fired = {n: int((d["s"] != 0).sum()) for n, d in whole.trace.items() if "s" in d}
     assert all(fired.values()), fired  # every spiking node active, so the carry mattered
+
+
+# --- a trigger whose schedule is worked out by hand (also tests/test_stream_metrics.py) -------
+
+HAND_ENCODING = {"sensor_size": [9, 1], "crop_size": [9, 1], "downsample": 1, "bin_us": 2000,
+                 "max_count": 15}
+HAND_TRIGGER = {"vth_early": 12, "vth_mean": 600, "M_rest": 1200,
+                "rule": {"rest_steps": 10, "top_k": 1}}
+
+
+def hand_net(trigger: bool = True):
+    """A row of 9 pixels, class ``c`` owning pixels ``3c..3c+2``: ON events → a 1×1 conv
+    (weight 1; OFF events weigh 0) → a relay LIF (``du = dv = 4095``, ``vth = 0``: it spikes
+    at every step its pixel has an event, and resets) → a dense of weight 8 from a class's
+    pixels → a readout with ``dv = 4095`` and no bias, so ``v_c = (8·n_c) << 6 = 512·n_c``
+    exactly, ``n_c`` the pixels of class ``c`` with an event in the bin two steps before
+    (conv and dense delay one step each). As a trigger (``HAND_TRIGGER``): early level
+    ``12 << 6 = 768`` (two pixels or more), mean level 600 after ``M_rest = 1200`` (an
+    evidence window of 2 steps), re-armed after 10 quiet steps, Top-1."""
+    from eevact.quantize.ir import Conv, Dense, Flatten, Input, IntNetwork, LIF, LIReadout
+
+    w = np.zeros((3, 9), dtype=np.int64)
+    for c in range(3):
+        w[c, 3 * c:3 * c + 3] = 8
+    nodes = {"input": Input((2, 1, 9), max_count=15),
+             "conv": Conv(np.array([[[[0]], [[1]]]]), (1, 1), (0, 0), (2, 1, 9), (1, 1, 9)),
+             "lif": LIF((1, 1, 9), du=4095, dv=4095, vth=0, bias_mant=np.zeros(1, dtype=np.int64)),
+             "flat": Flatten((1, 1, 9)), "dense": Dense(w),
+             "readout": LIReadout(3, dv=np.full(3, 4095), bias=np.zeros(3, dtype=np.int64),
+                                  vth_early=1, vth_mean=1)}
+    names = list(nodes)
+    net = IntNetwork(nodes=nodes, edges=list(zip(names, names[1:])), dt_us=2000,
+                     class_names=["left", "right", "still"], encoding=dict(HAND_ENCODING))
+    net.validate()
+    if trigger:
+        apply_trigger(net, HAND_TRIGGER)
+    return net
+
+
+# (class, pixels n, readout steps at which v_c = 512·n). By hand, with
+# S − M = t·(v − 600) − 1200 after t steps at a constant v since the last restart:
+# v = 1024 fires the final trigger at the 3rd step (424·3 > 1200), v = 1536 at the 2nd
+# (936·2 > 1200), v = 512 never (below both levels).
+#  0..20: quiet; at rest from step 9 (q = 10), S and M restart at every quiet step.
+#  21: class 0 at 1024: early, Top-1 [0]; 23: final, class 0; disarmed, over to 40, quiet
+#      from 41, re-armed at 50.
+#  56: class 0 again: early; 58: final; quiet from 61, re-armed at 70.
+#  81, 82: class 1 at 1024 for 2 steps: early at 81; S − M = 848 − 1200 < 0 and S stays
+#      while M grows: no final; re-armed at 92.
+#  101..103: class 2 at 1024: early 101, final 103; re-armed at 113.
+#  154: class 1 at 1536 (3 steps) and class 2 at 1024 (to 174) cross together: early, Top-1
+#      [1] (the higher v); 155: final for class 1 (class 2: 848 < 1200); re-armed at 184.
+#  226..255: class 1 at 512: neither level, nothing.
+TEST_BURSTS = [(0, 2, range(21, 41)), (0, 2, range(56, 61)), (1, 2, range(81, 83)),
+               (2, 2, range(101, 104)), (1, 3, range(154, 157)), (2, 2, range(154, 175)),
+               (1, 1, range(226, 256))]
+TEST_SCHEDULE = [("early", 21, [0]), ("final", 23, 0), ("early", 56, [0]), ("final", 58, 0),
+                 ("early", 81, [1]), ("early", 101, [2]), ("final", 103, 2),
+                 ("early", 154, [1]), ("final", 155, 1)]
+TEST_STEPS = 300          # events from t = 0 (bin 0) to 599 ms (bin 299)
+# class 2 at 1536 for 6 steps: early at 21, final at 22 (2nd step); re-armed at 36.
+TRAIN_BURSTS = [(2, 3, range(21, 27))]
+TRAIN_SCHEDULE = [("early", 21, [2]), ("final", 22, 2)]
+TRAIN_STEPS = 100
+
+
+def write_hand_stream(path, bursts, steps):
+    """The events of ``bursts`` (at the bins two steps before the readout steps, one ON event
+    per pixel, 100 µs into the bin) and an OFF event at 0 and in the last bin (they weigh 0;
+    they fix ``t0 = 0`` and the length): a ``.npy`` of ``steps`` bins of 2 ms."""
+    from eevact.eventdata.events import EVENT_DTYPE
+
+    rows = [(0, 0, False), ((steps - 1) * 2000 + 500, 0, False)]
+    for c, n, at in bursts:
+        rows += [((step - 2) * 2000 + 100 + 10 * i, 3 * c + i, True) for step in at for i in range(n)]
+    rows.sort()
+    events = np.zeros(len(rows), dtype=EVENT_DTYPE)
+    events["t"], events["x"], events["p"] = zip(*rows)
+    np.save(path, events)
+    return events
+
+
+def hand_membranes(bursts, steps) -> np.ndarray:
+    """``v`` ``(steps, 3)`` by the rule of :func:`hand_net`: 512·n at a burst's steps."""
+    v = np.zeros((steps, 3), dtype=np.int64)
+    for c, n, at in bursts:
+        v[list(at), c] = 512 * n
+    return v
+
+
+def schedule(lines: str):
+    """``(kind, step, Top-K classes or final class)`` of each line of a triggers.jsonl."""
+    events = [json.loads(x) for x in lines.splitlines()]
+    return [(e["kind"], e["step"], e["classes"] if e["kind"] == "early" else e["class"]) for e in events]
+
+
+@pytest.fixture(scope="module")
+def hand(tmp_path_factory):
+    """A folder with the hand trigger ``trig.h5`` and the stream ``s.npy`` (no segment file
+    beside it)."""
+    tmp = tmp_path_factory.mktemp("hand")
+    write_hand_stream(tmp / "s.npy", TEST_BURSTS, TEST_STEPS)
+    write_artifact(tmp / "trig.h5", hand_net(), report=None)
+    return tmp
+
+
+def _stream_cli(hand, out, *flags, events=None):
+    argv = ["stream", str(hand / "trig.h5"), "--events", str(events or hand / "s.npy"),
+            "--out", str(out), "--quiet", *flags]
+    assert main(argv) == 0
+    return ((out / TRIGGERS_FILE).read_text(), np.load(out / READOUT_FILE)["v"],
+            json.loads((out / SUMMARY_FILE).read_text()))
+
+
+def test_stream_command_on_lava_triggers_as_worked_out_by_hand(hand, tmp_path, capsys):
+    ref_lines, ref_v, ref_summary = _stream_cli(hand, tmp_path / "ref")
+    lava_lines, lava_v, lava_summary = _stream_cli(hand, tmp_path / "lava", "--backend", "lava")
+    assert capsys.readouterr().out.count("300 steps in") == 2
+    assert schedule(ref_lines) == TEST_SCHEDULE
+    assert lava_lines == ref_lines
+    # every 10th step's membranes (the decimated trace) are 512·n of the bursts, 0 elsewhere
+    assert np.array_equal(ref_v, hand_membranes(TEST_BURSTS, TEST_STEPS)[::10])
+    assert np.array_equal(lava_v, ref_v) and ref_v.any()
+    assert (ref_summary["backend"], lava_summary["backend"]) == ("reference", "lava")
+    assert lava_summary["steps"] == TEST_STEPS and lava_summary["finished"]
+    assert (lava_summary["early"], lava_summary["final"]) == (5, 4)
+
+
+def test_stream_format_flag_reads_a_file_its_name_does_not_tell(hand, tmp_path, capsys):
+    import faery
+
+    ev = np.load(hand / "s.npy")
+    fe = np.zeros(ev.size, dtype=faery.EVENTS_DTYPE)
+    fe["t"], fe["x"], fe["y"], fe["on"] = ev["t"], ev["x"], ev["y"], ev["p"]
+    faery.events_stream_from_array(fe, dimensions=(9, 1)).to_file(tmp_path / "s.dat")
+    (tmp_path / "s.dat").rename(tmp_path / "s.events")
+    _fails(["stream", str(hand / "trig.h5"), "--events", str(tmp_path / "s.events"),
+            "--out", str(tmp_path / "guessed"), "--quiet"], tmp_path, capsys,
+           "cannot tell the event format", "--format")
+    lines, v, summary = _stream_cli(hand, tmp_path / "dat", "--format", "dat",
+                                    events=tmp_path / "s.events")
+    assert schedule(lines) == TEST_SCHEDULE and summary["format"] == "dat"
+
+
+def test_stream_window_steps_flag_changes_the_windows_not_the_triggers(hand, tmp_path, capsys):
+    lines, v, summary = _stream_cli(hand, tmp_path / "w50")
+    lines7, v7, summary7 = _stream_cli(hand, tmp_path / "w7", "--window-steps", "7")
+    # 300 steps in windows of 7: states carry across 43 windows, a final one of 6 steps
+    assert (summary["window_steps"], summary7["window_steps"]) == (50, 7)
+    assert schedule(lines7) == TEST_SCHEDULE and lines7 == lines and np.array_equal(v7, v)
+    capsys.readouterr()
+    _fails(["stream", str(hand / "trig.h5"), "--events", str(hand / "s.npy"), "--out",
+            str(tmp_path / "w0"), "--window-steps", "0"], tmp_path, capsys, "--window-steps must be positive")
+
+
+def test_stream_segments_flag_draws_the_segments_given(hand, tmp_path, capsys):
+    import shutil
+
+    from eevact.eventdata.streams import Segment
+
+    shutil.copy(hand / "s.npy", tmp_path / "s.npy")
+    _stream_cli(hand, tmp_path / "none", events=tmp_path / "s.npy")
+    segments = [Segment(0, 40_000, -1, "idle"), Segment(40_000, 100_000, 0, "action"),
+                Segment(100_000, 600_000, -1, "background")]
+    write_segments(tmp_path / "mine.csv", segments)
+    _stream_cli(hand, tmp_path / "given", "--segments", str(tmp_path / "mine.csv"),
+                events=tmp_path / "s.npy")
+    # the same list beside the stream, where the command looks without the flag
+    shutil.copy(tmp_path / "mine.csv", segments_path(tmp_path / "s.npy"))
+    _stream_cli(hand, tmp_path / "beside", events=tmp_path / "s.npy")
+    plot = {k: (tmp_path / k / "readout.png").read_bytes() for k in ("none", "given", "beside")}
+    assert plot["given"] != plot["none"] and plot["given"] == plot["beside"]
+    (tmp_path / "bad.csv").write_text("start_us,end_us,label,kind\n0,40000,7,action\n")
+    capsys.readouterr()
+    _fails(["stream", str(hand / "trig.h5"), "--events", str(tmp_path / "s.npy"), "--out",
+            str(tmp_path / "bad"), "--segments", str(tmp_path / "bad.csv")], tmp_path, capsys,
+           "bad.csv:2: action label 7 is not a class index")
