@@ -210,3 +210,22 @@ def test_our_process_models_check_their_vars_against_the_ir_ranges():
                           vth=np.array([0]), event_shift=np.array([0]), state_bits=np.array([24]))
     with pytest.raises(ValueError, match=r"EGU gate_table outside \[0, 4096\]"):
         check_parameters(egu, EGU)
+
+
+def test_our_process_models_are_tagged_fixed_pt_only():
+    """Every ProcessModel of ours is selected by ``Loihi2SimCfg(select_tag="fixed_pt")`` and
+    none claims ``bit_accurate_loihi``: no chip has checked them, and the NarrowLIF's widths
+    below 24 bits are no Loihi 2 setting (Lava's @tag adds to the tags a model inherits, so
+    the NarrowLIF, a PyLifModelBitAcc, is the one at risk)."""
+    import importlib
+    import inspect
+
+    from lava.magma.core.model.py.model import AbstractPyProcessModel
+
+    found = {}
+    for unit in ("adlif", "egru", "egu", "narrow_lif", "readout"):
+        module = importlib.import_module(f"eevact.deploy.{unit}.models")
+        for name, cls in inspect.getmembers(module, inspect.isclass):
+            if issubclass(cls, AbstractPyProcessModel) and cls.__module__ == module.__name__:
+                found[name] = cls.tags
+    assert len(found) == 5 and all(tags == ["fixed_pt"] for tags in found.values()), found

@@ -22,13 +22,18 @@ from eevact.quantize.ir import STATE_BITS, STATE_BITS_MIN
 
 @implements(proc=NarrowLIF, protocol=LoihiProtocol)
 @requires(CPU)
-@tag("bit_accurate_loihi", "fixed_pt")
+@tag("fixed_pt")
 class PyNarrowLifModelBitAcc(PyLifModelBitAcc):
-    """``PyLifModelBitAcc`` at ``state_bits`` (no chip has checked it; no chip has the width)."""
+    """``PyLifModelBitAcc`` at ``state_bits``. Tagged ``fixed_pt`` only, not
+    ``bit_accurate_loihi``: a LIF narrower than 24 bits is no Loihi 2 setting, and no chip has
+    checked this model."""
 
     # Lava's @implements refuses a subclass of a model that implements another Process
     # unless the subclass says it implements none yet; the parent class keeps its own.
     implements_process = None
+    # Lava's @tag appends to the tags a model inherits: without this own (empty) list the
+    # model would keep PyLifModelBitAcc's "bit_accurate_loihi"
+    tags: list[str] = []
     state_bits: np.ndarray = LavaPyType(np.ndarray, np.int64, precision=5)
 
     def run_spk(self) -> None:
