@@ -128,9 +128,9 @@ def test_netx_file_written_by_hand_is_bit_exact_with_netx(tmp_path):
 
 
 def test_export_netx_streams_load_in_netx_and_match_eevacts_lava_graph(tmp_path, capsys):
-    """The tiny two-stream PLIF model: one netx file per stream; netx on the ventral file
-    gives, layer for layer, what eevact's Lava graph gives for the network as netx computes
-    it (``--as-artifact``: biases at exponent 6, no initial membrane)."""
+    """The tiny two-stream PLIF model: one netx file per stream; netx on the ventral and on
+    the dorsal file gives, layer for layer, what eevact's Lava graph gives for the network as
+    netx computes it (``--as-artifact``: biases at exponent 6, no initial membrane)."""
     net, _ = quantize_checkpoint(PLIF_MODEL)
     artifact = write_artifact(tmp_path / "plif.h5", net, report=None)
     out = tmp_path / "plif.net"
@@ -146,11 +146,13 @@ def test_export_netx_streams_load_in_netx_and_match_eevacts_lava_graph(tmp_path,
     streams = [n for n in as_netx.nodes if n.endswith(".lif") and not n.startswith("fusion")]
     assert len(streams) == 9 and all(as_netx.nodes[n].bias_exp == 6 for n in streams)
     assert as_netx.nodes["fusion.lif"].bias_exp == net.nodes["fusion.lif"].bias_exp  # not in netx
-    (ventral,) = [p for p in netx_parts(as_netx)[0] if p.name == "ventral"]
+    parts = netx_parts(as_netx)[0]
+    assert [p.name for p in parts] == ["ventral", "dorsal"]
     frames = _counts(as_netx.nodes["input"].shape, 25, 4, seed=6, density=0.15)
     ours = run_lava(as_netx, frames, record=True).trace
-    theirs = run_netx(tmp_path / "plif.ventral.net", as_netx, frames, ventral.neurons).trace
-    _assert_same_and_active(ours, theirs, ventral.neurons)
+    for part in parts:   # each stream's file, with the common layer before it
+        theirs = run_netx(tmp_path / f"plif.{part.name}.net", as_netx, frames, part.neurons).trace
+        _assert_same_and_active(ours, theirs, part.neurons)
 
 
 def test_export_stops_before_a_dense_layer_netx_would_rescale():
