@@ -414,3 +414,22 @@ def test_export_netx_refuses_a_network_without_stock_neurons(tmp_path, capsys):
     assert main(["export-netx", str(artifact), "--out", str(tmp_path / "a.net")]) == 2
     assert "no part is expressible in netx" in _error_line(capsys)
     assert not list(tmp_path.glob("*.net"))
+
+
+def test_import_netx_dt_us_sets_the_bin_time_the_file_does_not_hold(tmp_path, capsys):
+    """Without ``--dt-us`` the step is the file's own ``simulation/Ts`` (in ms, read here with
+    h5py); ``--dt-us`` replaces it, in the artifact and in what import-netx prints; it must be
+    a positive number of µs, and ``--data`` (whose encoding has its own bin time) excludes it."""
+    source = NETX_TESTS / "tiny.net"
+    with h5py.File(source, "r") as f:
+        file_us = int(round(float(f["simulation/Ts"][()]) * 1000))
+    assert file_us == 1000
+    assert main(["import-netx", str(source), "--out", str(tmp_path / "a.h5")]) == 0
+    assert read_artifact(tmp_path / "a.h5").dt_us == file_us and f"dt {file_us} us" in capsys.readouterr().out
+    assert main(["import-netx", str(source), "--out", str(tmp_path / "b.h5"), "--dt-us", "250"]) == 0
+    assert read_artifact(tmp_path / "b.h5").dt_us == 250 and "dt 250 us" in capsys.readouterr().out
+    for extra, needle in ((["--dt-us", "0"], "--dt-us must be at least 1, got 0"),
+                          (["--dt-us", "250", "--data", str(tmp_path)], "drop --max-count/--dt-us")):
+        assert main(["import-netx", str(source), "--out", str(tmp_path / "c.h5"), *extra]) == 2
+        assert needle in _error_line(capsys)
+    assert not (tmp_path / "c.h5").exists()
