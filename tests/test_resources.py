@@ -265,3 +265,35 @@ def test_the_report_is_plain_json():
     d = estimate(egru_network()).to_dict()
     assert json.loads(json.dumps(d)) == d
     assert d["totals"]["neurons"] == 5 and d["layers"][0]["synapses"][1]["kind"] == "recurrent"
+
+
+def test_paper_size_fusion_fan_in_exceeds_a_core_from_a_real_export(tmp_path, capsys):
+    """The README's paper-size result, from the paper preset's own export and the command
+    line: the two-stream fusion layer's fan-in is 256·7·7 + 16·25·25 = 22,544 axons, above
+    a core's 16,000 input axons, and the estimate lists it as a problem. By hand (3×3 convs,
+    padding 1, n → ⌊(n − 1)/s⌋ + 1): 100×100 input, common stride 1; ventral strides 2, 2,
+    2, 2: 100 → 50 → 25 → 13 → 7 at 256 channels; dorsal strides 2, 1, 2, 1: 100 → 50 → 50 →
+    25 → 25 at 16 channels. Untrained weights: fan-in counts axons, not their values."""
+    import torch
+
+    from eevact.quantize.convert import quantize_model
+    from eevact.train.network import TwoStreamNet, network_config
+
+    fan_in = 256 * 7 * 7 + 16 * 25 * 25
+    assert fan_in == 22_544
+    torch.manual_seed(0)
+    model = TwoStreamNet(network_config("paper", {"n_classes": 50, "input_size": [100, 100]})).eval()
+    encoding = {"sensor_size": [100, 100], "crop_size": [100, 100], "downsample": 1,
+                "bin_us": 2000, "max_count": 15}
+    net, _ = quantize_model(model, class_names=[f"c{i}" for i in range(50)], encoding=encoding,
+                            dt_us=2000, provenance={})
+    artifact = write_artifact(tmp_path / "paper.h5", net, report=None)
+    assert main(["resources", str(artifact), "--json", str(tmp_path / "r.json")]) == 0
+    capsys.readouterr()
+    report = json.loads((tmp_path / "r.json").read_text())
+    fusion = next(layer for layer in report["layers"] if layer["name"] == "fusion.lif")
+    assert fusion["fan_in_axons"] == fan_in > report["limits"]["fan_in_axons_per_core"]["value"] == 16_000
+    assert report["problems"] == [
+        "fusion.lif: fan-in of 22,544 axons exceeds the 16,000 input axons of a core; every core "
+        "holding one of its neurons receives all of them (needs a fan-in split the estimate does "
+        "not model)"]
