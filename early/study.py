@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Callable
 
 from eevact.atomic import write_text
+from eevact.paths import recorded_path
 from eevact.errors import InputError
 from eevact.early.evaluate import DEFAULT_KS, READOUTS, TABLE_TIMES_S, plot_comparison, time_key
 from eevact.eventdata.events import positive_int
@@ -365,7 +366,7 @@ def table_rows(study: Study, runs: list[Run], reports: dict[str, dict[str, dict]
         run = by_row[row.name]
         report = reports.get(run.key, {}).get(row.readout)
         entry = {"name": row.name, "network": row.network_name, "loss": LOSS_LABELS[row.loss],
-                 "readout": READOUT_LABELS[row.readout], "config": str(row.config), "run": run.key,
+                 "readout": READOUT_LABELS[row.readout], "config": recorded_path(row.config), "run": run.key,
                  "status": "done" if report else "pending",
                  "top1": {time_key(t): None for t in TABLE_TIMES_S},
                  "params_m": None, "macs_g": None, "acs_g": None, "synops_time_s": None, "note": ""}
@@ -448,7 +449,7 @@ def run_study(study: Study, data_dir: str | Path, out_dir: str | Path, *, data_f
     source = open_dataset(data_dir, data_format)
     runs = plan_runs(study, source, data_format)
     reports: dict[str, dict[str, dict]] = {}
-    state = {"study": study.name, "config": str(study.path), "data": str(data_dir), "format": data_format,
+    state = {"study": study.name, "config": recorded_path(study.path), "data": recorded_path(data_dir), "format": data_format,
              "runs": {}}
 
     def save(run: Run, status: str, error: str = "") -> None:

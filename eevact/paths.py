@@ -105,3 +105,13 @@ def check_output_dir(path: str | os.PathLike, flag: str | None = None,
     for name in files:
         _check_not_an_input(path / name, flag, inputs, shown=path)
     return path
+
+
+def recorded_path(path: str | os.PathLike) -> str:
+    """``path`` as an output records it: relative to the working directory when it lies
+    inside it (so that a committed report or model names ``data/synth``, not the folder of
+    the machine that made it), else absolute."""
+    path = Path(path).absolute()
+    cwd = Path.cwd()
+    return path.relative_to(cwd).as_posix() if path.is_relative_to(cwd) else str(path)
+

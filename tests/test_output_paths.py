@@ -205,3 +205,14 @@ def test_outputs_beside_or_below_an_input_are_allowed(tmp_path):
     assert check_output_file(tmp_path / "run" / "net.h5", "--out", inputs=inputs)
     assert check_output_dir(tmp_path / "data" / "run", "--out", files=("model.pt",), inputs=inputs)
     assert check_output_dir(tmp_path / "run" / "ft", "--out", files=("model.pt",), inputs=inputs)
+
+
+def test_recorded_paths_are_relative_to_the_working_directory(tmp_path, monkeypatch):
+    # what reports, models and study tables record: no machine's folder for what lies below
+    # the working directory, the absolute path for what does not
+    from eevact.paths import recorded_path
+    (tmp_path / "work" / "data").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path / "work")
+    assert recorded_path("data/synth") == "data/synth"
+    assert recorded_path(tmp_path / "work" / "data" / "x.pt") == "data/x.pt"
+    assert recorded_path(tmp_path / "elsewhere.h5") == str(tmp_path / "elsewhere.h5")

@@ -44,6 +44,7 @@ from torch.utils.data import Dataset, DistributedSampler
 
 import eevact
 from eevact.atomic import atomic_path, write_text
+from eevact.paths import recorded_path
 from eevact.errors import InputError
 from eevact.eventdata.events import positive_int
 from eevact.train.losses import DEFAULT_TET_EVERY, LOSSES, cem_loss, make_loss, mean_membrane
@@ -563,7 +564,7 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
                 "world_size": launch.world, "global_batch_size": batch_size * launch.world,
                 "device": str(dev), "final_train_acc": history[-1]["train_acc"],
                 "final_train_loss": history[-1]["loss"], "train_samples": len(dataset),
-                "parameters": count_parameters(net), "data_dir": str(data_dir.resolve()),
+                "parameters": count_parameters(net), "data_dir": recorded_path(data_dir),
                 "dataset_sha256": fingerprint,
                 **({} if from_model is None else from_model.metadata),
             }
