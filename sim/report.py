@@ -30,16 +30,20 @@ baseline is the artifact itself, the reference that ``agreement`` (at the same s
 
 ``narrowest`` gives, per sweep of widths, the narrowest width at which Top-1 at the
 reference time stays within 1 point of the float model's at that width and every wider one
-(the weights sweep takes each width's best percentile); ``None`` where even the widest one
-is more than a point away.
+(the weights sweep takes each width's best percentile): read from the widest width down, the
+first width more than a point away ends the search, even where a narrower one is closer
+again; ``None`` where even the widest one is more than a point away. A drop of exactly one
+point is within it.
 
 The grid's points run in order or over ``jobs`` processes; each finished point is kept in
 ``OUT/.report-partial/`` so that an interrupted report resumes where it stopped (the folder
 is checked against the model's SHA-256, the dataset's files, the readout and the eevact
-version, and removed when the report is complete). Results do not depend on ``jobs``, on
-resuming, or on ``batch_size``: every number is an integer computation or a float model
-evaluated in the same order. The outputs (:mod:`eevact.sim.report_render`) are written only
-when every row is computed, each atomically, ``report.json`` last.
+version, and removed when the report is complete; a report that finds kept points it
+cannot use, or is run ``fresh``, says so in one line on stderr and recomputes every point).
+Results do not depend on ``jobs``, on resuming, or on ``batch_size``: every number is an
+integer computation or a float model evaluated in the same order. The outputs
+(:mod:`eevact.sim.report_render`) are written only when every row is computed, each
+atomically, ``report.json`` last.
 """
 from __future__ import annotations
 
@@ -47,6 +51,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +70,10 @@ LAYER_FIELDS = ("scale", "weight_mantissa_max", "weights_total", "weights_clippe
                 "scale_capped_by_threshold")
 #: Top-1 within this many points of the float model counts as "kept" (``narrowest``).
 KEPT_POINTS = 1.0
+#: Top-1 is a fraction k/n of n recordings, so a drop is a multiple of 100/n points; less than
+#: this beyond :data:`KEPT_POINTS` is float rounding, not a recording:
+#: 100·(0.50 − 0.49) = 1.0000000000000009.
+ROUNDING_POINTS = 1e-9
 
 
 @dataclass(frozen=True)
@@ -201,7 +210,14 @@ def make_row(evaluation: dict, widths: Widths | None = None, sweeps=(), quantiza
 
 def narrowest(rows: list[dict], float_top1: float, sweep: str, axis: str) -> int | None:
     """The narrowest ``axis`` width of ``sweep`` whose Top-1 at the reference time, and that of
-    every wider width, is within :data:`KEPT_POINTS` of ``float_top1`` (module docstring)."""
+    every wider width, is within :data:`KEPT_POINTS` of ``float_top1`` (module docstring).
+
+    ``rows``: report rows (``sweeps``, ``widths``, ``top1_at_reference`` as a fraction);
+    those of other sweeps, and the float row (``widths`` ``None``), are ignored. Several rows
+    of one width (the weights sweep's percentiles) count by their best Top-1. A threshold
+    width ``None`` (each unit's own, 17-bit vth) counts as 17. The widths are read from the
+    widest down and the first one with ``100·(float_top1 − top1) > KEPT_POINTS`` ends the
+    search."""
     best: dict[int, float] = {}
     for r in rows:
         if sweep in r["sweeps"] and r["widths"] is not None:
@@ -210,7 +226,7 @@ def narrowest(rows: list[dict], float_top1: float, sweep: str, axis: str) -> int
             best[width] = max(best.get(width, -1.0), r["top1_at_reference"])
     kept = None
     for width in sorted(best, reverse=True):
-        if 100 * (float_top1 - best[width]) > KEPT_POINTS:
+        if 100 * (float_top1 - best[width]) > KEPT_POINTS + ROUNDING_POINTS:
             break
         kept = width
     return kept
@@ -309,12 +325,15 @@ def _finetuned_models(paths, base_net) -> list[tuple[Path, Widths]]:
     return out
 
 
-def data_fingerprint(data_dir: Path) -> str:
+def data_fingerprint(data_dir: Path, skip: Path | None = None) -> str:
     """SHA-256 over the relative path, size and modification time of every file below
-    ``data_dir``: a changed dataset does not reuse another one's finished points."""
+    ``data_dir``: a changed dataset does not reuse another one's finished points. ``skip``: a
+    folder left out, the report's own partial folder (its files change as points finish, so
+    with ``--out`` inside the dataset a resumed report would otherwise never match)."""
+    skip = None if skip is None else Path(skip).resolve()
     digest = hashlib.sha256()
     for root, dirs, files in os.walk(data_dir):
-        dirs.sort()
+        dirs[:] = sorted(d for d in dirs if skip is None or (Path(root) / d).resolve() != skip)
         for name in sorted(files):
             path = Path(root) / name
             st = path.stat()
@@ -322,20 +341,43 @@ def data_fingerprint(data_dir: Path) -> str:
     return digest.hexdigest()
 
 
+#: What each manifest entry of :class:`_Partial` stands for, in its one-line notice.
+MANIFEST_NAMES = {"model_sha256": "the model", "data": "the dataset", "format": "the data format",
+                  "readout": "the readout", "eevact": "the eevact version"}
+
+
 class _Partial:
     """``OUT/.report-partial``: one JSON file per finished point, under a manifest that names
     what they were computed from; a different manifest (another model, dataset, readout or
-    version) empties the folder first."""
+    version), or ``fresh``, empties the folder first and says so on stderr in one line when it
+    held finished points."""
 
     def __init__(self, out_dir: Path, manifest: dict, fresh: bool):
         self.dir = out_dir / PARTIAL_DIR
         old = self.dir / "manifest.json"
-        if self.dir.exists() and (fresh or not old.is_file()
-                                  or json.loads(old.read_text()) != manifest):
-            shutil.rmtree(self.dir)
+        if self.dir.exists():
+            why = "--fresh" if fresh else self._changed(old, manifest)
+            if why is not None:
+                kept = sum(p.name != old.name for p in self.dir.glob("*.json"))
+                if kept:
+                    print(f"report: {why}: the {kept} finished point(s) kept in {self.dir} are "
+                          "discarded and every point is recomputed", file=sys.stderr)
+                shutil.rmtree(self.dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         from eevact.atomic import write_text
         write_text(old, json.dumps(manifest, indent=1))
+
+    @staticmethod
+    def _changed(path: Path, manifest: dict) -> str | None:
+        """Why the kept points cannot be used (``None``: they can)."""
+        try:
+            kept = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return "their manifest is missing or unreadable"
+        if kept == manifest:
+            return None
+        changed = [MANIFEST_NAMES.get(k, k) for k in manifest if kept.get(k) != manifest[k]]
+        return " and ".join(changed or ["the manifest"]) + " changed since they were computed"
 
     def _path(self, key: dict) -> Path:
         name = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
@@ -427,7 +469,8 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
         quantize_checkpoint(path, widths=widths)
 
     model_sha = sha256_of(model)
-    partial = _Partial(out_dir, {"model_sha256": model_sha, "data": data_fingerprint(data_dir),
+    partial = _Partial(out_dir, {"model_sha256": model_sha,
+                                 "data": data_fingerprint(data_dir, skip=out_dir / PARTIAL_DIR),
                                  "format": data_format, "readout": readout,
                                  "eevact": __version__}, fresh)
     # the baseline, and every narrower state (what that sweep is about), are observed

@@ -1,8 +1,11 @@
 """`eevact report` and the quantizer's weight_bits knob: hand-worked b-bit mantissas, the
-report's rows against `eevact evaluate`, mantissa ranges, Lava bit-exactness at 4 bits, the
-sweeps and the per-layer sensitivity, resuming, `--jobs`, the HTML in a real browser, and
-bad-input exits."""
+report's rows against `eevact evaluate` (the narrowed ones against `export-lava` with the
+row's flags, agreement recounted from `simulate`), mantissa ranges, Lava bit-exactness at 4
+bits, the sweeps and the per-layer sensitivity, `narrowest` on rows built by hand, resuming,
+`--fresh` and the kept points of another model or dataset, `--jobs`, the HTML in a real
+browser, and bad-input exits."""
 import json
+import shutil
 import subprocess
 import sys
 
@@ -375,7 +378,6 @@ def test_html_opens_in_a_real_browser_with_every_plot_and_table(setup, tmp_path)
     image's decoded size): every plot decodes from its inline PNG, every table is there, and
     the page asks for nothing outside itself."""
     import re
-    import shutil
 
     root, _, _, report = setup
     chromium = shutil.which("chromium")
@@ -405,3 +407,244 @@ def test_html_opens_in_a_real_browser_with_every_plot_and_table(setup, tmp_path)
     assert dom.count("<tr>") == (page.count("<tr>"))
     for layer in LAYERS:
         assert f"<td><code>{layer}</code></td>" in dom
+
+
+#: The rows of the setup report that narrow one thing, and the export-lava flags that write
+#: the same network (the issue's 4-bit weights at P99, 6-bit decays, narrow states: the grid
+#: varies one width at a time, so these are three rows; the setup grid's states are 14 bits).
+NARROWED_FLAGS = {"4 bits, P99": ["--weight-bits", "4", "--weight-percentile", "99"],
+                  "8 bits, P100, decays 6": ["--decay-bits", "6"],
+                  "8 bits, P100, states 14": ["--state-bits", "14"]}
+#: Synapse layers between the input and the readout: 1 common + 4 stream + fusion + readout.
+TINY_LATENCY = 7
+
+
+def test_narrowed_rows_equal_evaluate_of_the_exported_file(setup, active_tiny_model):
+    """Each narrowed row against ``export-lava`` with the row's flags, then ``evaluate
+    --backend fixed`` of the written file (Top-1/3/5 over time, the table, the final
+    accuracy), and its agreement recounted here: the fraction of (recording, step) pairs
+    where the exported network's prediction at step τ + 7 (``simulate``'s per-step argmax of
+    S) equals the float model's at τ (the float model run here on each recording alone)."""
+    from eevact.eventdata.dataset import EventDataset
+
+    root, data, model_path, report = setup
+    _, _, _, model, encoding = active_tiny_model
+    rows = {r["label"]: r for r in report["rows"]}
+    items = list(EventDataset(data, "test", encoding))
+    with torch.no_grad():  # the running mean's argmax is the running sum's
+        float_pred = [model(frames[:, None].float())[:, 0].cumsum(dim=0).argmax(dim=1)
+                      for frames, _ in items]
+    out = root / "narrowed"
+    out.mkdir()
+    for i, (label, flags) in enumerate(NARROWED_FLAGS.items()):
+        row = rows[label]
+        artifact = out / f"{i}.h5"
+        assert export_lava_main([str(model_path), "--out", str(artifact), *flags]) == 0
+        assert main(["evaluate", str(artifact), "--data", str(data), "--backend", "fixed",
+                     "--out", str(out / f"eval{i}"), "--batch-size", "4"]) == 0
+        evaluation = json.loads((out / f"eval{i}" / "eval.json").read_text())
+        assert row["table"] == evaluation["table"], label
+        assert row["final"] == evaluation["final"], label
+        assert row["topk"] == {k: [round(a, 6) for a in c]
+                               for k, c in evaluation["topk"].items()}, label
+        # the narrowing changed what the network predicts: not the baseline row again
+        assert row["topk"] != rows["8 bits, P100"]["topk"], label
+        assert main(["simulate", str(artifact), "--data", str(data), "--backend", "reference",
+                     "--out", str(out / f"sim{i}.json")]) == 0
+        recordings = json.loads((out / f"sim{i}.json").read_text())["recordings"]
+        assert len(recordings) == len(items) == 12
+        agree = pairs = 0
+        for (frames, target), recording, pred in zip(items, recordings, float_pred):
+            assert recording["steps"] == frames.shape[0] and recording["label"] == target
+            n = frames.shape[0] - TINY_LATENCY
+            fixed = torch.tensor(recording["predicted"][TINY_LATENCY:])
+            agree += int((pred[:n] == fixed).sum())
+            pairs += n
+        assert row["agreement"] == agree / pairs, label
+        assert 0 < agree < pairs, (label, agree, pairs)   # it disagrees, and not everywhere
+
+
+def _hand_row(sweeps, top1, **widths):
+    """A report row as far as ``narrowest`` reads it (make_row's keys, the baseline's widths
+    except ``widths``)."""
+    w = {"weight_bits": 8, "weight_percentile": 100.0, "decay_bits": 12, "threshold_bits": None,
+         "layer_weight_bits": {}, "state_bits": 24, **widths}
+    return {"label": str(widths), "sweeps": list(sweeps), "widths": w, "top1_at_reference": top1}
+
+
+def test_narrowest_on_rows_built_by_hand(setup):
+    """``narrowest`` (README: the narrowest width whose Top-1 at the reference time, and every
+    wider width's, stays within 1 point of the reference): read from the widest width down,
+    the first one more than a point away ends it, so a narrower width that passes again after
+    a failing one is not chosen; ``None`` when the widest fails; several rows of one width
+    count by their best; a drop of exactly 1 point passes."""
+    from eevact.sim.report import narrowest
+
+    n = 200  # Top-1 as k/n of 200 recordings: a recording is 0.5 points
+    ref = 100 / n
+    float_row = {"label": "float", "sweeps": [], "widths": None, "top1_at_reference": ref}
+    base = _hand_row(["baseline", "weights", "decays", "thresholds", "states", "layers"], ref)
+
+    def drop(points):
+        return (100 - 2 * points) / n    # Top-1 `points` below the reference (a multiple of 0.5)
+
+    # weights: 8, 6, 4 bits with drops 0, 1.5, 7 points: 6 is out, so 8
+    weights = [float_row, base, _hand_row(["weights"], drop(1.5), weight_bits=6),
+               _hand_row(["weights"], drop(7), weight_bits=4)]
+    assert narrowest(weights, ref, "weights", "weight_bits") == 8
+    # another percentile of 6 bits, 0.5 points down: 6's best is within, 4 still is not
+    better = [*weights, _hand_row(["weights"], drop(0.5), weight_bits=6, weight_percentile=99.9)]
+    assert narrowest(better, ref, "weights", "weight_bits") == 6
+    # rows of other sweeps do not count: a 4-bit row of the fine-tuning comparison ("before")
+    # and a layer at 2 bits, both at the reference, leave it at 6
+    others = [*better, _hand_row(["before"], ref, weight_bits=4),
+              _hand_row(["layers"], ref, layer_weight_bits={"fusion": 2})]
+    assert narrowest(others, ref, "weights", "weight_bits") == 6
+    # non-monotone: 10 bits 3 points down, 8 and 6 back at 0 and 0.5: the search ends at 10
+    decays = [float_row, base, _hand_row(["decays"], drop(3), decay_bits=10),
+              _hand_row(["decays"], ref, decay_bits=8),
+              _hand_row(["decays"], drop(0.5), decay_bits=6)]
+    assert narrowest(decays, ref, "decays", "decay_bits") == 12
+    # none within: the widest (the baseline) 2 points down, every narrower one at the reference
+    behind = [float_row, _hand_row(base["sweeps"], drop(2)),
+              _hand_row(["decays"], ref, decay_bits=6)]
+    assert narrowest(behind, ref, "decays", "decay_bits") is None
+    # ties: two widths at the same Top-1 (and one above the reference) both pass, the narrower
+    # wins; the baseline's threshold width None is the 17-bit vth
+    thresholds = [float_row, base, _hand_row(["thresholds"], drop(1), threshold_bits=12),
+                  _hand_row(["thresholds"], drop(1), threshold_bits=8),
+                  _hand_row(["thresholds"], drop(-2), threshold_bits=6),
+                  _hand_row(["thresholds"], drop(1.5), threshold_bits=4)]
+    assert narrowest(thresholds, ref, "thresholds", "threshold_bits") == 6
+    assert narrowest([float_row, base], ref, "thresholds", "threshold_bits") == 17
+    # exactly 1 point, in the float values a report holds: 13/100 against 12/100 is
+    # 100·(0.13 − 0.12) = 1.0000000000000009 points, one recording of 100, within
+    assert 100 * (13 / 100 - 12 / 100) > 1
+    states = [_hand_row(base["sweeps"], 13 / 100), _hand_row(["states"], 12 / 100, state_bits=20),
+              _hand_row(["states"], 11 / 100, state_bits=16)]
+    assert narrowest(states, 13 / 100, "states", "state_bits") == 20
+
+    # the setup report's own narrowest, read off its rows here: the float row is the
+    # reference, each sweep's widths from the widest down while within a point
+    _, _, _, report = setup
+    rows = report["rows"]
+    assert rows[0]["label"] == "float"
+    for sweep, axis in (("weights", "weight_bits"), ("decays", "decay_bits"),
+                        ("thresholds", "threshold_bits"), ("states", "state_bits")):
+        by_width = {}
+        for r in rows[1:]:
+            if sweep in r["sweeps"]:
+                width = r["widths"][axis] or 17
+                by_width[width] = max(by_width.get(width, 0.0), r["top1_at_reference"])
+        expected = None
+        for width in sorted(by_width, reverse=True):
+            if rows[0]["top1_at_reference"] - by_width[width] > 0.01 + 1e-12:
+                break
+            expected = width
+        assert report["narrowest"][sweep] == expected, sweep
+
+
+#: One grid point (the baseline) besides the float row: what a resume test needs.
+BASELINE_ONLY = ["--weight-bits", "8", "--percentiles", "100", "--decay-bits", "none",
+                 "--threshold-bits", "none", "--state-bits", "none", "--layer-bits", "none",
+                 "--batch-size", "4"]
+#: Top-1 values no row of 12 recordings can have (not a multiple of 1/12): a kept row's
+#: number that shows up in report.json was read back, not recomputed.
+TAMPERED = {"float": 0.4242, "8 bits, P100": 0.1717}
+
+
+def test_fresh_and_a_changed_model_or_dataset_recompute_the_kept_points(setup, tmp_path,
+                                                                         monkeypatch, capsys):
+    """A report interrupted after its last point keeps the float row and the baseline in
+    OUT/.report-partial; both kept rows are then tampered with. Resumed as it is, the report
+    reads them back (the tampered numbers are in report.json, nothing is said); with
+    ``--fresh``, after the model.pt's bytes changed (the same network saved with other
+    metadata) or after the dataset changed (a train recording rewritten), every point is
+    recomputed (the numbers the setup report computed) and one line on stderr says why."""
+    from eevact.sim import report_render
+    from eevact.sim.report import PARTIAL_DIR
+
+    _, data, model_path, full = setup
+    truth = {r["label"]: r["top1_at_reference"] for r in full["rows"][:2]}
+    assert set(truth) == set(TAMPERED) and not set(truth.values()) & set(TAMPERED.values())
+    model = tmp_path / "model.pt"
+    shutil.copyfile(model_path, model)
+    dataset = tmp_path / "data"
+    shutil.copytree(data, dataset)
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(report_render, "write_outputs", interrupted)
+    argv = ["report", str(model), "--data", str(dataset), *BASELINE_ONLY]
+    assert main([*argv, "--out", str(tmp_path / "first")]) != 0
+    monkeypatch.undo()
+    kept = tmp_path / "kept"
+    shutil.copytree(tmp_path / "first" / PARTIAL_DIR, kept)
+    rows = [p for p in kept.glob("*.json") if p.name != "manifest.json"]
+    for path in rows:
+        row = json.loads(path.read_text())
+        row["top1_at_reference"] = TAMPERED[row["label"]]
+        path.write_text(json.dumps(row))
+    assert len(rows) == 2
+
+    def resumed(name, *extra):
+        out = tmp_path / name
+        shutil.copytree(kept, out / PARTIAL_DIR)
+        capsys.readouterr()
+        assert main([*argv, "--out", str(out), *extra]) == 0
+        err = capsys.readouterr().err.replace("\r", "\n").splitlines()
+        report = json.loads((out / "report.json").read_text())
+        assert not (out / PARTIAL_DIR).exists()
+        return ({r["label"]: r["top1_at_reference"] for r in report["rows"]},
+                [line for line in err if PARTIAL_DIR in line])
+
+    discarded = ("the 2 finished point(s) kept in {} are discarded and every point is "
+                 "recomputed")
+    assert resumed("resumed") == (TAMPERED, [])
+    assert resumed("fresh", "--fresh") == (
+        truth, [f"report: --fresh: {discarded.format(tmp_path / 'fresh' / PARTIAL_DIR)}"])
+    # the same network saved again with other metadata: other bytes, other SHA-256
+    checkpoint = torch.load(model, weights_only=True)
+    checkpoint["metadata"]["note"] = "saved again"
+    torch.save(checkpoint, model)
+    assert resumed("model-changed") == (
+        truth, ["report: the model changed since they were computed: "
+                + discarded.format(tmp_path / "model-changed" / PARTIAL_DIR)])
+    shutil.copyfile(model_path, model)                     # the kept points' model again
+    assert resumed("model-back") == (TAMPERED, [])
+    # a train recording (the report reads the test split only) loses its last event
+    index = (dataset / "index.csv").read_text().splitlines()
+    train = next(line.split(",")[0] for line in index[1:] if line.endswith(",train"))
+    events = np.load(dataset / train)
+    np.save(dataset / train, events[:-1])
+    assert resumed("data-changed") == (
+        truth, ["report: the dataset changed since they were computed: "
+                + discarded.format(tmp_path / "data-changed" / PARTIAL_DIR)])
+
+
+def test_data_fingerprint_follows_the_files_but_not_the_reports_partial_folder(tmp_path):
+    """A file added, grown or renamed below the dataset changes the fingerprint; the same
+    files copied with their times elsewhere, or files written into the report's own partial
+    folder inside the dataset (``--out`` there), do not."""
+    from eevact.sim.report import PARTIAL_DIR, data_fingerprint
+
+    data = tmp_path / "data"
+    (data / "recordings").mkdir(parents=True)
+    (data / "index.csv").write_text("path,label,subject,split\n")
+    (data / "recordings" / "a.npy").write_bytes(b"12345")
+    partial = data / "rep" / PARTIAL_DIR
+    first = data_fingerprint(data, skip=partial)
+    assert data_fingerprint(data) == first                    # nothing there to skip yet
+    partial.mkdir(parents=True)
+    (partial / "manifest.json").write_text("{}")
+    assert data_fingerprint(data, skip=partial) == first
+    assert data_fingerprint(data) != first
+    shutil.rmtree(partial)
+    shutil.copytree(data, tmp_path / "copy")                  # copy2 keeps sizes and times
+    assert data_fingerprint(tmp_path / "copy") == first
+    (data / "recordings" / "a.npy").write_bytes(b"123456")
+    grown = data_fingerprint(data)
+    assert grown != first
+    (data / "recordings" / "a.npy").rename(data / "recordings" / "b.npy")
+    assert data_fingerprint(data) not in (first, grown)
