@@ -56,7 +56,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from eevact.errors import InputError
-from eevact.paths import check_output_dir
+from eevact.paths import check_output_dir, recorded_path
 from eevact.quantize.widths import Widths
 
 REPORT_FORMAT = "eevact-report/2"
@@ -295,10 +295,10 @@ def _evaluate_point(widths_dict: dict, sweeps: list[str], observe: bool,
     evaluation = score_network(net, c["dataset"], c["batch_size"], readout=c["readout"],
                                progress=False, float_scores=c["float_scores"], observe=observe,
                                device=c["device"], scores_out=scores_out,
-                               info={"model": c["model"], "data": c["data_dir"],
+                               info={"model": recorded_path(c["model"]), "data": recorded_path(c["data_dir"]),
                                      "widths": widths.to_dict()})
     row = make_row(evaluation, widths, sweeps, quantization, label=label)
-    row["model"] = model
+    row["model"] = None if model is None else recorded_path(model)
     return row
 
 
@@ -553,7 +553,7 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
                                                  data_format=data_format)[readout]
                 row = make_row(evaluation, label=f"fine-tuned {path.parent.name}: float",
                                sweeps=["after-float"])
-                row["model"] = str(path)
+                row["model"] = recorded_path(path)
                 partial.put({"float": sha256_of(path)}, row)
             tuned_floats.append(row)
     finally:
@@ -568,9 +568,9 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
         "format": REPORT_FORMAT,
         "created_by": f"eevact {__version__} report",
         "mode": "artifact" if artifact else "model",
-        "model": str(model),
+        "model": recorded_path(model),
         "model_sha256": model_sha,
-        "data": str(data_dir),
+        "data": recorded_path(data_dir),
         "data_format": data_format,
         "split": "test",
         "readout": readout,
@@ -586,7 +586,7 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
                                 for t in range(len(reference_row["topk"]["1"]))],
         "narrowest": {sweep: narrowest(rows, reference_top1, sweep, axes[sweep])
                       for sweep in WIDTH_SWEEPS},
-        "finetuned": [{"model": str(p), "widths": w.to_dict()} for p, w in tuned],
+        "finetuned": [{"model": recorded_path(p), "widths": w.to_dict()} for p, w in tuned],
         "rows": [*([] if artifact else [float_row]), *rows, *tuned_floats],
     }
     write_outputs(result, out_dir)
