@@ -312,8 +312,13 @@ def plot_stream(path: Path, t_us: np.ndarray, v: np.ndarray, level: int, trigger
     for c in range(v.shape[1]):
         ax.plot(t_s, v[:, c] / max(level, 1), lw=0.7, color=cmap(c % 20))
     ax.axhline(1.0, color="k", lw=0.8, ls="--", label="early level")
+    lo, hi = (float(t_s[0]), float(t_s[-1])) if t_s.size else (0.0, 0.0)
     for seg in segments or []:
-        a, b = seg.start_us * 1e-6, seg.end_us * 1e-6
+        # only what the run covers: a list that goes on past the trace (a stream stopped
+        # early, or cut) would put the names of later actions outside the axes
+        a, b = max(seg.start_us * 1e-6, lo), min(seg.end_us * 1e-6, hi)
+        if a >= b:
+            continue
         if seg.kind == "action":
             ax.axvspan(a, b, color=cmap(seg.label % 20), alpha=0.18, lw=0)
             ax.text((a + b) / 2, 1.02, class_names[seg.label], transform=ax.get_xaxis_transform(),

@@ -1,10 +1,12 @@
 """`eevact stream`: windows of frames equal the whole recording's encoding, trigger events are
 named as documented, the reference and Lava (fed through its Injector) trigger identically
-on a stream with several actions, and interruptions and bad files leave valid output.
+on the start of a stream (membranes at every step, several triggers, re-armed), and
+interruptions and bad files leave valid output.
 Through the command line, on a hand-made trigger whose schedule is worked out by hand
 (:func:`hand_net`): ``--backend lava``, ``--format``, ``--window-steps``, ``--segments``."""
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -91,16 +93,20 @@ def trigger_net(active_tiny_model, tmp_path_factory):
 
 def test_reference_and_lava_trigger_identically_on_a_stream(trigger_net):
     net, tmp, segments, model_path = trigger_net
+    # the stream's first 0.6 s (300 steps: idle, then the first action's first 160 ms): Lava
+    # runs this net at a few steps per second
+    events = np.load(tmp / "s.npy")
+    np.save(tmp / "first.npy", events[events["t"] < 600_000])
     runs = {}
     for backend in ("reference", "lava"):
         out = tmp / backend
-        result = stream_events(net, open_event_file(tmp / "s.npy"), out, backend=backend,
+        result = stream_events(net, open_event_file(tmp / "first.npy"), out, backend=backend,
                                segments=segments, trace_every=1)
         assert result.finished and (out / "readout.png").stat().st_size > 0
         runs[backend] = ((out / TRIGGERS_FILE).read_text(), np.load(out / READOUT_FILE), result)
     (ref_lines, ref_trace, ref), (lava_lines, lava_trace, lava) = runs["reference"], runs["lava"]
-    assert ref.steps == lava.steps == 1600
-    assert np.array_equal(ref_trace["v"], lava_trace["v"]) and ref_trace["v"].shape == (1600, 12)
+    assert ref.steps == lava.steps == 300
+    assert np.array_equal(ref_trace["v"], lava_trace["v"]) and ref_trace["v"].shape == (300, 12)
     assert ref_lines == lava_lines
     events = [json.loads(line) for line in ref_lines.splitlines()]
     kinds = [e["kind"] for e in events]
@@ -263,6 +269,23 @@ def write_hand_stream(path, bursts, steps):
     return events
 
 
+def write_hand_streams(root, streams) -> None:
+    """A stream folder at ``root`` (``streams.json``, ``eevact data synth --streams``'s layout)
+    with, per ``(name, split, bursts, steps, segments)``, ``streams/<name>.npy``
+    (:func:`write_hand_stream`) and its segment list, in that order."""
+    from eevact.eventdata.streams import FORMAT
+
+    (root / "streams").mkdir(parents=True)
+    entries = []
+    for name, split, bursts, steps, segments in streams:
+        write_hand_stream(root / "streams" / f"{name}.npy", bursts, steps)
+        write_segments(root / "streams" / f"{name}.segments.csv", segments)
+        entries.append({"path": f"streams/{name}.npy", "segments": f"streams/{name}.segments.csv",
+                        "split": split, "duration_us": steps * 2000})
+    (root / "streams.json").write_text(json.dumps(
+        {"format": FORMAT, "class_names": hand_net(False).class_names, "streams": entries}))
+
+
 def hand_membranes(bursts, steps) -> np.ndarray:
     """``v`` ``(steps, 3)`` by the rule of :func:`hand_net`: 512·n at a burst's steps."""
     v = np.zeros((steps, 3), dtype=np.int64)
@@ -351,8 +374,17 @@ def test_stream_segments_flag_draws_the_segments_given(hand, tmp_path, capsys):
     # the same list beside the stream, where the command looks without the flag
     shutil.copy(tmp_path / "mine.csv", segments_path(tmp_path / "s.npy"))
     _stream_cli(hand, tmp_path / "beside", events=tmp_path / "s.npy")
-    plot = {k: (tmp_path / k / "readout.png").read_bytes() for k in ("none", "given", "beside")}
-    assert plot["given"] != plot["none"] and plot["given"] == plot["beside"]
+    # a list that goes on past the stream's 600 ms: what lies beyond is not drawn (its
+    # names once landed outside the axes, and matplotlib warned that it could not lay out)
+    write_segments(tmp_path / "longer.csv", segments[:2] + [
+        Segment(100_000, 700_000, -1, "background"), Segment(700_000, 900_000, 1, "action"),
+        Segment(900_000, 3_000_000, -1, "idle")])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _stream_cli(hand, tmp_path / "longer", "--segments", str(tmp_path / "longer.csv"),
+                    events=tmp_path / "s.npy")
+    plot = {k: (tmp_path / k / "readout.png").read_bytes() for k in ("none", "given", "beside", "longer")}
+    assert plot["given"] != plot["none"] and plot["given"] == plot["beside"] == plot["longer"]
     (tmp_path / "bad.csv").write_text("start_us,end_us,label,kind\n0,40000,7,action\n")
     capsys.readouterr()
     _fails(["stream", str(hand / "trig.h5"), "--events", str(tmp_path / "s.npy"), "--out",
