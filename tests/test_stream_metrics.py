@@ -13,7 +13,7 @@ from eevact.sim.stream_metrics import match_stream, summarize, summary_markdown
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_stream import (TEST_BURSTS, TEST_STEPS, TRAIN_BURSTS, TRAIN_STEPS, hand_net,  # noqa: E402
-                         write_hand_stream)
+                         write_hand_streams)
 
 S = 1_000_000
 SEGMENTS = [Segment(0, 1 * S, -1, "idle"), Segment(1 * S, 3 * S, 2, "action"),
@@ -116,21 +116,11 @@ def hand_streams(tmp_path_factory):
     """A stream folder with the train stream r0 (listed first) and the test stream t0, and
     the hand trigger ``trig.h5`` beside it."""
     from eevact.deploy.artifact import write_artifact
-    from eevact.eventdata.streams import FORMAT, write_segments
 
     root = tmp_path_factory.mktemp("hand-streams")
-    (root / "streams" / "streams").mkdir(parents=True)
-    entries = []
-    for name, split, bursts, steps, segments in (("r0", "train", TRAIN_BURSTS, TRAIN_STEPS, TRAIN_SEGMENTS),
-                                                 ("t0", "test", TEST_BURSTS, TEST_STEPS, TEST_SEGMENTS)):
-        write_hand_stream(root / "streams" / "streams" / f"{name}.npy", bursts, steps)
-        write_segments(root / "streams" / "streams" / f"{name}.segments.csv", segments)
-        entries.append({"path": f"streams/{name}.npy", "segments": f"streams/{name}.segments.csv",
-                        "split": split, "duration_us": steps * 2000})
-    net = hand_net()
-    (root / "streams" / "streams.json").write_text(json.dumps(
-        {"format": FORMAT, "class_names": net.class_names, "streams": entries}))
-    write_artifact(root / "trig.h5", net, report=None)
+    write_hand_streams(root / "streams", [("r0", "train", TRAIN_BURSTS, TRAIN_STEPS, TRAIN_SEGMENTS),
+                                          ("t0", "test", TEST_BURSTS, TEST_STEPS, TEST_SEGMENTS)])
+    write_artifact(root / "trig.h5", hand_net(), report=None)
     return root
 
 
