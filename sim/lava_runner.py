@@ -66,9 +66,10 @@ from lava.magma.core.run_conditions import RunSteps
 from lava.magma.core.run_configs import Loihi2SimCfg
 from lava.magma.runtime.mgmt_token_enums import MGMT_RESPONSE, enum_equal
 from lava.proc.io.extractor import Extractor, PyLoihiExtractorModel, VarWire
-from lava.proc.io.injector import Injector, PyLoihiInjectorModel
+from lava.proc.io.injector import Injector
 
 from eevact.deploy.graph import LavaGraph, build_lava_graph
+from eevact.deploy.injector import PyIntInjectorModel
 from eevact.errors import InputError
 from eevact.quantize.ir import IntNetwork, LIReadout
 from eevact.sim.reference import trace_vars, wrap_int32
@@ -340,10 +341,11 @@ def supervised(proc, probes: dict):
 
 def simulator_cfg() -> Loihi2SimCfg:
     """Lava's CPU simulator, fixed-point models; the I/O processes have a Loihi and an async
-    model each, both untagged: name the ones we want."""
+    model each, both untagged: name the ones we want (the Injector's: ours, which sends
+    integers, :mod:`eevact.deploy.injector`)."""
     return Loihi2SimCfg(select_tag="fixed_pt",
                         exception_proc_model_map={Extractor: PyLoihiExtractorModel,
-                                                  Injector: PyLoihiInjectorModel})
+                                                  Injector: PyIntInjectorModel})
 
 
 def _take(graph: LavaGraph, probes, n: int) -> dict[str, torch.Tensor]:

@@ -390,3 +390,36 @@ def test_stream_segments_flag_draws_the_segments_given(hand, tmp_path, capsys):
     _fails(["stream", str(hand / "trig.h5"), "--events", str(tmp_path / "s.npy"), "--out",
             str(tmp_path / "bad"), "--segments", str(tmp_path / "bad.csv")], tmp_path, capsys,
            "bad.csv:2: action label 7 is not a class index")
+
+
+def test_a_graded_dense_reading_the_streamed_input_is_bit_exact_on_lava():
+    """A network whose first synapse is a graded Dense (``num_message_bits`` 4, as a netx
+    import with a dense first layer has) streamed on Lava: Lava's stock Injector model sends
+    floats, which Lava's Dense cannot shift (``TypeError: ufunc 'right_shift'``); ours sends
+    int32 (:mod:`eevact.deploy.injector`). Every readout value equals the reference's, and
+    the readout is driven: by hand, class c reads the ON counts of pixels 3c..3c+2 at weight
+    8, so v is 0 only on steps whose six-pixel window two steps earlier was empty."""
+    from eevact.quantize.ir import Dense, Flatten, Input, IntNetwork, LIReadout
+    from eevact.sim.lava_runner import stream_lava
+    from eevact.sim.reference import run_reference
+
+    w = np.zeros((3, 18), dtype=np.int64)
+    for c in range(3):
+        w[c, 9 + 3 * c:12 + 3 * c] = 8          # ON channel (index 1) of the class's pixels
+    nodes = {"input": Input((2, 1, 9), max_count=15), "flat": Flatten((2, 1, 9)),
+             "dense": Dense(w, num_message_bits=4),
+             "readout": LIReadout(3, dv=np.full(3, 200), bias=np.zeros(3, dtype=np.int64),
+                                  vth_early=60, vth_mean=2000)}
+    names = list(nodes)
+    net = IntNetwork(nodes=nodes, edges=list(zip(names, names[1:])), dt_us=2000,
+                     class_names=["left", "right", "still"], encoding=dict(HAND_ENCODING))
+    net.validate()
+    frames = np.random.default_rng(0).integers(0, 4, (30, 2, 1, 9))
+    got = []
+    stream_lava(net, [frames], 30, got.append)
+    ref = run_reference(net, torch.from_numpy(frames)[:, None], record=True).readout
+    for var in ("v", "S", "early", "mean"):
+        lava = np.concatenate([g[var] for g in got])
+        assert np.array_equal(lava, ref[var].numpy()), var
+    assert int((ref["v"][2:] != 0).all(-1).sum()) >= 20        # driven from step 2 on
+    assert 0 < int(ref["early"].sum()) < ref["early"].numel() and int(ref["mean"].sum()) > 0
