@@ -42,6 +42,7 @@ import numpy as np
 from eevact.atomic import atomic_path, write_text
 from eevact.errors import InputError
 from eevact.eventdata.events import EVENT_DTYPE, Encoding, encode
+from eevact.paths import recorded_path
 
 TRIGGERS_FILE = "triggers.jsonl"
 READOUT_FILE = "readout.npz"
@@ -280,7 +281,7 @@ def stream_events(net, event_file, out: Path, *, backend: str = "reference",
             if result.steps:
                 plot_stream(out / PLOT_FILE, t_us, v, level, result.triggers, segments,
                             net.class_names)
-            summary = {"events_file": str(event_file.path), "format": event_file.format,
+            summary = {"events_file": recorded_path(event_file.path), "format": event_file.format,
                        "backend": backend, "device": str(device), "finished": result.finished,
                        "steps": result.steps, "bin_us": bin_us,
                        "t0_us": t0_holder[0] if t0_holder else None,

@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 
 from eevact.errors import InputError
-from eevact.paths import check_output_dir, check_output_file, dataset_inputs
+from eevact.paths import check_output_dir, check_output_file, dataset_inputs, recorded_path
 from eevact.sim.evaluate_cli import add_device_argument
 
 CAMERA_FORMAT_CHOICES = ("npy", "aedat4", "evt2", "evt3", "dat", "csv")  # eventdata.camera's
@@ -102,7 +102,7 @@ def calibrate_command(args) -> int:
         raise InputError(f"--evidence-steps must be non-negative, got {args.evidence_steps}")
     trigger = calibrate(node, a, labels, lengths, rule, args.vth_early, args.vth_mean,
                         args.evidence_steps, latency=latency, startup=startup, rest_floor=floor)
-    trigger["rule"]["data"] = str(args.data)
+    trigger["rule"]["data"] = recorded_path(args.data)
     apply_trigger(net, trigger)
     write_artifact(args.out, net, report=read_report(args.artifact))
     plot = write_calibration_plot(trigger, args.out.with_suffix(CALIBRATION_PNG))
@@ -248,7 +248,7 @@ def evaluate_streams_command(args) -> int:
         seconds += result.seconds
         steps += result.steps
     summary = summarize([m for _, m in per_stream])
-    summary.update({"artifact": str(args.artifact), "streams_dir": str(args.streams),
+    summary.update({"artifact": recorded_path(args.artifact), "streams_dir": recorded_path(args.streams),
                     "split": args.split, "backend": args.backend, "grace_s": args.grace_s,
                     "steps": steps, "seconds": round(seconds, 2),
                     "steps_per_s": round(steps / seconds, 1) if seconds else None,
