@@ -317,3 +317,27 @@ def test_a_trigger_survives_the_artifact_round_trip(tmp_path, active_tiny_model)
     back = read_artifact(tmp_path / "t.h5").nodes[net.output_name]
     assert (back.vth_early, back.vth_mean, back.rest_steps, back.M_rest, back.M_init) == \
         (77, 5000, 9, 12345, 12345)
+
+
+def test_calibrate_trigger_idle_takes_the_rest_floor_from_the_streams(active_tiny_model, tmp_path, capsys):
+    """``--idle STREAMS``: the rest floor is the idle streams' (the function behind it is
+    worked by hand above), recorded and printed as such, and the early level the command
+    chooses lies above it."""
+    from eevact.eventdata.streams import generate_streams
+    from eevact.sim.calibrate import rest_floor_from_streams
+
+    _, data, model_path, _, _ = active_tiny_model
+    plain = tmp_path / "net.h5"
+    assert export_lava_main([str(model_path), "--out", str(plain)]) == 0
+    streams = generate_streams(tmp_path / "streams", seed=1, n_subjects=2, test_subjects=1,
+                               duration_s=10.0, gap_s=(1.0, 1.5))
+    out = tmp_path / "trig.h5"
+    assert main(["calibrate-trigger", str(plain), "--data", str(data), "--out", str(out),
+                 "--idle", str(streams), "--rest-steps", "40"]) == 0
+    printed = capsys.readouterr().out
+    floor = rest_floor_from_streams(read_artifact(plain), streams, progress=False)
+    assert floor["source"] == "idle segments of the train streams" and floor["steps"] > 100
+    net = read_artifact(out)
+    assert net.metadata["trigger"]["rest_floor"] == floor
+    assert f"rest floor {floor['v']} (idle segments of the train streams)" in printed
+    assert net.nodes[net.output_name].vth_early << 6 > floor["v"]
