@@ -27,13 +27,17 @@ So the readout membranes are ``v_int / 2^k`` with ``2^k`` the power of two neare
 readout's scale ``s_ro`` (float64, exact; the first step also carries the readout's
 start-up offset ``S_init / 2^k``, so that their running sum is exactly the readout's
 ``S / 2^k``, whose argmax is its mean-membrane prediction): the fake-quant model predicts
-the integer reference's class at every step, which ``tests/test_finetune.py``
-checks through ``model.pt`` → ``export-lava``. What the gradient approximates: the integer
-rounding of every decay and product (identity, straight-through), ``>`` vs ``≥`` at the
-threshold, the start-up states (the float backward starts from zero state), and, in the
-gated layers and the readout, the weights' quantization (their gradient uses the float
-weights). Batch norm is folded with its running statistics (they do not change while
-fine-tuning; ``γ``, ``β`` train through the fold); dropout is off (the chip has none).
+the integer reference's class at every step, and ``export-lava`` of a saved model writes
+node for node the network its forward pass ran (``tests/test_finetune.py`` checks both).
+What the gradient approximates: the integer rounding of every decay and product (identity,
+straight-through), ``>`` vs ``≥`` at the threshold, the PLIF and adLIF layers' start-up
+states (their float backward starts from zero state; the gated fusion's and the readout's
+float steps start from the integer initial states), and, in the gated layers and the
+readout, the weights' quantization (their gradient uses the float weights). How far each
+float value the gradient is taken of lies from the integer one (``record_surrogates``,
+:meth:`FakeQuantNet._keep`) is measured and bounded in ``tests/test_finetune.py``. Batch
+norm is folded with its running statistics (they do not change while fine-tuning; ``γ``,
+``β`` train through the fold); dropout is off (the chip has none).
 """
 from __future__ import annotations
 
@@ -110,6 +114,27 @@ class FakeQuantNet(nn.Module):
         self.class_names = list(class_names)
         self.encoding = dict(encoding)
         self.last_network = None   # the IntNetwork of the latest forward pass
+        #: with ``record_surrogates``, the latest forward pass's surrogates (:meth:`_keep`)
+        self.record_surrogates = False
+        self.last_surrogates: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._kept: dict[str, tuple[list, list]] = {}
+
+    def _keep(self, name: str, value: torch.Tensor, exact: torch.Tensor) -> None:
+        """With ``record_surrogates``, keeps one surrogate of the forward pass under ``name``
+        (a call per step appends a step): ``value`` the float value the gradient is taken of,
+        ``exact`` the integer network's value over its scale (float model units, float64).
+        Kept: ``{synapse}.weight``, ``{synapse}.bias`` (a spiking layer's folded float
+        weight and bias before their snap; exact ``W_int·64/(s·(1 − α_q))``,
+        ``bias_int/(s·(1 − α_q))``), ``{neuron}.x`` (the float synapse's output with those
+        weights, the input of the float unit's backward; exact ``((a << 6) + bias_int)/
+        (s·(1 − α_q))`` from the integer synapse's ``a``), the gated fusion's ``c`` and
+        ``e`` and the readout's ``v`` before their snaps (each float step from the previous
+        integer values, so a deviation is one step's, not accumulated). ``last_surrogates``
+        maps each name to ``(value, exact)`` stacked over its calls."""
+        if self.record_surrogates:
+            values, exacts = self._kept.setdefault(name, ([], []))
+            values.append(value.detach().double())
+            exacts.append(torch.as_tensor(exact).double().expand_as(values[-1]))
 
     def quantize(self):
         from eevact.quantize.convert import quantize_model
@@ -122,6 +147,7 @@ class FakeQuantNet(nn.Module):
 
         net, _ = self.quantize()
         self.last_network = net
+        self._kept = {}
         counts = frames.detach().cpu()
         if counts.is_floating_point():  # the training loop hands event counts over as floats
             counts = counts.to(torch.int64)
@@ -145,24 +171,37 @@ class FakeQuantNet(nn.Module):
         else:
             fused = self._spiking(fusion, "fusion", F.linear(delayed(fused_in), *self._weights(
                 fusion.linear.weight, fusion.linear.bias, fusion, "fusion", net)), net, trace)
-        return self._readout(m.readout, fused, net, trace)
+        out = self._readout(m.readout, fused, net, trace)
+        self.last_surrogates = {name: (torch.stack(v), torch.stack(e))
+                                for name, (v, e) in self._kept.items()}
+        return out
 
     # --- spiking layers --------------------------------------------------------------------
     def _neuron_name(self, block, layer: str) -> str:
         return f"{layer}.{'adlif' if block.neuron_name == 'adlif' else 'lif'}"
 
+    @staticmethod
+    def _drive_and_bias(node) -> tuple[torch.Tensor, torch.Tensor]:
+        """A PLIF/adLIF node's ``1 − α_q = dv/4096`` and integer bias (``bias_mant <<
+        bias_exp`` or ``bias``), flat float64 (one value, or one per channel)."""
+        drive = torch.as_tensor(node.dv, dtype=torch.float64).reshape(-1) / DECAY_ONE
+        raw_bias = (torch.as_tensor(node.bias_mant, dtype=torch.float64) * 2.0 ** int(node.bias_exp)
+                    if hasattr(node, "bias_mant") else torch.as_tensor(node.bias, dtype=torch.float64))
+        return drive, raw_bias.reshape(-1)
+
     def _weights(self, weight, bias, block, layer, net):
         """The synapse's fake-quantized ``(W, b)`` in the float model's units (pre-``(1 − α)``):
         value ``W_int·64/(s·(1 − α_q))``, ``bias_int/(s·(1 − α_q))``; gradient of ``(W, b)``."""
         name = self._neuron_name(block, layer)
-        node, synapse = net.nodes[name], net.nodes[net.predecessors(name)[0]]
+        synapse_name = net.predecessors(name)[0]
+        synapse = net.nodes[synapse_name]
         scale = net.scales[name]
-        drive = torch.as_tensor(node.dv, dtype=torch.float64).reshape(-1) / DECAY_ONE  # 1 − α_q
+        drive, raw_bias = self._drive_and_bias(net.nodes[name])
         per_out = (scale * drive).reshape((-1,) + (1,) * (weight.dim() - 1))
         w_q = torch.as_tensor(synapse.weight, dtype=torch.float64) * (1 << ACT_SHIFT) / per_out
-        raw_bias = (torch.as_tensor(node.bias_mant, dtype=torch.float64) * 2.0 ** int(node.bias_exp)
-                    if hasattr(node, "bias_mant") else torch.as_tensor(node.bias, dtype=torch.float64))
-        b_q = torch.broadcast_to(raw_bias.reshape(-1), (weight.shape[0],)) / (scale * drive)
+        b_q = torch.broadcast_to(raw_bias, (weight.shape[0],)) / (scale * drive)
+        self._keep(f"{synapse_name}.weight", weight, w_q)
+        self._keep(f"{synapse_name}.bias", bias, b_q)
         return snap(weight, w_q), snap(bias, b_q)
 
     def _conv_layer(self, block, layer: str, s, net, trace):
@@ -177,6 +216,12 @@ class FakeQuantNet(nn.Module):
         """The layer's integer spikes with the float unit's backward (``x``: its input)."""
         name = self._neuron_name(block, layer)
         rec, scale = trace[name], net.scales[name]
+        if self.record_surrogates:
+            drive, raw_bias = self._drive_and_bias(net.nodes[name])
+            per_channel = (-1,) + (1,) * (x.dim() - 3)  # (C, 1, 1) of a conv layer's (C, H, W)
+            a = trace[net.predecessors(name)[0]]["a"].double()
+            self._keep(f"{name}.x", x, (a * (1 << ACT_SHIFT) + raw_bias.reshape(per_channel))
+                       / (scale * drive.reshape(per_channel)))
         if block.neuron_name != "adlif":
             states = rec["v"].to(x.dtype) / scale
             return _IntegerPLIF.apply(x, block.plif.alpha, block.plif.theta.to(x.dtype), rec["s"], states)
@@ -196,17 +241,28 @@ class FakeQuantNet(nn.Module):
                                    unit.order == "sparch")
 
     # --- gated fusion and readout: float steps snapped to the integer values -----------------
+    @staticmethod
+    def _initial_c(net, name: str, like: torch.Tensor) -> torch.Tensor:
+        """The gated unit's ``c`` before the first step, the integer one's ``c_init / s``
+        (``e`` starts at 0 in both): the first float step starts where the chip does."""
+        c_init = torch.as_tensor(net.nodes[name].c_init, dtype=torch.float64).reshape(-1)
+        return torch.broadcast_to(c_init / net.scales[name], like.shape).clone()
+
     def _egu(self, unit, s, net, trace):
         rec, scale = trace["fusion.egu"], net.scales["fusion.egu"]
         c_int, e_int = rec["c"].double() / scale, rec["e"].double() / scale
         pre_u, z = unit.linear(delayed(s)).double().chunk(2, dim=-1)
         u = unit.sigmoid(pre_u)
         theta = unit.threshold.double()
-        c = e = torch.zeros_like(z[0])
+        c, e = self._initial_c(net, "fusion.egu", z[0]), torch.zeros_like(z[0])
         out = []
         for t in range(s.shape[0]):
-            c = snap(u[t] * c + (1 - u[t]) * z[t] - e, c_int[t])
-            e = snap(events(c, theta), e_int[t])
+            c = u[t] * c + (1 - u[t]) * z[t] - e
+            self._keep("fusion.egu.c", c, c_int[t])
+            c = snap(c, c_int[t])
+            e = events(c, theta)
+            self._keep("fusion.egu.e", e, e_int[t])
+            e = snap(e, e_int[t])
             out.append(e)
         return torch.stack(out)
 
@@ -216,7 +272,8 @@ class FakeQuantNet(nn.Module):
         proj = unit.linear(delayed(s)).double()
         weight, bias = unit.recurrent.weight.double(), unit.recurrent.bias.double()
         theta = unit.threshold.double()
-        c = e = torch.zeros_like(proj[0, :, :unit.hidden])
+        e = torch.zeros_like(proj[0, :, :unit.hidden])
+        c = self._initial_c(net, "fusion.egru", e)
         out = []
         for t in range(s.shape[0]):
             a_u, a_r, a_z = proj[t].chunk(3, dim=-1)
@@ -224,8 +281,10 @@ class FakeQuantNet(nn.Module):
             u, r = unit.sigmoid(a_u + h_u), unit.sigmoid(a_r + h_r)
             c_hat = u * c + (1 - u) * unit.tanh(a_z + r * h_z)
             fired = EventStep.apply(c_hat - theta)
-            e = snap(c_hat * fired, e_int[t])
-            c = snap(c_hat - theta * fired, c_int[t])
+            e, c = c_hat * fired, c_hat - theta * fired
+            self._keep("fusion.egru.e", e, e_int[t])
+            self._keep("fusion.egru.c", c, c_int[t])
+            e, c = snap(e, e_int[t]), snap(c, c_int[t])
             out.append(e)
         return torch.stack(out)
 
@@ -238,10 +297,14 @@ class FakeQuantNet(nn.Module):
         v_int = trace[net.output_name]["v"].double()
         y = readout.linear(delayed(fused).to(readout.linear.weight.dtype)).double()
         alpha = readout.li.alpha.double()
-        v = torch.zeros_like(y[0])
+        # from the integer readout's start-up membrane v_init / s, as the chip starts
+        v_init = torch.as_tensor(net.nodes[net.output_name].v_init, dtype=torch.float64).reshape(-1)
+        v = torch.broadcast_to(v_init / scale, y[0].shape).clone()
         out = []
         for t in range(y.shape[0]):
-            v = snap(alpha * v + (1 - alpha) * y[t], v_int[t] / scale)
+            v = alpha * v + (1 - alpha) * y[t]
+            self._keep(f"{net.output_name}.v", v, v_int[t] / scale)
+            v = snap(v, v_int[t] / scale)
             out.append(snap(v * (scale / unit), v_int[t] / unit))
         # the readout's running sum starts at S_init (the start-up it cancels): carried by the
         # first step, so that Σ_t of what this returns is the integer readout's S / 2^k

@@ -16,6 +16,7 @@ interpreter); a batch costs one recorded reference run plus the float units' bac
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Callable
 
@@ -35,11 +36,15 @@ def finetune(model: str | Path, data_dir: str | Path, out_dir: str | Path, width
     """Fine-tunes ``model`` (a float ``model.pt``) at ``widths`` on the train split of
     ``data_dir``; writes ``out_dir/model.pt``, ``train_log.json``, ``train_state.pt``
     (:func:`eevact.train.training.train_model`) and returns the model's path. Batch size and
-    crop default to the checkpoint's training preset."""
+    crop default to the checkpoint's training preset. ``resume``: continue after the last
+    finished epoch of ``out_dir/train_state.pt`` (the same settings, epochs included: the
+    result is bit for bit that of a run never interrupted); with no ``train_state.pt`` there,
+    ``log`` gets the one line ``nothing to resume in OUT (no train_state.pt): fine-tuning
+    MODEL from its start`` and the fine-tuning starts from ``model``, as without ``resume``."""
     from eevact.quantize.convert import sha256_of
     from eevact.sim.fakequant import FakeQuantNet
     from eevact.train.network import load_checkpoint
-    from eevact.train.training import TRAIN_PRESETS, Start, train_model
+    from eevact.train.training import STATE_FILE, TRAIN_PRESETS, Start, train_model
 
     model = Path(model)
     _, checkpoint = load_checkpoint(model)
@@ -52,6 +57,12 @@ def finetune(model: str | Path, data_dir: str | Path, out_dir: str | Path, width
                   wrap=lambda net: FakeQuantNet(net, widths, class_names, encoding),
                   settings={"widths": widths.to_dict()},
                   metadata={"finetune": source})
+    if resume and not (Path(out_dir) / STATE_FILE).is_file():
+        # said here, naming where it starts, rather than train_model's "training from the
+        # start"; under torchrun by rank 0 alone, as train_model's messages are
+        if log is not None and int(os.environ.get("RANK", "0")) == 0:
+            log(f"nothing to resume in {out_dir} (no {STATE_FILE}): fine-tuning {model} from its start")
+        resume = False
     return train_model(data_dir, preset=preset, out_dir=out_dir, seed=seed,
                        epochs=FINETUNE_DEFAULTS["epochs"] if epochs is None else epochs,
                        lr=FINETUNE_DEFAULTS["lr"] if lr is None else lr, batch_size=batch_size,
