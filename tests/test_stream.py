@@ -206,7 +206,7 @@ def hand_net(trigger: bool = True):
     (conv and dense delay one step each). As a trigger (``HAND_TRIGGER``): early level
     ``12 << 6 = 768`` (two pixels or more), mean level 600 after ``M_rest = 1200`` (an
     evidence window of 2 steps), re-armed after 10 quiet steps, Top-1."""
-    from eevact.quantize.ir import Conv, Dense, Flatten, Input, IntNetwork, LIF, LIReadout
+    from eevact.quantize.ir import Conv, Dense, Flatten, Input, LIF, LIReadout
 
     w = np.zeros((3, 9), dtype=np.int64)
     for c in range(3):
@@ -217,12 +217,20 @@ def hand_net(trigger: bool = True):
              "flat": Flatten((1, 1, 9)), "dense": Dense(w),
              "readout": LIReadout(3, dv=np.full(3, 4095), bias=np.zeros(3, dtype=np.int64),
                                   vth_early=1, vth_mean=1)}
+    net = hand_chain(nodes)
+    if trigger:
+        apply_trigger(net, HAND_TRIGGER)
+    return net
+
+
+def hand_chain(nodes: dict):
+    """``nodes`` in a chain, in their order, on the 9-pixel sensor with the hand classes."""
+    from eevact.quantize.ir import IntNetwork
+
     names = list(nodes)
     net = IntNetwork(nodes=nodes, edges=list(zip(names, names[1:])), dt_us=2000,
                      class_names=["left", "right", "still"], encoding=dict(HAND_ENCODING))
     net.validate()
-    if trigger:
-        apply_trigger(net, HAND_TRIGGER)
     return net
 
 
@@ -399,7 +407,7 @@ def test_a_graded_dense_reading_the_streamed_input_is_bit_exact_on_lava():
     int32 (:mod:`eevact.deploy.injector`). Every readout value equals the reference's, and
     the readout is driven: by hand, class c reads the ON counts of pixels 3c..3c+2 at weight
     8, so v is 0 only on steps whose six-pixel window two steps earlier was empty."""
-    from eevact.quantize.ir import Dense, Flatten, Input, IntNetwork, LIReadout
+    from eevact.quantize.ir import Dense, Flatten, Input, LIReadout
     from eevact.sim.lava_runner import stream_lava
     from eevact.sim.reference import run_reference
 
@@ -410,10 +418,7 @@ def test_a_graded_dense_reading_the_streamed_input_is_bit_exact_on_lava():
              "dense": Dense(w, num_message_bits=4),
              "readout": LIReadout(3, dv=np.full(3, 200), bias=np.zeros(3, dtype=np.int64),
                                   vth_early=60, vth_mean=2000)}
-    names = list(nodes)
-    net = IntNetwork(nodes=nodes, edges=list(zip(names, names[1:])), dt_us=2000,
-                     class_names=["left", "right", "still"], encoding=dict(HAND_ENCODING))
-    net.validate()
+    net = hand_chain(nodes)
     frames = np.random.default_rng(0).integers(0, 4, (30, 2, 1, 9))
     got = []
     stream_lava(net, [frames], 30, got.append)
