@@ -28,6 +28,16 @@ narrows the artifact's own integers (:func:`eevact.quantize.narrow.narrow_networ
 baseline is the artifact itself, the reference that ``agreement`` (at the same step) and
 ``narrowest`` compare with, and the per-layer sensitivity names its synapse nodes.
 
+Each integer row quantized from the float model also carries ``weight_epsilon``, per layer
+the relative RMS error ``ε_l`` its rounding put on the weights, and ``noise_floor``: the
+float model's agreement with copies of itself whose weights carry random noise of exactly
+that size (:mod:`eevact.sim.noise_floor`, ``noise_seeds`` seeds from ``seed`` and the row's
+label; mean and minimum), so that a row's disagreement is read against what any
+perturbation of its size causes; the report's ``noise_floor`` adds the floor at one ε for
+every layer (:data:`~eevact.sim.noise_floor.CURVE_EPSILONS`). ``noise_seeds = 0``, an
+artifact report (no float model) and the fine-tuned rows (their weights moved by training,
+not rounding) have none.
+
 ``narrowest`` gives, per sweep of widths, the narrowest width at which Top-1 at the
 reference time stays within 1 point of the float model's at that width and every wider one
 (the weights sweep takes each width's best percentile): read from the widest width down, the
@@ -41,7 +51,9 @@ is checked against the model's SHA-256, the dataset's files, the readout and the
 version, and removed when the report is complete; a report that finds kept points it
 cannot use, or is run ``fresh``, says so in one line on stderr and recomputes every point).
 Results do not depend on ``jobs``, on resuming, or on ``batch_size``: every number is an
-integer computation or a float model evaluated in the same order. The outputs
+integer computation or a float model evaluated in the same order (the noise floor's copies
+run at the float row's batch size, so that a copy equal to the model gives its scores bit
+for bit). The outputs
 (:mod:`eevact.sim.report_render`) are written only when every row is computed, each
 atomically, ``report.json`` last.
 """
@@ -198,6 +210,9 @@ def make_row(evaluation: dict, widths: Widths | None = None, sweeps=(), quantiza
         "agreement": (evaluation.get("agreement") or {}).get("agreement"),
         "topk": {k: [round(a, 6) for a in curve] for k, curve in evaluation["topk"].items()},
         "observed": evaluation.get("observed"),
+        # filled in by run_report for the rows quantized from the float model
+        "weight_epsilon": None,
+        "noise_floor": None,
     }
     if widths is None:
         row["float_synops_layers"] = (evaluation.get("synops") or {}).get("layers")
@@ -249,7 +264,7 @@ def _set_context(model: str, data_dir: str, data_format: str, readout: str, batc
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     _CONTEXT.update(model=model, data_dir=data_dir, data_format=data_format, readout=readout,
                     batch_size=batch_size, float_scores=float_scores, device=device, dataset=None,
-                    artifact=None)
+                    artifact=None, float_model=None)
 
 
 def is_artifact(path) -> bool:
@@ -300,6 +315,20 @@ def _evaluate_point(widths_dict: dict, sweeps: list[str], observe: bool,
     row = make_row(evaluation, widths, sweeps, quantization, label=label)
     row["model"] = None if model is None else recorded_path(model)
     return row
+
+
+def _floor_point(row: str, epsilon: dict, seeds: int, seed: int) -> dict:
+    """The noise floor of one row (or of one ε of the curve): the float model's agreement
+    with its copies under weight noise of sizes ``epsilon`` (:func:`eevact.sim.noise_floor.floor`),
+    on the float row's recordings, batch size and readout."""
+    from eevact.sim import noise_floor
+
+    c = _CONTEXT
+    if c["float_model"] is None:
+        c["float_model"] = noise_floor.open_float(c["model"], c["data_dir"], c["data_format"])
+    model, dataset = c["float_model"]
+    return noise_floor.floor(model, dataset, c["float_scores"], epsilon, seed=seed, row=row,
+                             seeds=seeds, batch_size=c["batch_size"], readout=c["readout"])
 
 
 # --- resuming ------------------------------------------------------------------------------
@@ -400,7 +429,8 @@ class _Partial:
 def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
                grid: Grid = Grid(), readout: str = "mean", batch_size: int = 16,
                data_format: str = "folder", observe: str = "baseline", jobs: int = 1,
-               fresh: bool = False, progress: bool = True, finetuned=(), device: str = "cpu") -> dict:
+               fresh: bool = False, progress: bool = True, finetuned=(), device: str = "cpu",
+               noise_seeds: int | None = None, seed: int = 0) -> dict:
     """The whole report (module docstring): evaluates, then writes
     :data:`eevact.sim.report_render.OUTPUTS` into ``out_dir``; returns the ``report.json`` dict.
 
@@ -414,7 +444,10 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     points of an interrupted run. ``finetuned``: models written by ``eevact finetune`` from
     this one; each adds the report model at the fine-tuned widths (sweep ``before``, if the
     grid lacks that point), the fine-tuned model there (``after``) and the fine-tuned float
-    model (``after-float``): the before/after comparison.
+    model (``after-float``): the before/after comparison. ``noise_seeds``: seeds of each
+    row's noise floor (default :data:`~eevact.sim.noise_floor.DEFAULT_NOISE_SEEDS`, 0: no
+    floor; ignored for an artifact, which has no float model); ``seed``: the report's seed,
+    from which every floor's noise is drawn (:func:`eevact.sim.noise_floor.noise_seed`).
     """
     import torch
     from tqdm import tqdm
@@ -424,9 +457,16 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     from eevact.quantize.convert import quantize_checkpoint, sha256_of
     from eevact.sim.evaluate_cli import READOUT_CHOICES, open_test_split
     from eevact.sim.report_render import OUTPUTS, write_outputs
+    from eevact.sim import noise_floor
     from eevact.train.float_eval import evaluate_checkpoint
+    from eevact.train.network import load_checkpoint
 
     model, data_dir, out_dir = Path(model), Path(data_dir), Path(out_dir)
+    noise_seeds = noise_floor.DEFAULT_NOISE_SEEDS if noise_seeds is None else noise_seeds
+    if isinstance(noise_seeds, bool) or not isinstance(noise_seeds, int) or noise_seeds < 0:
+        raise InputError(f"noise seeds must be an integer ≥ 0, got {noise_seeds!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(f"seed must be an integer ≥ 0, got {seed!r}")
     if readout not in READOUT_CHOICES:
         raise InputError(f"unknown readout {readout!r} (choose from {', '.join(READOUT_CHOICES)})")
     if observe not in OBSERVE_CHOICES:
@@ -463,8 +503,18 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
             points.append((widths, ["before"]))
         elif "before" not in found:
             found.append("before")
-    for widths, _ in points:  # every point quantizes: a bad one fails before any evaluation
-        _network_at(widths)
+    # every point quantizes (a bad one fails before any evaluation); from a float model, each
+    # also gives the size of its weights' rounding, per layer (its noise floor's ε)
+    epsilons = []
+    float_model = None if artifact else load_checkpoint(model)[0]
+    if float_model is not None and noise_seeds:
+        noise_floor.layer_parameters(float_model, layers)
+    for widths, _ in points:
+        if artifact:
+            _network_at(widths)
+        else:
+            net, qreport = quantize_checkpoint(model, widths=widths)
+            epsilons.append(noise_floor.weight_epsilon(float_model, net, qreport))
     for path, widths in tuned:
         quantize_checkpoint(path, widths=widths)
 
@@ -483,8 +533,18 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
                      "model": sha256_of(path)})
         tasks.append((str(path), f"fine-tuned {path.parent.name}: {widths.label()}"))
     rows = [partial.get(k) for k in keys]
+    # the noise floors: one per row quantized from the float model, then the curve (one ε for
+    # every layer); each kept like a point, under its row, sizes and seeds
+    floors = [] if artifact or not noise_seeds else [
+        (widths.label(), epsilons[i]) for i, (widths, _) in enumerate(points[:len(epsilons)])]
+    if floors:
+        floors += [(curve_label(eps), {layer: eps for layer in layers})
+                   for eps in noise_floor.CURVE_EPSILONS]
+    floor_keys = [{"floor": label, "epsilon": eps, "seeds": noise_seeds, "seed": seed}
+                  for label, eps in floors]
+    floor_values = [partial.get(k) for k in floor_keys]
     scores_path = partial.dir / ("reference_scores.pt" if artifact else "float_scores.pt")
-    bar = tqdm(total=len(points) + (not artifact), desc="report", unit="point",
+    bar = tqdm(total=len(points) + (not artifact) + len(floors), desc="report", unit="point",
                disable=not progress)
     try:
         float_row = None
@@ -516,23 +576,39 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
             reference_scores = torch.load(scores_path, weights_only=True)
             bar.update()
 
-        bar.update(sum(r is not None for r in rows))
-        todo = [i for i, r in enumerate(rows) if r is None]
+        bar.update(sum(r is not None for r in rows) + sum(f is not None for f in floor_values))
+        # every grid point first, then the floors
+        todo = [("point", i) for i, r in enumerate(rows) if r is None] + \
+            [("floor", j) for j, f in enumerate(floor_values) if f is None]
         args = (str(model), str(data_dir), data_format, readout, batch_size, reference_scores,
                 str(device))
 
-        def finished(i: int, row: dict) -> None:
-            rows[i] = row
-            partial.put(keys[i], row)
-            bar.set_postfix_str(row["label"])
+        def call(kind: str, i: int) -> tuple:
+            """``(function, arguments)`` of one task (looked up now: tests replace them)."""
+            if kind == "point":
+                return _evaluate_point, (keys[i]["widths"], points[i][1], keys[i]["observe"],
+                                         *tasks[i])
+            return _floor_point, (floors[i][0], floors[i][1], noise_seeds, seed)
+
+        def name(kind: str, i: int) -> str:
+            return points[i][0].label() if kind == "point" else f"noise floor: {floors[i][0]}"
+
+        def finished(kind: str, i: int, value: dict) -> None:
+            if kind == "point":
+                rows[i] = value
+                partial.put(keys[i], value)
+            else:
+                floor_values[i] = value
+                partial.put(floor_keys[i], value)
+            bar.set_postfix_str(name(kind, i))
             bar.update()
 
         if jobs == 1 or len(todo) <= 1:
             _set_context(*args, threads=None)
-            for i in todo:
-                bar.set_postfix_str(points[i][0].label())
-                finished(i, _evaluate_point(keys[i]["widths"], points[i][1], keys[i]["observe"],
-                                            *tasks[i]))
+            for kind, i in todo:
+                bar.set_postfix_str(name(kind, i))
+                function, arguments = call(kind, i)
+                finished(kind, i, function(*arguments))
         else:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -540,10 +616,12 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
             threads = max(1, (os.cpu_count() or 1) // jobs)
             with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
                                      initializer=_set_context, initargs=(*args, threads)) as pool:
-                futures = {pool.submit(_evaluate_point, keys[i]["widths"], points[i][1],
-                                       keys[i]["observe"], *tasks[i]): i for i in todo}
+                futures = {}
+                for kind, i in todo:
+                    function, arguments = call(kind, i)
+                    futures[pool.submit(function, *arguments)] = (kind, i)
                 for future in as_completed(futures):
-                    finished(futures[future], future.result())
+                    finished(*futures[future], future.result())
         tuned_floats = []
         for path, _ in tuned:
             row = partial.get({"float": sha256_of(path)})
@@ -559,6 +637,10 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     finally:
         bar.close()
 
+    floor_of = {label: value for (label, _), value in zip(floors, floor_values)}
+    for i, eps in enumerate(epsilons):  # the rows quantized from the float model
+        rows[i]["weight_epsilon"] = eps
+        rows[i]["noise_floor"] = floor_of.get(points[i][0].label())
     reference_row = rows[0] if artifact else float_row
     reference_top1 = reference_row["top1_at_reference"]
     key = reference_key(reference_row)
@@ -587,11 +669,20 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
         "narrowest": {sweep: narrowest(rows, reference_top1, sweep, axes[sweep])
                       for sweep in WIDTH_SWEEPS},
         "finetuned": [{"model": recorded_path(p), "widths": w.to_dict()} for p, w in tuned],
+        "noise_floor": None if not floors else {
+            "seeds": noise_seeds, "seed": seed,
+            "curve": [{"epsilon": eps, **floor_of[curve_label(eps)]}
+                      for eps in noise_floor.CURVE_EPSILONS]},
         "rows": [*([] if artifact else [float_row]), *rows, *tuned_floats],
     }
     write_outputs(result, out_dir)
     partial.remove()
     return result
+
+
+def curve_label(epsilon: float) -> str:
+    """The row name of the floor curve's point at ``epsilon`` (its noise's seed string)."""
+    return f"epsilon {epsilon:g}"
 
 
 def _save_scores(path: Path, scores) -> None:

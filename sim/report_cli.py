@@ -31,6 +31,8 @@ DECAY_BITS_RANGE = (2, 12)
 THRESHOLD_BITS_RANGE = (2, 17)
 STATE_BITS_RANGE = (12, 24)
 OBSERVE_CHOICES = ("baseline", "all", "none")
+#: eevact.sim.noise_floor.DEFAULT_NOISE_SEEDS, spelled out for the same reason.
+DEFAULT_NOISE_SEEDS = 2
 
 DESCRIPTION = (
     "Accuracy against quantization: what each integer width and each layer costs. Evaluates "
@@ -48,7 +50,12 @@ DESCRIPTION = (
     "also be an exported network (FILE.h5 from export-lava or import-netx) without its float "
     "model: then every row rounds the artifact's own integers to the row's widths (weight "
     "mantissas at each layer's own scale, decays, threshold mantissas, state widths), the "
-    "artifact itself is the reference row, and agreement is with it. Finished "
+    "artifact itself is the reference row, and agreement is with it. Every row quantized "
+    "from the float model also gets its agreement's noise floor: the size of its weights' "
+    "rounding per layer (relative RMS error eps), and the float model's agreement with "
+    "copies of itself whose weights of each layer are multiplied by (1 + eps*N(0,1)), plus "
+    "that floor at eps = 1e-4, 1e-3 and 4e-3 for every layer: disagreement down to the floor "
+    "is what any perturbation of that size causes. Finished "
     "grid points are kept in OUT/.report-partial: an interrupted report resumes where it "
     "stopped. Nothing else is written before every row has been computed.")
 
@@ -109,6 +116,19 @@ def register(subparsers) -> None:
                         "for every N")
     p.add_argument("--fresh", action="store_true",
                    help="recompute every grid point, ignoring those an interrupted run kept")
+    p.add_argument("--noise-seeds", default=str(DEFAULT_NOISE_SEEDS), metavar="K",
+                   help=f"seeds of each noise floor (default {DEFAULT_NOISE_SEEDS}): per row "
+                        f"quantized from the float model, K copies of the float model whose "
+                        f"weights of each layer are multiplied by (1 + eps*N(0,1)), eps the "
+                        f"relative RMS error the row's rounding put on that layer's weights, "
+                        f"each scored for agreement with the float model (mean and min over "
+                        f"the K); also at eps 1e-4, 1e-3, 4e-3 for every layer. Each seed "
+                        f"costs one float run of the test split per row; 0 switches the floor "
+                        f"off. An exported .h5 has no float model and no floor")
+    p.add_argument("--seed", default="0", metavar="S",
+                   help="the report's seed (default 0), from which the noise floors' noise is "
+                        "drawn (per row, seed and layer: docs in eevact/sim/noise_floor.py); "
+                        "the same seed gives the same report")
     p.add_argument("--readout", default="mean", metavar="{" + ",".join(READOUT_CHOICES) + "}",
                    help="mean: the running mean of the readout membrane (default); last: its "
                         "value at each step")
@@ -158,6 +178,26 @@ def parse_bits(text: str, flag: str, bounds: tuple[int, int]) -> tuple[int, ...]
     return parse_list(text, flag, int, "an integer", lambda b: lo <= b <= hi, f"{lo}..{hi}")
 
 
+def parse_count(text: str, flag: str) -> int:
+    """``"2"`` → 2: an integer ≥ 0, else InputError naming ``flag``."""
+    try:
+        value = int(str(text).strip())
+    except ValueError:
+        raise InputError(f"{flag} must be an integer ≥ 0, got {text!r}") from None
+    if value < 0:
+        raise InputError(f"{flag} must be an integer ≥ 0, got {text!r}")
+    return value
+
+
+def floor_note(result: dict) -> str:
+    """``"; baseline agreement 0.957, noise floor 0.962"`` where the baseline has a floor."""
+    base = next((r for r in result["rows"] if "baseline" in r["sweeps"]), None)
+    if base is None or not base.get("noise_floor") or base.get("agreement") is None:
+        return ""
+    return (f"; baseline agreement {base['agreement']:.4f}, noise floor "
+            f"{base['noise_floor']['agreement_mean']:.4f}")
+
+
 def report(args: argparse.Namespace) -> int:
     from eevact.sim.report_render import OUTPUTS
 
@@ -174,6 +214,8 @@ def report(args: argparse.Namespace) -> int:
         raise InputError(f"--jobs must be positive, got {args.jobs}")
     if args.observe not in OBSERVE_CHOICES:
         raise InputError(f"unknown --observe {args.observe!r} (choose from {', '.join(OBSERVE_CHOICES)})")
+    noise_seeds = parse_count(args.noise_seeds, "--noise-seeds")
+    seed = parse_count(args.seed, "--seed")
     layer_bits = parse_bits(args.layer_bits, "--layer-bits", WEIGHT_BITS_RANGE)
     if len(layer_bits) > 1:
         raise InputError(f"--layer-bits takes one width, got {args.layer_bits!r}")
@@ -190,7 +232,8 @@ def report(args: argparse.Namespace) -> int:
     result = run_report(args.model, args.data, args.out, grid=grid, readout=args.readout,
                         batch_size=args.batch_size, data_format=args.format,
                         observe=args.observe, jobs=args.jobs, fresh=args.fresh,
-                        finetuned=args.finetuned, device=args.device)
+                        finetuned=args.finetuned, device=args.device,
+                        noise_seeds=noise_seeds, seed=seed)
     at = result["reference_time_s"]
     where = f"at {at:g} s" if at is not None else "at the end"
     cells = [f"{row['label']} {row['top1_at_reference']:.3f}" for row in result["rows"][:2]]
@@ -198,5 +241,5 @@ def report(args: argparse.Namespace) -> int:
     print(f"report: {len(result['rows'])} rows over {result['n_samples']} recordings, Top-1 "
           f"{where}: {'; '.join(cells)}; narrowest within 1 point of {reference}: "
           + ", ".join(f"{k} {v if v is not None else '-'}" for k, v in result["narrowest"].items())
-          + f" -> {args.out / REPORT_HTML}")
+          + floor_note(result) + f" -> {args.out / REPORT_HTML}")
     return 0

@@ -21,11 +21,12 @@ REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
 REPORT_HTML = "report.html"
 VS_QUANT_PNG = "accuracy_vs_quantization.png"
+AGREEMENT_PNG = "agreement_vs_quantization.png"
 LAYERS_PNG = "layer_sensitivity.png"
 OVER_TIME_PNG = "accuracy_over_time.png"
 SYNOPS_PNG = "synops_per_layer.png"
 FINETUNE_PNG = "finetuning.png"
-PLOTS = (VS_QUANT_PNG, LAYERS_PNG, OVER_TIME_PNG, SYNOPS_PNG, FINETUNE_PNG)
+PLOTS = (VS_QUANT_PNG, AGREEMENT_PNG, LAYERS_PNG, OVER_TIME_PNG, SYNOPS_PNG, FINETUNE_PNG)
 OUTPUTS = (REPORT_JSON, REPORT_MD, REPORT_HTML, *PLOTS)
 
 SWEEP_TITLES = {"weights": "Weight mantissa bits", "decays": "Decay bits",
@@ -44,6 +45,47 @@ def _pct(accs: dict | None, ks=("1", "5")) -> str:
 
 def _num(value, fmt: str) -> str:
     return "–" if value is None else format(value, fmt)
+
+
+def _has_floor(result: dict) -> bool:
+    """Whether the report carries noise floors (a model report with ``--noise-seeds`` > 0)."""
+    return result.get("noise_floor") is not None
+
+
+def _floor_cell(floor: dict | None) -> str:
+    """``"96.20 % (min 96.05)"``: a floor's mean over seeds and its minimum."""
+    if not floor:
+        return "–"
+    return f"{100 * floor['agreement_mean']:.2f} % (min {100 * floor['agreement_min']:.2f})"
+
+
+#: How to read a noise floor (the report's text and the agreement plot's caption).
+FLOOR_READING = ("disagreement below the floor is what any perturbation of this size causes: "
+                 "a row at or above its floor loses no more agreement than random weight noise "
+                 "of its size would, and only the points by which a row falls below its floor "
+                 "are its integer network's own")
+
+
+def _floor_text(result: dict) -> str:
+    """What the noise floor is, how to read it, or why the report has none."""
+    if _is_artifact(result):
+        return ("No noise floor: it perturbs the float model's weights by the size of each "
+                "row's rounding, and an exported network without its float model (`model.pt`) "
+                "has none to perturb.")
+    if not _has_floor(result):
+        return "No noise floor: switched off (`--noise-seeds 0`)."
+    nf = result["noise_floor"]
+    text = (f"Noise floor: the float model's agreement with copies of itself whose weights of "
+            f"each layer l are multiplied by (1 + ε_l·N(0, 1)), ε_l = RMS(W_deq − W) / RMS(W) "
+            f"the relative error that row's rounding puts on layer l's weights (BN folded, "
+            f"`eevact/sim/noise_floor.py`); mean over {nf['seeds']} seeds (drawn from seed "
+            f"{nf['seed']} and the row), the worst in brackets; no rounding, no integers. How "
+            f"to read it: {FLOOR_READING}. The floor perturbs weights only, so the decays, "
+            f"thresholds and states rows carry their weights' floor (the baseline's ε unless a "
+            f"capped scale moved them)")
+    if result.get("finetuned"):
+        text += "; the fine-tuned rows have none (training moved their weights, not rounding)"
+    return text + "."
 
 
 def _width(row: dict, sweep: str):
@@ -137,7 +179,11 @@ def blocks(result: dict) -> list[tuple]:
                    f"{100 * flt['top1_at_reference']:.1f} % ({delta:+.1f} points), and it "
                    f"predicts the float model's class at "
                    f"{_num(None if base['agreement'] is None else 100 * base['agreement'], '.2f')}"
-                   f" % of all (recording, step) pairs."]
+                   f" % of all (recording, step) pairs"
+                   + (f"; its noise floor, the agreement of copies of the float model with "
+                      f"random weight noise of the size of its rounding, is "
+                      f"{_floor_cell(base.get('noise_floor'))}." if base.get("noise_floor")
+                      else ".")]
     for sweep, width in result["narrowest"].items():
         if not any(sweep in r["sweeps"] for r in result["rows"]):
             continue
@@ -145,8 +191,9 @@ def blocks(result: dict) -> list[tuple]:
         summary.append(f"Narrowest {name} within 1 point of {_reference_name(result)} at {ref}: "
                        + ("none in the grid" if width is None else f"{width}") + ".")
     out.append(("p", " ".join(summary)))
-    head = ["row", *[f"{t} s" for t in times], "final", "agreement", "clipped", "err. mean",
-            "warnings"]
+    floors = _has_floor(result)
+    head = ["row", *[f"{t} s" for t in times], "final", "agreement",
+            *(["noise floor"] if floors else []), "clipped", "err. mean", "warnings"]
     if artifact:
         out.append(("p", "Accuracy cells: Top-1 / Top-5 in % at each table time. Agreement: the "
                          "fraction of (recording, step) pairs where the row predicts the "
@@ -160,42 +207,47 @@ def blocks(result: dict) -> list[tuple]:
                          "weights clipped to their mantissa; err. mean: the mean over layers of "
                          "each layer's mean |dequantized − float| weight over its largest "
                          "|weight|."))
+    out.append(("p", _floor_text(result)))
     for sweep in ("weights", "decays", "thresholds", "states"):
         rows = _sweep_rows(result, sweep)
         if len(rows) <= 1:
             continue
         out.append(("h2", SWEEP_TITLES[sweep]))
-        first = [] if artifact else [_row_cells(flt, times)]  # an artifact's is the baseline
-        out.append(("table", head, first + [_row_cells(r, times) for r in rows]))
+        first = [] if artifact else [_row_cells(flt, times, floors)]  # an artifact's is the baseline
+        out.append(("table", head, first + [_row_cells(r, times, floors) for r in rows]))
     out.append(("img", VS_QUANT_PNG, f"Top-1 at {ref} against each width"))
+    out += _floor_blocks(result)
     layer_rows = [r for r in _sweep_rows(result, "layers") if _layer_of(r) is not None]
     if layer_rows:
         bits = result["grid"]["layer_bits"]
         out.append(("h2", f"Per-layer sensitivity: one layer at {bits} bits, {_rest(result)}"))
         lhead = ["layer", f"Top-1 at {ref} (%)",
                  *([] if artifact else ["lost vs 8 bits (points)"]),
-                 f"lost vs {_reference_name(result)} (points)", "agreement"]
+                 f"lost vs {_reference_name(result)} (points)", "agreement",
+                 *(["noise floor"] if floors else [])]
         cells = []
         for r in sorted(layer_rows, key=lambda r: (r["agreement"] or 0.0, r["top1_at_reference"])):
             cells.append([f"`{_layer_of(r)}`", f"{100 * r['top1_at_reference']:.1f}",
                           *([] if artifact else [
                               f"{100 * (base['top1_at_reference'] - r['top1_at_reference']):+.1f}"]),
                           f"{100 * (flt['top1_at_reference'] - r['top1_at_reference']):+.1f}",
-                          _num(None if r["agreement"] is None else 100 * r["agreement"], ".2f")])
+                          _num(None if r["agreement"] is None else 100 * r["agreement"], ".2f"),
+                          *([_floor_cell(r.get("noise_floor"))] if floors else [])])
         out.append(("table", lhead, cells))
         out.append(("p", f"Sorted by agreement, which counts every (recording, step) pair: on "
                          f"{result['n_samples']} recordings one recording is "
                          f"{100 / result['n_samples']:.1f} points of Top-1."))
-        out.append(("img", LAYERS_PNG, "Top-1 lost per layer"))
+        out.append(("img", LAYERS_PNG, "Top-1 lost per layer, and disagreement per layer"
+                    + (" against its noise floor" if floors else "")))
     if result.get("finetuned"):
         out.append(("h2", "Before and after fine-tuning"))
         out.append(("p", "Each fine-tuned model (`eevact finetune`) at the widths it was "
                          "fine-tuned for, beside the report's model quantized at the same widths "
                          "and the fine-tuned model's own float network. Agreement is with the "
                          "report's float model."))
-        cells = [_row_cells(flt, times)]
+        cells = [_row_cells(flt, times, floors)]
         for tuned in result["finetuned"]:
-            cells += [_row_cells(r, times) for r in _finetune_rows(result, tuned)]
+            cells += [_row_cells(r, times, floors) for r in _finetune_rows(result, tuned)]
         out.append(("table", head, cells))
         out.append(("img", FINETUNE_PNG, "Top-1 over observation time before and after fine-tuning"))
     out.append(("h2", "Accuracy over observation time"))
@@ -224,9 +276,38 @@ def blocks(result: dict) -> list[tuple]:
     return out
 
 
-def _row_cells(r: dict, times: list[str]) -> list[str]:
+def _floor_blocks(result: dict) -> list[tuple]:
+    """The agreement section: the floor curve and the ε per layer (a model report with
+    floors), the agreement plot, and how to read the floor or why there is none."""
+    if not _has_floor(result):  # the text above says why
+        return [("h2", "Agreement"),
+                ("img", AGREEMENT_PNG, f"agreement with {_reference_name(result)} against each width")]
+    out: list[tuple] = [("h2", "Agreement and its noise floor")]
+    nf = result["noise_floor"]
+    out.append(("p", f"The floor at one ε for every layer, over {nf['seeds']} seeds: what "
+                     "weight noise alone costs this model's agreement with itself."))
+    out.append(("table", ["ε (every layer)", "noise floor (mean)", "worst seed", "per seed"],
+                [[f"{p['epsilon']:g}", f"{100 * p['agreement_mean']:.2f} %",
+                  f"{100 * p['agreement_min']:.2f} %",
+                  " / ".join(f"{100 * a:.2f}" for a in p["agreements"])] for p in nf["curve"]]))
+    weights = [r for r in _sweep_rows(result, "weights")
+               if r["widths"]["weight_percentile"] == 100.0 and r.get("weight_epsilon")]
+    if weights:
+        out.append(("p", "ε per layer, RMS(W_deq − W) / RMS(W), of the weights sweep at P100: "
+                         "the size of each row's noise."))
+        out.append(("table", ["layer", *[f"{r['widths']['weight_bits']} bits" for r in weights]],
+                    [[f"`{layer}`", *[f"{r['weight_epsilon'][layer]:.3g}" for r in weights]]
+                     for layer in weights[0]["weight_epsilon"]]))
+    out.append(("img", AGREEMENT_PNG, "agreement with float against each width, each row's "
+                                      "noise floor dashed (disagreement below the floor is what "
+                                      "any perturbation of this size causes)"))
+    return out
+
+
+def _row_cells(r: dict, times: list[str], floors: bool = False) -> list[str]:
     cells = [r["label"], *[_pct(r["table"].get(t)) for t in times], _pct(r["final"]),
-             "–" if r.get("agreement") is None else f"{100 * r['agreement']:.2f} %"]
+             "–" if r.get("agreement") is None else f"{100 * r['agreement']:.2f} %",
+             *([_floor_cell(r.get("noise_floor"))] if floors else [])]
     if r["widths"] is None:
         return cells + ["–", "–", "–"]
     return cells + [f"{r['weights_clipped']} / {r['weights_total']}",
@@ -375,9 +456,11 @@ def plot_accuracy_vs_quantization(result: dict) -> bytes:
 
 
 def plot_layer_sensitivity(result: dict) -> bytes:
-    """Per layer at the low width (the rest at 8 bits): Top-1 points and agreement points lost
-    against the 8-bit baseline. Agreement counts every (recording, step) pair, so it resolves
-    what a small test split's Top-1 (one recording = 100/N points) cannot."""
+    """Per layer at the low width (the rest at 8 bits): Top-1 points lost against the 8-bit
+    baseline, and the disagreement with the reference (100 − agreement, %) beside the
+    baseline's, each row's noise floor (100 − floor: mean, a line to the worst seed) drawn
+    on its bar. Agreement counts every (recording, step) pair, so it resolves what a small
+    test split's Top-1 (one recording = 100/N points) cannot."""
     base = _baseline(result)
     rows = [r for r in _sweep_rows(result, "layers") if _layer_of(r) is not None]
     rows = sorted(rows, key=lambda r: (r["agreement"] or 0.0, r["top1_at_reference"]), reverse=True)
@@ -388,13 +471,88 @@ def plot_layer_sensitivity(result: dict) -> bytes:
               color="tab:red")
     left.set_xlabel(f"Top-1 lost at {result['reference_time_s']:g} s (points)"
                     if result["reference_time_s"] is not None else "final Top-1 lost (points)")
-    right.barh(names, [100 * ((base["agreement"] or 0.0) - (r["agreement"] or 0.0)) for r in rows],
-               color="tab:purple")
-    right.set_xlabel(f"agreement with {_reference_name(result)} lost (points)")
+    right.barh(names, [100 * (1.0 - (r["agreement"] or 0.0)) for r in rows], color="tab:purple",
+               label="row")
+    right.axvline(100 * (1.0 - (base["agreement"] or 0.0)), color="0.4", linestyle=":",
+                  linewidth=1.0, label="baseline")
+    floored = [(i, r["noise_floor"]) for i, r in enumerate(rows) if r.get("noise_floor")]
+    if floored:
+        for i, f in floored:
+            right.plot([100 * (1 - f["agreement_mean"]), 100 * (1 - f["agreement_min"])],
+                       [names[i], names[i]], color="k", linewidth=1.2)
+        right.plot([100 * (1 - f["agreement_mean"]) for _, f in floored],
+                   [names[i] for i, _ in floored], "k|", markersize=12, markeredgewidth=2,
+                   label="noise floor")
+    right.set_xlabel(f"disagreement with {_reference_name(result)} (%)")
+    right.legend(loc="lower right", fontsize="small")
     for ax in (left, right):
         ax.axvline(0, color="k", linewidth=0.8)
         ax.grid(True, axis="x", alpha=0.3)
     fig.suptitle(f"one layer at {result['grid']['layer_bits']} bits, {_rest(result)}")
+    return _png(fig)
+
+
+def plot_agreement(result: dict) -> bytes:
+    """Agreement with the reference against each sweep's width (one panel per sweep, the
+    weights panel a line per percentile), each row's noise floor dashed in its colour with a
+    band down to the worst seed; with floors, a last panel with the floor curve (one ε for
+    every layer, log scale)."""
+    sweeps = [s for s in ("weights", "decays", "thresholds", "states") if len(_sweep_rows(result, s)) > 1]
+    floors = _has_floor(result)
+    panels = len(sweeps) + floors
+    fig = _figure(4.0 * max(1, panels), 3.8)
+    axes = fig.subplots(1, max(1, panels), squeeze=False)[0]
+    low = 100.0
+
+    def line(ax, rows, x, label, colour):
+        nonlocal low
+        rows = sorted(rows, key=x)
+        pts = [(x(r), 100 * r["agreement"]) for r in rows if r.get("agreement") is not None]
+        ax.plot([b for b, _ in pts], [a for _, a in pts], "o-", color=colour, label=label)
+        low = min([low] + [a for _, a in pts])
+        fl = [(x(r), 100 * r["noise_floor"]["agreement_mean"], 100 * r["noise_floor"]["agreement_min"])
+              for r in rows if r.get("noise_floor")]
+        if fl:
+            ax.plot([b for b, _, _ in fl], [m for _, m, _ in fl], "--", color=colour, linewidth=1.0,
+                    label=f"{label}: noise floor")
+            ax.fill_between([b for b, _, _ in fl], [w for _, _, w in fl], [m for _, m, _ in fl],
+                            color=colour, alpha=0.15, linewidth=0)
+            low = min([low] + [w for _, _, w in fl])
+
+    for ax, sweep in zip(axes, sweeps):
+        rows = _sweep_rows(result, sweep)
+        name = "narrowed" if _is_artifact(result) else "integer"
+        if sweep == "weights":
+            for i, pct in enumerate(result["grid"]["percentiles"]):
+                line(ax, [r for r in rows if r["widths"]["weight_percentile"] == pct],
+                     lambda r: r["widths"]["weight_bits"], f"P{pct:g}", f"C{i}")
+        else:
+            line(ax, rows, lambda r, sweep=sweep: _width(r, sweep), name, "C0")
+        ax.set_xlabel(SWEEP_TITLES[sweep].lower())
+    if floors:
+        ax = axes[len(sweeps)]
+        curve = result["noise_floor"]["curve"]
+        eps = [p["epsilon"] for p in curve]
+        ax.plot(eps, [100 * p["agreement_mean"] for p in curve], "o--", color="k",
+                label="noise floor (mean)")
+        ax.fill_between(eps, [100 * p["agreement_min"] for p in curve],
+                        [100 * p["agreement_mean"] for p in curve], color="k", alpha=0.15,
+                        linewidth=0, label="down to the worst seed")
+        ax.set_xscale("log")
+        ax.set_xlabel("ε, every layer")
+        ax.set_title("noise floor alone", fontsize="medium")
+        bottom = min(100 * p["agreement_min"] for p in curve)  # its own scale: it is near 100
+        ax.set_ylim(max(0.0, bottom - 0.25 * (100 - bottom) - 0.2), 100.0 + 0.05 * (100 - bottom) + 0.05)
+    for i, ax in enumerate(axes[:max(1, panels)]):
+        if i < len(sweeps) or not floors:
+            ax.set_ylim(max(0.0, low - 0.1 * (100 - low) - 0.5), 100.0 + 0.02 * (100 - low) + 0.1)
+        ax.grid(True, alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best", fontsize="small")
+    axes[0].set_ylabel(f"agreement with {_reference_name(result)} (%)")
+    fig.suptitle("agreement vs quantization" + (
+        "; dashed: noise floor (disagreement below it is what any perturbation of this size "
+        "causes)" if floors else ""), fontsize="medium")
     return _png(fig)
 
 
@@ -474,6 +632,7 @@ def write_outputs(result: dict, out_dir: str | Path) -> None:
     """The plots, ``report.md``, ``report.html``, then ``report.json``, each atomically."""
     out_dir = Path(out_dir)
     plots = {VS_QUANT_PNG: plot_accuracy_vs_quantization(result),
+             AGREEMENT_PNG: plot_agreement(result),
              OVER_TIME_PNG: plot_over_time(result)}
     if any(_layer_of(r) for r in result["rows"] if r["widths"]):
         plots[LAYERS_PNG] = plot_layer_sensitivity(result)

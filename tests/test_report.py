@@ -3,7 +3,9 @@ report's rows against `eevact evaluate` (the narrowed ones against `export-lava`
 row's flags, agreement recounted from `simulate`), mantissa ranges, Lava bit-exactness at 4
 bits, the sweeps and the per-layer sensitivity, `narrowest` on rows built by hand, resuming,
 `--fresh` and the kept points of another model or dataset, `--jobs`, the HTML in a real
-browser, and bad-input exits."""
+browser, bad-input exits, and the agreement's noise floor (each row's ε per layer from the
+exported integers, the floor recounted by a direct loop, ε = 0, determinism, switched off,
+none for an artifact)."""
 import json
 import shutil
 import subprocess
@@ -91,7 +93,7 @@ def test_report_help_explains_every_flag_and_imports_no_torch():
     assert run.returncode == 0
     for flag in ("MODEL", "--data", "--out", "--format", "--weight-bits", "--percentiles",
                  "--decay-bits", "--threshold-bits", "--state-bits", "--layer-bits", "--observe",
-                 "--jobs",
+                 "--jobs", "--noise-seeds", "--seed",
                  "--fresh", "--readout", "--batch-size"):
         assert flag in run.stdout, flag
 
@@ -278,6 +280,9 @@ def test_bad_inputs_exit_2_without_output(setup, tmp_path, capsys):
         ([model, "--jobs", "0"], "--jobs"),
         ([model, "--observe", "some"], "--observe"),
         ([model, "--batch-size", "0"], "--batch-size"),
+        ([model, "--noise-seeds", "-1"], "--noise-seeds"),
+        ([model, "--noise-seeds", "two"], "--noise-seeds"),
+        ([model, "--seed", "-3"], "--seed"),
         ([model, "--data", str(tmp_path / "nowhere")], "nowhere"),
     ]
     for argv, message in cases:
@@ -334,7 +339,9 @@ def test_observed_counts_agree_with_a_recorded_run(setup):
 
 
 def _rows(report):
-    return report["rows"]
+    """What must not depend on resuming or --jobs: every row (the noise floors and ε
+    included) and the floor curve."""
+    return report["rows"], report["noise_floor"]
 
 
 def test_interrupted_report_resumes_and_jobs_give_identical_rows(setup, tmp_path, monkeypatch):
@@ -365,6 +372,8 @@ def test_interrupted_report_resumes_and_jobs_give_identical_rows(setup, tmp_path
     resumed = report_module.run_report(model_path, data, out, grid=grid, batch_size=4,
                                        progress=False)
     assert len(counted) == len(full["rows"]) - 1 - 3           # only the points not yet done
+    # the floors were not reached before the interruption: recomputed, they equal the setup's
+    assert all(r["noise_floor"]["agreements"] for r in full["rows"][1:])
     assert _rows(resumed) == _rows(full)
     monkeypatch.setattr(report_module, "_evaluate_point", real)
     # two processes: the same rows (the resumed and the one-process report are one baseline)
@@ -398,12 +407,13 @@ def test_html_opens_in_a_real_browser_with_every_plot_and_table(setup, tmp_path)
     images = re.findall(r'<img [^>]*>', dom)
     files = sorted(re.search(r'data-file="([^"]+)"', i).group(1) for i in images)
     plots = [name for name in OUTPUTS[3:] if (root / "rep" / name).exists()]
-    assert len(plots) == 4 and files == sorted(plots)               # every plot, once
+    assert len(plots) == 5 and files == sorted(plots)               # every plot, once
     for img in images:
         w, h = map(int, re.search(r'data-natural="(\d+)x(\d+)"', img).groups())
         assert w > 300 and h > 200, img[:200]
-    # four sweeps, the layer table, the observed table and the observed rows' totals
-    assert dom.count("<table") == 7
+    # four sweeps, the floor curve, ε per layer, the layer table, the observed table and the
+    # observed rows' totals
+    assert dom.count("<table") == 9
     assert dom.count("<tr>") == (page.count("<tr>"))
     for layer in LAYERS:
         assert f"<td><code>{layer}</code></td>" in dom
@@ -576,7 +586,9 @@ def test_fresh_and_a_changed_model_or_dataset_recompute_the_kept_points(setup, t
         raise KeyboardInterrupt
 
     monkeypatch.setattr(report_render, "write_outputs", interrupted)
-    argv = ["report", str(model), "--data", str(dataset), *BASELINE_ONLY]
+    # no noise floor: its kept values resume like points (the resume/--jobs test), here only
+    # the two rows are tampered with
+    argv = ["report", str(model), "--data", str(dataset), *BASELINE_ONLY, "--noise-seeds", "0"]
     assert main([*argv, "--out", str(tmp_path / "first")]) != 0
     monkeypatch.undo()
     kept = tmp_path / "kept"
@@ -648,3 +660,238 @@ def test_data_fingerprint_follows_the_files_but_not_the_reports_partial_folder(t
     assert grown != first
     (data / "recordings" / "a.npy").rename(data / "recordings" / "b.npy")
     assert data_fingerprint(data) not in (first, grown)
+
+
+# --- the agreement's noise floor -----------------------------------------------------------
+
+#: The tiny network's synapse layers: the quantizer's layer, its synapse and neuron nodes in
+#: an exported file, and the float model's weight tensor.
+def _tiny_layers(model):
+    out = {"common": ("common.conv", "common.lif", model.common)}
+    for stream in ("ventral", "dorsal"):
+        for i, block in enumerate(getattr(model, stream)):
+            out[f"{stream}.{i}"] = (f"{stream}.{i}.conv", f"{stream}.{i}.lif", block)
+    out["fusion"] = ("fusion.dense", "fusion.lif", model.fusion)
+    out["readout"] = ("readout.dense", "readout.li", model.readout)
+    return out
+
+
+def _float_weight(block) -> np.ndarray:
+    """The weights the quantizer rounds, by hand: BN folded into a conv (γ/√(σ² + ε) per
+    output channel), then (1 − α) per row, α = sigmoid of the raw decay (per class for the
+    readout)."""
+    if hasattr(block, "conv"):
+        bn = block.bn
+        k = (bn.weight.detach().double() / torch.sqrt(bn.running_var.double() + bn.eps)).numpy()
+        w = block.conv.weight.detach().double().numpy() * k[:, None, None, None]
+        alpha = torch.sigmoid(block.plif.raw_alpha.detach()).double().numpy()
+    elif hasattr(block, "li"):
+        w = block.linear.weight.detach().double().numpy()
+        alpha = torch.sigmoid(block.li.raw_alpha.detach()).double().numpy()[:, None]
+    else:
+        w = block.linear.weight.detach().double().numpy()
+        alpha = torch.sigmoid(block.plif.raw_alpha.detach()).double().numpy()
+    return w * (1.0 - alpha)
+
+
+def test_weight_epsilon_of_a_row_recomputed_from_the_exported_integers(setup, active_tiny_model,
+                                                                      tmp_path):
+    """ε per layer of the 4-bit P99 row and of the 6-bit-threshold row (capped scales) is
+    RMS(W_deq − W) / RMS(W), recomputed here from the float model's weights (BN folded by
+    hand) and the integers of ``export-lava`` with the row's flags: W_deq = W_int·64/s with
+    the layer's scale s as the file stores it."""
+    _, _, model_path, report = setup
+    _, _, _, model, _ = active_tiny_model
+    rows = {r["label"]: r for r in report["rows"]}
+    layers = _tiny_layers(model)
+    assert list(layers) == LAYERS
+    eps_of = {}
+    for label, flags in (("4 bits, P99", ["--weight-bits", "4", "--weight-percentile", "99"]),
+                         ("8 bits, P100", []),
+                         ("8 bits, P100, thresholds 6", ["--threshold-bits", "6"])):
+        artifact = tmp_path / f"{len(eps_of)}.h5"
+        assert export_lava_main([str(model_path), "--out", str(artifact), *flags]) == 0
+        net = read_artifact(artifact)
+        eps = {}
+        for layer, (synapse, neuron, block) in layers.items():
+            node = net.nodes[synapse]
+            assert getattr(node, "weight_exp", 0) == 0
+            w = _float_weight(block)
+            w_deq = np.asarray(node.weight, np.float64) * 64 / net.scales[neuron]
+            eps[layer] = float(np.sqrt(np.sum((w_deq - w) ** 2) / np.sum(w ** 2)))
+        assert rows[label]["weight_epsilon"] == pytest.approx(eps, rel=1e-9), label
+        eps_of[label] = eps
+    # something measured: every layer's rounding is coarser at 4 bits, and the thresholds
+    # row's capped scales moved some layer's weights off the baseline's
+    base = eps_of["8 bits, P100"]
+    assert all(0 < base[k] < eps_of["4 bits, P99"][k] for k in LAYERS)
+    assert eps_of["8 bits, P100, thresholds 6"] != pytest.approx(base, rel=1e-6)
+    # rows that do not touch the weights carry the baseline's ε; the float row none
+    assert rows["8 bits, P100, decays 6"]["weight_epsilon"] == rows["8 bits, P100"]["weight_epsilon"]
+    assert rows["float"]["weight_epsilon"] is None and rows["float"]["noise_floor"] is None
+
+
+@pytest.mark.parametrize("widths", [dict(), dict(weight_bits=4, weight_percentile=99.9)],
+                         ids=["8 bits", "4 bits P99.9"])
+def test_dequantized_weights_give_the_quantizers_own_weight_errors(widths):
+    """For every committed tiny variant (PLIF and adLIF layers, dense, EGU and EGRU fusion,
+    the graded readout), the dequantized weights the floor's ε is measured on give back the
+    quantizer's own per-layer statistic, mean |W_deq − W| over the largest |W| (per part of
+    a gated layer, as eevact/quantize/gated.py counts it): a wrong scale, exponent or decay
+    in either would not."""
+    from pathlib import Path
+
+    from eevact.quantize.widths import Widths
+    from eevact.sim.noise_floor import quantized_weights
+    from eevact.train.network import load_checkpoint
+
+    models = sorted(Path(__file__).parents[1].glob("docs/results/integer-tiny/models/*/model.pt"))
+    kinds = set()
+    for path in models:
+        model, _ = load_checkpoint(path)
+        kinds.add((model.config.neuron, model.config.fusion_unit))
+        net, qreport = quantize_checkpoint(path, widths=Widths.of(**widths))
+        parts = quantized_weights(model, net, qreport)
+        assert list(parts) == list(qreport.layers)
+        for layer, r in qreport.layers.items():
+            errors = np.concatenate([(np.abs(deq - w) / np.abs(w).max()).ravel()
+                                     for w, deq in parts[layer]])
+            assert errors.size == r.weights_total, (path, layer)
+            assert float(errors.mean()) == pytest.approx(r.weight_rel_error_mean, rel=1e-9), (path, layer)
+            assert r.weight_rel_error_mean > 0
+    assert kinds == {("plif", "dense"), ("adlif", "dense"), ("plif", "egu"), ("adlif", "egu"),
+                     ("plif", "egru"), ("adlif", "egru")}
+
+
+def _seed(seed: int, row: str, k: int, layer: str) -> int:
+    """docs (eevact/sim/noise_floor.py): SHA-256 of "{seed}/{row}/{k}/{layer}", its first 8
+    bytes big-endian, the top bit cleared."""
+    import hashlib
+    digest = hashlib.sha256(f"{seed}/{row}/{k}/{layer}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") % (1 << 63)
+
+
+def _noisy(model, epsilon: dict, row: str, k: int, seed: int = 0):
+    """The float model with W·(1 + ε_l·n) on every synapse weight, n ~ N(0, 1) in float64
+    from the documented generator, rounded to float32; BN, biases and decays as they are."""
+    import copy
+    out = copy.deepcopy(model)
+    with torch.no_grad():
+        for layer, (_, _, block) in _tiny_layers(out).items():
+            weight = (block.conv if hasattr(block, "conv") else block.linear).weight
+            g = torch.Generator().manual_seed(_seed(seed, row, k, layer))
+            n = torch.randn(weight.shape, dtype=torch.float64, generator=g)
+            weight.copy_((weight.double() * (1 + epsilon[layer] * n)).float())
+    return out
+
+
+def test_noise_floor_recounted_by_a_direct_loop(setup, active_tiny_model):
+    """The floor of the 4-bit P99 row (its own ε per layer, both seeds) and the curve's
+    point at ε = 1e-3 (seed 0): the model copied with the documented noise, run on each test
+    recording alone, and the (recording, step) pairs where its running-mean argmax equals
+    the float model's counted here; the report's fractions are these, exactly."""
+    from eevact.eventdata.dataset import EventDataset
+
+    root, data, _, report = setup
+    _, _, _, model, encoding = active_tiny_model
+    items = list(EventDataset(data, "test", encoding))
+
+    def predictions(net):
+        with torch.no_grad():  # the running mean's argmax is the running sum's
+            return [net(frames[:, None].float())[:, 0].cumsum(dim=0).argmax(dim=1)
+                    for frames, _ in items]
+
+    reference = predictions(model)
+
+    def agreement(net):
+        agree = pairs = 0
+        for pred, ref in zip(predictions(net), reference):
+            agree += int((pred == ref).sum())
+            pairs += ref.numel()
+        return agree, pairs
+
+    row = next(r for r in report["rows"] if r["label"] == "4 bits, P99")
+    floor = row["noise_floor"]
+    counts = [agreement(_noisy(model, row["weight_epsilon"], row["label"], k)) for k in (0, 1)]
+    assert floor["agreements"] == [a / n for a, n in counts]
+    assert floor["pairs"] == counts[0][1] == sum(frames.shape[0] for frames, _ in items)
+    assert floor["agreement_mean"] == (counts[0][0] / counts[0][1] + counts[1][0] / counts[1][1]) / 2
+    assert floor["agreement_min"] == min(a for a, _ in counts) / counts[0][1]
+    # noise of the 4-bit size flips some predictions, not all; the two seeds differ
+    assert all(0 < a < n for a, n in counts) and counts[0] != counts[1]
+    curve = {p["epsilon"]: p for p in report["noise_floor"]["curve"]}
+    assert list(curve) == [1e-4, 1e-3, 4e-3] and report["noise_floor"]["seeds"] == 2
+    a, n = agreement(_noisy(model, {layer: 1e-3 for layer in LAYERS}, "epsilon 0.001", 0))
+    assert curve[1e-3]["agreements"][0] == a / n
+    # the tables show it beside the agreement
+    md = (root / "rep" / "report.md").read_text()
+    cell = f"{100 * floor['agreement_mean']:.2f} % (min {100 * floor['agreement_min']:.2f})"
+    assert f"{100 * row['agreement']:.2f} % | {cell} |" in md
+    assert "| agreement | noise floor |" in md and "disagreement below the floor" in md
+
+
+def test_noise_floor_at_zero_is_one_and_deterministic(setup, active_tiny_model):
+    """At ε = 0 every copy is the float model bit for bit and the floor is exactly 1; the
+    same sizes, row and seed give the same floor twice; another row's noise differs."""
+    from eevact.sim import noise_floor
+
+    _, data, model_path, _ = setup
+    _, _, _, model, _ = active_tiny_model
+    float_model, dataset = noise_floor.open_float(model_path, data)
+    scores: dict = {}
+    from eevact.train.float_eval import evaluate_checkpoint
+    evaluate_checkpoint(model_path, data, batch_size=4, progress=False, scores_out=scores)
+    zero = {layer: 0.0 for layer in LAYERS}
+    same = noise_floor.perturbed(float_model, zero, 0, "row", 0).state_dict()
+    assert all(torch.equal(v, same[k]) for k, v in float_model.state_dict().items())
+    result = noise_floor.floor(float_model, dataset, scores["mean"], zero, seed=0, row="row",
+                               seeds=2, batch_size=4)
+    assert result["agreements"] == [1.0, 1.0] and result["agreement_min"] == 1.0
+    eps = {layer: 0.05 for layer in LAYERS}
+    first = noise_floor.floor(float_model, dataset, scores["mean"], eps, seed=0, row="row",
+                              seeds=1, batch_size=4)
+    assert first == noise_floor.floor(float_model, dataset, scores["mean"], eps, seed=0,
+                                      row="row", seeds=1, batch_size=4)
+    assert first["agreements"][0] < 1.0
+    a = dict(noise_floor.perturbed(float_model, eps, 0, "row", 0).named_parameters())
+    b = dict(noise_floor.perturbed(float_model, eps, 0, "other row", 0).named_parameters())
+    c = dict(noise_floor.perturbed(float_model, eps, 1, "row", 0).named_parameters())
+    for name in ("common.conv.weight", "readout.linear.weight"):
+        assert not torch.equal(a[name], b[name]) and not torch.equal(a[name], c[name])
+    # biases, batch norm and decays untouched
+    for name in ("common.conv.bias", "common.bn.weight", "common.plif.raw_alpha",
+                 "readout.linear.bias"):
+        if name in a:
+            assert torch.equal(a[name], dict(float_model.named_parameters())[name]), name
+
+
+def test_noise_seeds_0_leaves_the_floor_out(setup, tmp_path):
+    """``--noise-seeds 0``: no floor anywhere (rows, curve, tables), the text says it is
+    switched off; the rows' ε is still recorded."""
+    _, data, model_path, full = setup
+    out = tmp_path / "off"
+    assert main(["report", str(model_path), "--data", str(data), "--out", str(out),
+                 *BASELINE_ONLY, "--noise-seeds", "0", "--observe", "none"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["noise_floor"] is None
+    assert [r["noise_floor"] for r in report["rows"]] == [None, None]
+    assert report["rows"][1]["weight_epsilon"] == full["rows"][1]["weight_epsilon"]
+    assert report["rows"][1]["agreement"] == full["rows"][1]["agreement"]
+    md = (out / "report.md").read_text()
+    assert "noise floor |" not in md and "switched off (`--noise-seeds 0`)" in md
+
+
+def test_an_artifact_report_has_no_floor_and_says_why(setup, tmp_path):
+    """An exported .h5 has no float model to perturb: no floor, no ε, one sentence why."""
+    _, data, model_path, _ = setup
+    artifact = tmp_path / "net.h5"
+    assert export_lava_main([str(model_path), "--out", str(artifact)]) == 0
+    out = tmp_path / "rep"
+    assert main(["report", str(artifact), "--data", str(data), "--out", str(out),
+                 *BASELINE_ONLY, "--observe", "none"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["mode"] == "artifact" and report["noise_floor"] is None
+    assert [(r["weight_epsilon"], r["noise_floor"]) for r in report["rows"]] == [(None, None)]
+    md = (out / "report.md").read_text()
+    assert "No noise floor: it perturbs the float model's weights" in md
+    assert "noise floor |" not in md
