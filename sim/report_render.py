@@ -72,6 +72,9 @@ def _floor_text(result: dict) -> str:
         return ("No noise floor: it perturbs the float model's weights by the size of each "
                 "row's rounding, and an exported network without its float model (`model.pt`) "
                 "has none to perturb.")
+    if "noise_floor" not in result:  # a report.json written before the floor existed
+        return ("No noise floor: this report was made before `eevact report` measured it "
+                "(run it again for one).")
     if not _has_floor(result):
         return "No noise floor: switched off (`--noise-seeds 0`)."
     nf = result["noise_floor"]

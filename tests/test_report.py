@@ -879,6 +879,13 @@ def test_noise_seeds_0_leaves_the_floor_out(setup, tmp_path):
     assert report["rows"][1]["agreement"] == full["rows"][1]["agreement"]
     md = (out / "report.md").read_text()
     assert "noise floor |" not in md and "switched off (`--noise-seeds 0`)" in md
+    # a report.json from before the floor existed, rendered again, says so instead
+    from eevact.sim.report_render import render_markdown
+    del report["noise_floor"]
+    for row in report["rows"]:
+        del row["noise_floor"], row["weight_epsilon"]
+    old = render_markdown(report)
+    assert "made before `eevact report` measured it" in old and "switched off" not in old
 
 
 def test_an_artifact_report_has_no_floor_and_says_why(setup, tmp_path):
