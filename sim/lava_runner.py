@@ -13,7 +13,9 @@ rejected: its ``get_data()`` moves one scalar per message (``Runtime.get_var``),
   computed from the previous step's input). A Dense split over a Concat records the sum
   of its parts' ``a_out``, wrapped to int32 as the receiving port adds them.
 * ``LIF``: ``u``, ``v`` (Vars, after the step, so ``v`` is after the reset) and
-  ``s`` = ``s_out``.
+  ``s`` = ``s_out``. A LIF with a periodic reset (``LavaGraph.resets``): ``u``, ``v`` read
+  in the pre-management phase (:mod:`eevact.deploy.prewire`), before Lava's ``Reset``
+  writes 0 in the post-management one (in that phase the two would race).
 * ``LIReadout``: ``v``, ``S`` (Vars) and ``early``, ``mean`` = its two OutPorts.
 
 The I/O channels carry float64; every recorded value is an integer far below 2**53, so
@@ -70,23 +72,39 @@ from lava.proc.io.injector import Injector
 
 from eevact.deploy.graph import LavaGraph, build_lava_graph
 from eevact.deploy.injector import PyIntInjectorModel
+from eevact.deploy.prewire.process import PreMgmtWire
 from eevact.errors import InputError
 from eevact.quantize.ir import IntNetwork, LIReadout
 from eevact.sim.reference import trace_vars, wrap_int32
 
 #: Seconds between two looks at the simulator's processes while a run is in flight.
 POLL_S = 0.005
-#: Seconds to wait for a failed child's traceback after its runtime service reported it.
-FAILURE_REPORT_S = 5.0
-#: How long the last probe values may take to arrive after the run is DONE
-#: (:func:`wait_for_run`).
-DELIVERY_GRACE_S = 5.0
+#: A failed child sends its traceback right after telling its runtime service, which tells
+#: this process: :func:`wait_for_run` waits for that message. This is only a safety bound
+#: (seconds), for a child that died without sending it; a failing run never nears it.
+FAILURE_REPORT_BOUND_S = 120.0
+#: The last probe values arrive after the runtime has answered DONE (a channel's receiving
+#: end is filled by a thread of its own): :func:`wait_for_run` waits until every probe holds
+#: them, and raises naming the short probes if they have not come within this safety
+#: bound (seconds), which a good run never nears.
+DELIVERY_BOUND_S = 120.0
 #: Arrays an I/O channel holds before its sender waits for this process to drain it.
 CHANNEL_BUFFER = 32
 
 
 #: What the simulator's processes ignore and this process handles (KeyboardInterrupt).
 INTERRUPT_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+#: Called (no arguments, in this process) once per run when its first values arrive while
+#: it is in flight, i.e. when the simulator is stepping: for whoever must act while a run is
+#: under way (the interruption tests wait for this event instead of counting processes).
+STEPPING_OBSERVERS: list = []
+
+
+def _stepping() -> None:
+    for observer in list(STEPPING_OBSERVERS):
+        observer()
+
 
 #: True while run_graph starts and runs a simulation (read in every forked child).
 _quiet_children = False
@@ -296,6 +314,8 @@ def stream_lava(net: IntNetwork, windows, steps: int, on_readout) -> LavaRun:
                     p.drain()
                 ready = min(len(p.values) for p in flat)
                 if ready:
+                    if not delivered:
+                        _stepping()
                     on_readout(_take(graph, probes, ready))
                     delivered += ready
                     continue
@@ -388,11 +408,15 @@ def _targets(graph: LavaGraph, name: str) -> dict[str, list]:
 
 class Probe:
     """One recorded Lava Var or OutPort: a ``VarWire`` or an ``Extractor`` and the arrays
-    it has delivered so far (one per step)."""
+    it has delivered so far (one per step). ``label`` names it in errors (default: the
+    target's process and name). ``before_post_mgmt``: a Var is read in the pre-management
+    phase (:class:`~eevact.deploy.prewire.process.PreMgmtWire`), before any post-management
+    write (Lava's ``io.reset.Reset``)."""
 
-    def __init__(self, target):
+    def __init__(self, target, label: str | None = None, before_post_mgmt: bool = False):
+        self.label = label or f"{getattr(target.process, 'name', '?')}.{target.name}"
         if isinstance(target, Var):
-            self.io = VarWire(buffer_size=CHANNEL_BUFFER)
+            self.io = (PreMgmtWire if before_post_mgmt else VarWire)(buffer_size=CHANNEL_BUFFER)
             self.io.connect_var(target)
         else:
             self.io = Extractor(shape=tuple(target.shape), buffer_size=CHANNEL_BUFFER)
@@ -434,8 +458,9 @@ def _attach_probes(graph: LavaGraph, record: bool,
     for name in (graph.order if record else [graph.net.output_name]):
         for var, targets in _targets(graph, name).items():
             parts = probes.setdefault((name, var), [])
-            for target in targets:
-                parts.append(Probe(target))
+            for k, target in enumerate(targets):
+                parts.append(Probe(target, f"{name}.{var}" + (f"[{k}]" if len(targets) > 1 else ""),
+                                   before_post_mgmt=name in graph.resets))
 
 
 def _to_trace(graph: LavaGraph, probes) -> dict[str, dict[str, torch.Tensor]]:
@@ -479,15 +504,22 @@ def wait_for_run(runtime, probes: list[Probe], check_signals=lambda: None,
     """Waits for the non-blocking run to finish, draining the probes as it goes (their
     senders block on a full channel), or raises LavaRunError on a failure;
     ``check_signals()`` is called at every look (it raises on an interruption).
-    ``expected``: the values each probe must hold at the end; the last ones may still be on
-    their way when the runtime answers DONE (a channel's receiving end is filled by a thread
-    of its own: seen once on a loaded machine, 29 of 30 steps), so they are waited for up to
-    :data:`DELIVERY_GRACE_S`."""
+
+    Two things come after the runtime's answer and are waited for as events, each under a
+    generous safety bound only: a failed child's traceback (it follows the failure report,
+    :func:`_failure_report`), and with ``expected`` (the values each probe must hold at the
+    end) the last probe values, which a channel's receiving thread may still be delivering
+    when the runtime answers DONE (seen once on a loaded machine: 29 of 30 steps). Probes
+    still short after :data:`DELIVERY_BOUND_S` raise a LavaRunError naming them."""
     ports = runtime.service_to_runtime
+    stepping = any(p.values for p in probes)  # said already (stream_lava drains them itself)
     while not all(port.probe() for port in ports):
         check_signals()
         for p in probes:
             p.drain()
+        if not stepping and any(p.values for p in probes):
+            stepping = True
+            _stepping()
         failures = _failures(runtime)
         if failures:
             raise LavaRunError(_message(failures))
@@ -495,25 +527,52 @@ def wait_for_run(runtime, probes: list[Probe], check_signals=lambda: None,
     responses = [port.peek() for port in ports]
     if not all(enum_equal(r, MGMT_RESPONSE.DONE) for r in responses):
         # Lava's own error path joins every process, which never returns if one of them is
-        # blocked; take the tracebacks here instead (the failed child sends its traceback
-        # just after telling its service).
-        deadline = time.monotonic() + FAILURE_REPORT_S
-        failures = _failures(runtime)
-        while not failures and time.monotonic() < deadline:
-            time.sleep(POLL_S)
-            failures = _failures(runtime)
+        # blocked; take the tracebacks here instead.
+        failures = _failure_report(runtime, check_signals)
         raise LavaRunError(_message(failures) if failures else
                            f"Lava's runtime answered {[int(r[0]) for r in responses]} "
-                           f"instead of DONE")
+                           f"instead of DONE, and no simulator process reported a failure "
+                           f"within {FAILURE_REPORT_BOUND_S:.0f} s")
     runtime.wait()  # every service answered DONE: returns at once
-    deadline = time.monotonic() + DELIVERY_GRACE_S
+    deadline = time.monotonic() + DELIVERY_BOUND_S
     while True:
         for p in probes:
             p.drain()
-        if expected is None or all(len(p.values) >= expected for p in probes) \
-                or time.monotonic() > deadline:
+        short = [] if expected is None else [p for p in probes if len(p.values) < expected]
+        if not short:
             return
+        if time.monotonic() > deadline:
+            raise LavaRunError(
+                f"the run ended, but {len(short)} Lava probe(s) still lacked values "
+                f"{DELIVERY_BOUND_S:.0f} s later: "
+                + ", ".join(f"{p.label} delivered {len(p.values)} of {expected} steps"
+                            for p in short))
+        check_signals()
         time.sleep(POLL_S)
+
+
+def _failure_report(runtime, check_signals=lambda: None) -> list[str]:
+    """The failed children's tracebacks once a runtime service has reported a failure:
+    a ProcessModel that raises tells its service, then sends its traceback down its
+    process's pipe as it ends (``SystemProcess.run``), so this waits on those pipes until
+    one holds a failure (or a process has ended with an error code). Returns [] only after
+    :data:`FAILURE_REPORT_BOUND_S`, a safety bound for a child that died silently."""
+    from multiprocessing.connection import wait
+
+    deadline = time.monotonic() + FAILURE_REPORT_BOUND_S
+    while True:
+        failures = _failures(runtime)
+        left = deadline - time.monotonic()
+        if failures or left <= 0:
+            return failures
+        check_signals()
+        # a pipe becomes readable when its child sends (a traceback, or None when it ended
+        # well, which _failures consumes); a killed child sends nothing, so look again often
+        pipes = [a._pconn for a in _actors(runtime) if not a._is_done and not a._pconn.closed]
+        if pipes:
+            wait(pipes, timeout=min(left, 0.1))
+        else:
+            time.sleep(min(left, 0.1))
 
 
 def _shutdown(runtime, clean: bool) -> None:

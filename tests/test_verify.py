@@ -197,6 +197,36 @@ def test_a_failing_process_model_raises_with_its_traceback_and_leaves_no_process
     assert _children() <= before | _resource_tracker()
 
 
+def test_probes_short_of_their_steps_raise_naming_them(monkeypatch):
+    """wait_for_run waits for every probe to hold ``expected`` values (the last arrive after
+    DONE) and, past its safety bound, raises naming each short probe and its counts instead
+    of returning short. Six steps run, seven expected: the bound is lowered to 1 s."""
+    from lava.magma.core.run_conditions import RunSteps
+
+    from eevact.sim import lava_runner
+    from eevact.sim.lava_runner import Probe, simulator_cfg, supervised, wait_for_run
+
+    monkeypatch.setattr(lava_runner, "DELIVERY_BOUND_S", 1.0)
+    before = _children()
+    graph = build_lava_graph(small_net(), _frames(steps=6))
+    proc = graph.readout
+    probes = {("readout", "v"): [Probe(proc.v, "readout.v")],
+              ("dense", "a"): [Probe(graph.processes["dense"][0].a_out)]}
+    with pytest.raises(LavaRunError) as info:
+        with supervised(proc, probes) as (signals, finished):
+            proc.create_runtime(run_cfg=simulator_cfg())
+            proc.run(condition=RunSteps(num_steps=6, blocking=False))
+            wait_for_run(proc.runtime, [ps[0] for ps in probes.values()], signals.check,
+                         expected=7)
+            finished()
+    dense = graph.processes["dense"][0].name  # the default label: Lava's process name
+    assert str(info.value) == (
+        "the run ended, but 2 Lava probe(s) still lacked values 1 s later: readout.v "
+        f"delivered 6 of 7 steps, {dense}.a_out delivered 6 of 7 steps")
+    assert not multiprocessing.active_children()
+    assert _children() <= before | _resource_tracker()
+
+
 def _resource_tracker() -> set[int]:
     # Python's multiprocessing resource tracker (started once for shared memory, lives as
     # long as this interpreter) is not a Lava process.
@@ -381,47 +411,70 @@ def _group(pgid: int) -> set[int]:
     return _live_processes(2, pgid)
 
 
-def _wait_until_lava_runs(pgid: int, timeout: float = 60.0) -> int:
-    """Waits until the group holds Lava's simulator processes (at least 10) and has held
-    the same number for half a second (all started, the run under way); returns it."""
-    deadline, count, since = time.monotonic() + timeout, 0, time.monotonic()
-    while time.monotonic() < deadline:
-        now = len(_group(pgid))
-        if now != count:
-            count, since = now, time.monotonic()
-        elif count >= 10 and time.monotonic() - since >= 0.5:
-            return count
+#: ``eevact`` with one line added: the Lava runner's stepping event (its first values of a
+#: run have arrived) printed on stdout, which verify itself writes only at the end.
+_EEVACT_SAYING_STEPPING = (
+    "import sys\n"
+    "from eevact.sim import lava_runner\n"
+    "lava_runner.STEPPING_OBSERVERS.append(lambda: print('stepping', flush=True))\n"
+    "from eevact.cli import main\n"
+    "sys.exit(main(sys.argv[1:]))\n")
+
+
+def _wait_for_line(pipe, line: str, bound_s: float = 120.0) -> None:
+    """Reads ``pipe`` until it has delivered ``line``; fails if it closes first (the process
+    ended) or, as a safety bound only, after ``bound_s``."""
+    import selectors
+    seen, deadline = b"", time.monotonic() + bound_s
+    with selectors.DefaultSelector() as sel:
+        sel.register(pipe, selectors.EVENT_READ)
+        while line.encode() not in seen.splitlines():
+            left = deadline - time.monotonic()
+            assert left > 0, f"no line {line!r} within {bound_s} s: {seen!r}"
+            if sel.select(timeout=left):
+                chunk = os.read(pipe.fileno(), 4096)
+                assert chunk, f"the pipe closed before the line {line!r}: {seen!r}"
+                seen += chunk
+
+
+def _wait_until_gone(pgid: int, bound_s: float = 120.0) -> set[int]:
+    """Waits for process group ``pgid`` to empty (the resource tracker ends once its pipe
+    closes); returns what is left after ``bound_s``, a safety bound only."""
+    deadline = time.monotonic() + bound_s
+    while (left := _group(pgid)) and time.monotonic() < deadline:
         time.sleep(0.05)
-    raise AssertionError(f"Lava's processes did not start (group holds {count} processes)")
+    return left
 
 
 @pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)],
                          ids=["SIGINT", "SIGTERM"])
 def test_interrupted_verify_prints_one_line_and_leaves_nothing(workspace, tmp_path, signum, code):
     """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) or SIGTERM to the
-    group during a Lava run: exit 130 / 143, the one line ``eevact: interrupted`` and no
-    child's traceback on stderr, no process of the group left, no report file."""
+    group while Lava is stepping (the runner's stepping event, waited for on a pipe): exit
+    130 / 143, the one line ``eevact: interrupted`` and no child's traceback on stderr, no
+    process of the group left, no report file."""
     root, artifact, data = workspace
     out = tmp_path / "report.json"
     with open(tmp_path / "stderr", "wb") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "eevact", "verify", str(artifact), "--data", str(data),
-             "--samples", "3", "--steps", "5000", "--json", str(out)],
-            stdout=subprocess.DEVNULL, stderr=err, start_new_session=True,
+            [sys.executable, "-c", _EEVACT_SAYING_STEPPING, "verify", str(artifact),
+             "--data", str(data), "--samples", "3", "--steps", "5000", "--json", str(out)],
+            stdout=subprocess.PIPE, stderr=err, start_new_session=True,
             # a shell's background job inherits SIGINT ignored; a terminal's has it default
             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        assert _wait_until_lava_runs(proc.pid) >= 10
+        _wait_for_line(proc.stdout, "stepping")
+        # stepping: every simulator process has started (measured: 23 in the group, with
+        # the probes' shared-memory managers), so the signal reaches a running simulation
+        assert len(_group(proc.pid)) >= 10
         os.killpg(proc.pid, signum)
-        returncode = proc.wait(timeout=60)
-        deadline = time.monotonic() + 10
-        while _group(proc.pid) and time.monotonic() < deadline:
-            time.sleep(0.05)  # the resource tracker ends once its pipe closes
-        left = _group(proc.pid)
+        returncode = proc.wait(timeout=120)
+        left = _wait_until_gone(proc.pid)
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
+        proc.stdout.close()
     stderr = (tmp_path / "stderr").read_text()
     assert returncode == code, stderr
     assert left == set()
