@@ -6,10 +6,10 @@ job instead of leaving the other waiting."""
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
@@ -33,14 +33,26 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def torchrun(data, out, config, timeout_s: int = 60, workers: int = 0) -> subprocess.CompletedProcess:
+def torchrun(data, out, config, timeout_s: int = 60, workers: int = 0,
+             bound_s: float = 600) -> subprocess.CompletedProcess:
+    """The job, in a session of its own; ``timeout_s``: its collectives' timeout
+    (``EEVACT_DIST_TIMEOUT_S``); ``bound_s``: a safety bound only, after which the whole
+    session is killed and the test fails."""
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(WORLD),
            "--master_addr", "127.0.0.1", "--master_port", str(free_port()),
            "-m", "eevact.train", "--data", str(data), "--out", str(out), "--config", str(config),
            "--epochs", "1", "--batch-size", str(BATCH), "--crop-ms", str(CROP_MS), "--seed", str(SEED),
            "--device", "cpu", "--threads", "1", "--workers", str(workers), "--quiet"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "EEVACT_DIST_TIMEOUT_S": str(timeout_s)}
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                          start_new_session=True) as proc:
+        try:
+            stdout, stderr = proc.communicate(timeout=bound_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)  # torchrun and every rank it started
+            stdout, stderr = proc.communicate()
+            pytest.fail(f"torchrun still running after {bound_s} s:\n{stdout}{stderr}")
+    return subprocess.CompletedProcess(cmd, proc.returncode, stdout, stderr)
 
 
 @pytest.fixture(scope="module")
@@ -126,9 +138,13 @@ def test_a_failing_rank_does_not_hang_the_other(setup, tmp_path):
     calibration = set(torch.linspace(0, len(dataset) - 1, BATCH).long().tolist())
     rank1 = [i for _, i in EpochSampler(dataset, num_replicas=WORLD, rank=1, shuffle=True, seed=SEED)]
     victim = next(i for i in rank1 if i not in calibration)
-    dataset.records[victim].path.write_bytes(b"not a recording")
-    started = time.monotonic()
-    done = torchrun(broken, tmp_path / "run", config, timeout_s=120)
+    path = dataset.records[victim].path
+    path.write_bytes(b"not a recording")
+    # the collectives' timeout far beyond torchrun()'s bound: a rank left waiting in one
+    # would hold the job past that bound and fail the test there, so a job that ends has
+    # ended because the failing rank's error ended it
+    done = torchrun(broken, tmp_path / "run", config, timeout_s=24 * 3600)
     assert done.returncode != 0
-    assert time.monotonic() - started < 60       # well before the 120 s collective timeout
-    assert "cannot load events" in done.stderr and not (tmp_path / "run" / "model.pt").exists()
+    assert f"{path}: cannot load events" in done.stderr, done.stderr   # rank 1's own error
+    assert "timed out" not in done.stderr.lower(), done.stderr
+    assert not (tmp_path / "run" / "model.pt").exists()
