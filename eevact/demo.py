@@ -24,8 +24,19 @@ def _step(title: str, entry, argv: list[str], ok_codes: tuple[int, ...] = (0,)) 
     start = time.perf_counter()
     code = entry(argv)
     if code not in ok_codes:
-        raise SystemExit(f"demo: step '{title}' failed with exit code {code}")
+        print(f"demo: step '{title}' failed with exit code {code}", file=sys.stderr)
+        raise SystemExit(code)
     print(f"--- {title}: {time.perf_counter() - start:.1f} s", flush=True)
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text!r}")
+    return value
 
 
 def summarize(out: Path) -> str:
@@ -61,16 +72,32 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m eevact.demo", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--verify-steps", type=int, default=120,
+    parser.add_argument("--verify-steps", type=_positive, default=120,
                         help="Lava steps per verified recording (the stock simulator is slow)")
+    smaller = parser.add_argument_group(
+        "a smaller demo", "defaults: what make demo runs (the synthetic benchmark's and the tiny "
+                          "preset's own)")
+    smaller.add_argument("--epochs", type=_positive, default=None, metavar="N",
+                         help="training epochs (default: the tiny preset's)")
+    smaller.add_argument("--subjects", type=_positive, default=None, metavar="N",
+                         help="subjects of the synthetic benchmark (default: data synth's)")
+    smaller.add_argument("--test-subjects", type=_positive, default=None, metavar="N",
+                         help="of which the test split (default: data synth's)")
+    smaller.add_argument("--repeats", type=_positive, default=None, metavar="N",
+                         help="recordings per subject and class (default: data synth's)")
     args = parser.parse_args(argv)
     out: Path = args.out
     seed = str(args.seed)
     data, run = out / "data", out / "run"
+    synth = [f for flag, value in (("--subjects", args.subjects), ("--test-subjects", args.test_subjects),
+                                   ("--repeats", args.repeats)) if value is not None
+             for f in (flag, str(value))]
+    epochs = [] if args.epochs is None else ["--epochs", str(args.epochs)]
     start = time.perf_counter()
-    _step("synthetic benchmark", eevact_main, ["data", "synth", "--out", str(data), "--seed", seed, "--force"])
+    _step("synthetic benchmark", eevact_main, ["data", "synth", "--out", str(data), "--seed", seed, "--force",
+                                               *synth])
     _step("train tiny", eevact_main, ["train", "--data", str(data), "--preset", "tiny", "--out", str(run),
-                                      "--seed", seed])
+                                      "--seed", seed, *epochs])
     _step("evaluate float", eevact_main, ["evaluate", str(run / "model.pt"), "--data", str(data),
                                           "--out", str(out / "eval-float"), "--backend", "float"])
     _step("export to Lava", export_lava_main, [str(run / "model.pt"), "--out", str(out / "net.h5")])
