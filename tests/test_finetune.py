@@ -360,7 +360,8 @@ def test_report_shows_before_and_after(finetuned, benchmark, tmp_path):
     assert main(["report", str(model_path("plif")), "--data", str(benchmark), "--out", str(out),
                  "--finetuned", str(finetuned / "model.pt"), "--weight-bits", "8",
                  "--percentiles", "100", "--decay-bits", "none", "--threshold-bits", "none",
-                 "--state-bits", "none", "--layer-bits", "none", "--observe", "none", "--batch-size", "24"]) == 0
+                 "--state-bits", "none", "--layer-bits", "none", "--observe", "none", "--batch-size", "24",
+                 "--noise-seeds", "0"]) == 0  # the floor is tested in test_report.py
     report = json.loads((out / "report.json").read_text())
     rows = {r["label"]: r for r in report["rows"]}
     assert list(rows) == ["float", "8 bits, P100", "4 bits, P100, decays 8",
