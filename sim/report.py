@@ -267,6 +267,25 @@ def _set_context(model: str, data_dir: str, data_format: str, readout: str, batc
                     artifact=None, float_model=None)
 
 
+def _worker_context(*args) -> None:
+    """A worker's initializer: Ctrl-C and SIGTERM are the main process's to handle (a
+    terminal sends them to every process of the group), then :func:`_set_context`."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _set_context(*args)
+
+
+def _stop_pool(pool) -> None:
+    """Cancels the points not started and kills the workers (they ignore SIGTERM), so that
+    an interrupted report stops at once instead of finishing the grid first. Python 3.11's
+    ProcessPoolExecutor has no public handle on its workers: ``_processes`` it is."""
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in list((pool._processes or {}).values()):
+        process.kill()
+    pool.shutdown(wait=True)
+
+
 def is_artifact(path) -> bool:
     """Whether the report's MODEL is an exported integer network (the artifact mode)."""
     from eevact.sim.evaluate_cli import ARTIFACT_SUFFIXES
@@ -614,14 +633,19 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
             threads = max(1, (os.cpu_count() or 1) // jobs)
-            with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_set_context, initargs=(*args, threads)) as pool:
+            pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_worker_context, initargs=(*args, threads))
+            try:
                 futures = {}
                 for kind, i in todo:
                     function, arguments = call(kind, i)
                     futures[pool.submit(function, *arguments)] = (kind, i)
                 for future in as_completed(futures):
                     finished(*futures[future], future.result())
+            except BaseException:  # Ctrl-C, SIGTERM, a failed point: stop now, not after the grid
+                _stop_pool(pool)
+                raise
+            pool.shutdown(wait=True)
         tuned_floats = []
         for path, _ in tuned:
             row = partial.get({"float": sha256_of(path)})

@@ -335,3 +335,22 @@ def test_interrupted_evaluate_streams_leaves_whole_stream_outputs_and_no_summary
     assert long["finished"] is False and 0 < long["steps"] < 60_000  # of 120 s
     with np.load(files["long/readout.npz"]) as npz:
         assert len(npz["t_us"]) == len(npz["v"]) == -(-long["steps"] // 10)  # every 10th step
+
+
+@BOTH_SIGNALS
+def test_interrupted_report_over_two_processes_stops_them_and_keeps_its_points(inputs, tmp_path,
+                                                                               signum):
+    """--jobs 2 (a spawn ProcessPoolExecutor). Before sim/report.py's workers ignored SIGINT
+    and SIGTERM and its main process cancelled the points not started and killed them on
+    any exception, SIGTERM killed the workers first and multiprocessing's resource tracker
+    printed a "leaked semaphore objects" warning after "eevact: interrupted" (this test
+    failed), and on Ctrl-C the workers evaluated the whole remaining grid before the
+    command exited (71 s against 17 s: not asserted, there is no speed-free way)."""
+    out = tmp_path / "report"
+    with command(report_argv(inputs, out, jobs=2)) as cmd:
+        cmd.wait_for(lambda err: _points_done(err)[0] >= 2, "the report's first grid point")
+        done, total = _points_done(cmd.stderr)
+        assert done < total
+        code, left = cmd.interrupt(signum)
+        check_interrupted(code, left, cmd.stderr, signum)
+    check_report_folder(out)
