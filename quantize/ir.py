@@ -20,6 +20,8 @@ Conventions (the reference's; ``deploy/`` translates them to Lava's):
 * Neuron arithmetic is that of Lava's ``PyLifModelBitAcc`` (``docs/artifact-format.md``, LIF):
   24-bit states, 12-bit decays applied as ``sign(x)·((|x|·(4096 − d)) >> 12)``, synaptic
   input added as ``a_in << 6``, threshold compared as ``v > vth << 6``.
+* A ``LIF`` may have a periodic state reset (``reset_interval``, ``reset_offset``; default
+  none): :func:`resets_after` gives the steps after which its ``u`` and ``v`` are zeroed.
 * Every neuron node has ``state_bits`` (default 24): its states saturate at
   ``±(2^(state_bits−1) − 1)`` (:func:`state_limit`) and the LIF current wraps at that width,
   wherever the rules below say ``2²³``. Only 24 is a Loihi 2 setting; narrower widths are the
@@ -53,12 +55,39 @@ PAYLOAD_BITS_MAX = 24
 STATE_BITS_MIN = 12
 #: The readout's quiet counter is 16 bits wide: a trigger rests after at most 65535 steps.
 REST_STEPS_MAX = (1 << 16) - 1
+#: The longest periodic reset interval a neuron node may declare (``reset_interval``): Lava's
+#: ``io.reset.Reset`` keeps it (and the step count it compares with) in a Python int Var;
+#: eevact bounds it at int32 (no chip limit is known here).
+RESET_INTERVAL_MAX = (1 << 31) - 1
 
 
 def state_limit(node) -> int:
     """``2^(state_bits − 1) − 1``: where a neuron node's states saturate (``±``); 2²³ − 1 for
     Loihi 2's 24-bit states."""
     return (1 << (int(node.state_bits) - 1)) - 1
+
+
+def resets_after(node, t0: int, steps: int) -> np.ndarray | None:
+    """The periodic reset of a neuron node with ``reset_interval = I > 0`` and
+    ``reset_offset = K`` (``0 ≤ K < I``), over the steps ``t0 … t0 + steps − 1``: a bool
+    array ``(steps,)``, True at step ``t`` (counted from 0) where ``t mod I = K``. After the
+    update of such a step the node's states are set to 0, so that the next step starts
+    from zero; a trace records the states of the step *before* this reset. None when the
+    node has no reset (``I = 0``).
+
+    That is Lava's ``lava.proc.io.reset.Reset(interval=I, offset=K)`` connected to the
+    state Vars: in its post-management phase of Lava step ``t + 1`` (counted from 1) it
+    writes 0 where ``(t + 1 − 1) mod I = K``, after that step's update. netx's
+    ``hdf5.Network(reset_interval=I, reset_offset=R)`` (``LIFReset``, zeroing *before* the
+    update of Lava step ``t`` where ``t mod I = (R + 1 + i) mod I`` in its ``i``-th block)
+    is the same schedule with ``K = (R + i − 1) mod I``
+    (:func:`eevact.deploy.netx_import.netx_reset_offset`) while
+    the states start at 0; both give every step's ``u``, ``v``, ``s`` as recorded here."""
+    interval = int(getattr(node, "reset_interval", 0))
+    if interval == 0:
+        return None
+    t = np.arange(int(t0), int(t0) + int(steps), dtype=np.int64)
+    return (t % interval) == int(node.reset_offset)
 
 
 def state_bits_field():
@@ -263,6 +292,16 @@ class LIF(NodeBase):
     ``v_init``: ``v`` before the first step (0, or one per channel or neuron; 24-bit): the
     quantizer uses it to cancel the bias the layer integrates while its first input is still
     in the pipeline (``docs/design.md``, "Start-up").
+
+    ``reset_interval`` ``I`` (0: none, the default; up to 2³¹ − 1) and ``reset_offset``
+    ``K`` (``0 ≤ K < I``; 0 when ``I = 0``): a periodic reset, netx's (lava-dl feeds one
+    sample per ``I`` steps)::
+
+        after the step t (from 0) where t mod I = K:   u = 0;  v = 0
+
+    so step ``t + 1`` starts from zero; the trace at ``t`` holds the states before it
+    (:func:`resets_after`; Lava: ``io.reset.Reset(interval=I, offset=K)`` on ``u`` and
+    ``v``).
     """
     shape: tuple[int, ...]
     du: int = param("decay", *unsigned(DECAY_BITS))
@@ -272,8 +311,18 @@ class LIF(NodeBase):
     bias_exp: int = param("exponent", *unsigned(BIAS_EXP_BITS), default=0)
     v_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="channel", zero_array=True)
     state_bits: int = state_bits_field()
+    reset_interval: int = param("config", 0, RESET_INTERVAL_MAX, default=0)
+    reset_offset: int = param("config", 0, RESET_INTERVAL_MAX - 1, default=0)
     TRACE: ClassVar = ("u", "v", "s")
     EVENTS: ClassVar = "s"
+
+    def check_parameters(self, name, shape=None):
+        super().check_parameters(name, shape)
+        interval, offset = int(self.reset_interval), int(self.reset_offset)
+        if offset >= max(interval, 1):
+            raise ValueError(f"node {name!r}: reset_offset {offset} must be below "
+                             f"reset_interval {interval}" + (" (0: no reset, offset 0)"
+                                                             if interval == 0 else ""))
 
     def output_shape(self, name, inputs):
         _expect(name, "input", inputs[0], tuple(self.shape))

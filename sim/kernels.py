@@ -33,16 +33,19 @@ _DRIVE = float(1 << ACT_SHIFT)                 # a << 6, as a float factor (exac
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def plif_chunk(a, bias, v, keep_v, vth, spikes, v_out, record, limit):
+def plif_chunk(a, bias, v, keep_v, vth, spikes, v_out, record, reset, limit):
     """In-range steps of a LIF with ``du = 4095`` (every PLIF), in place.
 
     ``a``: synaptic input ``(T, N)`` (float32, float64 or int64; integers, ``|a << 6| < 2²³``);
     ``bias``: ``bias_mant << bias_exp`` per neuron ``(N,)`` float64; ``v``: voltage ``(N,)``
     float64, updated; ``keep_v = (4096 − dv) / 4096``; ``vth = vth << 6``; ``spikes``:
     ``(T, N)`` bool, written; with ``record``, ``v_out (T, N)`` float64 gets the voltage after
-    each step (after its reset). Per step and neuron (all values exact integers in float64)::
+    each step (after its spike reset); ``reset``: ``(T,)`` bool, the steps after which ``v``
+    is set to 0 (the node's periodic reset, ``LIF.reset_interval``: recorded before it). Per
+    step and neuron (all values exact integers in float64)::
 
         v = clip(trunc(v · keep_v) + (a << 6) + bias, ±limit);  s = v > vth;  v = 0 where s
+        v = 0 where reset[t]     (after recording; u = a << 6 needs no reset: du = 4095)
     """
     v_limit = float(limit)
     steps, n = a.shape
@@ -59,6 +62,8 @@ def plif_chunk(a, bias, v, keep_v, vth, spikes, v_out, record, limit):
                 vb[i] = 0.0 if fired else x
             if record:
                 v_out[t, lo:hi] = vb
+            if reset[t]:
+                vb[:] = 0.0
 
 
 # --- time loops of our own units (exact integers) ----------------------------------------

@@ -6,7 +6,9 @@ counts what a dataset actually makes happen, in one run of the reference with an
 steps only (``t < length``: a batch's zero-padded tail is not data). Every count is exact: it
 recomputes, from the node's rule and the recorded values of the step before, the value that
 met a clip or a wrap, because a trace holds states *after* their resets (a membrane that hit
-its limit and fired is 0 in the trace).
+its limit and fired is 0 in the trace). A LIF's periodic reset (``reset_interval``) is the
+exception: the trace holds the states before it, so the step after a reset step starts from
+0, not from the recorded values.
 
 Per node (``limit`` = 2^(state_bits − 1) − 1, 2²³ − 1 for Loihi 2's 24-bit states; the LIF's
 current wraps at 2^(state_bits − 1); ``steps`` = valid steps × units):
@@ -44,7 +46,7 @@ import torch.nn.functional as F
 
 from eevact.early.synops import conv_fanout, dense_fanout
 from eevact.quantize.ir import (ACT_SHIFT, ADLIF, DECAY_SHIFT, EGRU, EGU, GATE_ONE, GATE_SHIFT,
-                                KA_SHIFT, Conv, Dense, LIF, LIReadout,
+                                KA_SHIFT, Conv, Dense, LIF, LIReadout, resets_after,
                                 state_limit)
 from eevact.sim import reference as R
 from eevact.sim.rules import adlif as adlif_rule, egru as egru_rule, egu as egu_rule  # noqa: F401 (registers)
@@ -110,7 +112,7 @@ class Observer:
             if t0 == 0 or key not in self._before:
                 self._before[key] = R.NEURON_RULES[type(node)].zeros(node, batch)
             self._before[key] = rule(name, node, ins[0].to(torch.int64), recorded,
-                                     self._before[key], valid, counts)
+                                     self._before[key], valid, counts, t0)
 
     def result(self) -> dict:
         """``{node: {"type", counts…, "steps": valid steps × units, "rate"}}`` (plain ints and
@@ -156,9 +158,14 @@ class Observer:
         wrapped = (exact >= CONV_WRAP) | (exact < -CONV_WRAP)
         self._count(counts, "wraps", wrapped.reshape(*x.shape[:2], *exact.shape[1:]), valid)
 
-    def _lif(self, name, node, a, rec, before, valid, counts):
+    def _lif(self, name, node, a, rec, before, valid, counts, t0):
         c = self._consts.setdefault(name, R.LIFConstants.of(node))
         u_prev, v_prev = _previous(rec["u"], before.u), _previous(rec["v"], before.v)
+        resets = resets_after(node, t0, a.shape[0])
+        if resets is not None:  # the step after a periodic reset starts from 0
+            after = torch.from_numpy(resets[:-1])
+            u_prev[1:][after] = 0
+            v_prev[1:][after] = 0
         # each recomputation only where its bound (|decay(x)| ≤ |x|) allows a count
         counts.setdefault("u_wraps", 0)
         counts.setdefault("v_saturations", 0)
@@ -168,9 +175,11 @@ class Observer:
         if _peak(v_prev, rec["u"], c.bias) > c.v_limit:
             self._count(counts, "v_saturations",
                         (R.decay(v_prev, c.keep_v) + rec["u"] + c.bias).abs() > c.v_limit, valid)
+        if resets is not None and resets[-1]:
+            return R.LIFState(torch.zeros_like(rec["u"][-1]), torch.zeros_like(rec["v"][-1]))
         return R.LIFState(rec["u"][-1].clone(), rec["v"][-1].clone())
 
-    def _adlif(self, name, node, a, rec, before, valid, counts):
+    def _adlif(self, name, node, a, rec, before, valid, counts, t0=0):
         c = self._consts.setdefault(name, adlif_rule.ADLIFConstants.of(node))
         ms, limit = adlif_rule.mulshift, c.limit
         v_prev, w_prev = _previous(rec["v"], before.v), _previous(rec["w"], before.w)
@@ -195,7 +204,7 @@ class Observer:
             self._count(counts, "w_saturations", w_new.abs() > limit, valid)
         return adlif_rule.ADLIFState(rec["v"][-1].clone(), rec["w"][-1].clone())
 
-    def _egu(self, name, node, a, rec, before, valid, counts):
+    def _egu(self, name, node, a, rec, before, valid, counts, t0=0):
         k = self._consts.setdefault(name, egu_rule.EGUConstants.of(node))
         limit = k.limit
         c_prev, e_prev = _previous(rec["c"], before[0]), _previous(rec["e"], before[1])
@@ -207,13 +216,13 @@ class Observer:
             self._count(counts, "c_saturations", blend.abs() > limit, valid)
         return rec["c"][-1].clone(), rec["e"][-1].clone()
 
-    def _egru(self, name, node, a, rec, before, valid, counts):
+    def _egru(self, name, node, a, rec, before, valid, counts, t0=0):
         limit = state_limit(node)
         c_hat = torch.where(rec["e"] != 0, rec["e"], rec["c"])
         self._count(counts, "c_saturations", c_hat.abs() >= limit, valid)
         return rec["c"][-1].clone(), rec["e"][-1].clone()
 
-    def _readout(self, name, node, a, rec, before, valid, counts):
+    def _readout(self, name, node, a, rec, before, valid, counts, t0=0):
         c = self._consts.setdefault(name, R.ReadoutConstants.of(node))
         v_prev = _previous(rec["v"], before.v)
         counts.setdefault("v_saturations", 0)

@@ -46,7 +46,7 @@ import torch.nn.functional as F
 from eevact.errors import InputError
 from eevact.quantize.ir import (
     ACT_SHIFT, DECAY_SHIFT, STATE_BITS, VTH_SHIFT, Concat, Conv, Dense, Flatten, Input,
-    IntNetwork, LIF, LIReadout, state_limit,
+    IntNetwork, LIF, LIReadout, resets_after, state_limit,
 )
 
 #: 2**23: Lava's ``max_uv_val`` of the 24-bit states (``uv_bitwidth = 24``).
@@ -113,9 +113,11 @@ def _as_long(x) -> torch.Tensor:
 class LIFState:
     """State of a LIF layer: ``u`` (current) and ``v`` (voltage), int64 ``(B, *shape)``,
     each holding a value of Lava's int32 ``u``/``v`` Vars (24-bit nominal; ``u`` can leave
-    that range through Lava's wrap rule, see :func:`lif_step`)."""
+    that range through Lava's wrap rule, see :func:`lif_step`); ``t``: the steps run so far
+    (the clock of a periodic reset, :func:`eevact.quantize.ir.resets_after`)."""
     u: torch.Tensor
     v: torch.Tensor
+    t: int = 0
 
     @classmethod
     def zeros(cls, batch: int, shape: tuple[int, ...]) -> "LIFState":
@@ -1048,27 +1050,35 @@ def _lif_prepare(program: "_Program", name: str, node: LIF) -> LIFConstants:
 
 def _lif_run(program, name, node, a, state, consts, record, recurrent):
     in_range = _chunk_provably_in_range(a, state, consts, program.a_bound.get(name))
+    resets = resets_after(node, state.t, a.shape[0])
     if in_range and consts.keep_u == 0:  # every PLIF in range: one compiled pass
         carry = state if isinstance(state, PlifCarry) else PlifCarry.of(state, consts)
-        s, trace = plif_pass(a, carry, consts, record)
+        s, trace = plif_pass(a, carry, consts, record, resets)
         return s, trace, carry
     if isinstance(state, PlifCarry):
         state = state.state()
     if in_range and not record:
-        s, state = lif_chunk_in_range(a, state, consts)
+        s, state = lif_chunk_in_range(a, state, consts, resets=resets)
         return s, {"s": s}, state
     return _lif_steps(a, state, node, consts, record, in_range)
 
 
 def _lif_steps(a, state, node, consts, record, in_range):
-    """The chunk one :func:`lif_step` at a time (torch only: any device)."""
+    """The chunk one :func:`lif_step` at a time (torch only: any device), with the node's
+    periodic reset (:func:`eevact.quantize.ir.resets_after`) after the steps it names:
+    ``u`` and ``v`` recorded before it, the next step started from 0."""
     a = a.to(torch.int64)
+    n, t0 = a.shape[0], state.t
+    resets = resets_after(node, t0, n)
     s = torch.empty_like(a)
     u, v = (torch.empty_like(a), torch.empty_like(a)) if record else (None, None)
-    for t in range(a.shape[0]):
+    for t in range(n):
         s[t], state = lif_step(a[t], state, node, consts, in_range=in_range)
         if record:
             u[t], v[t] = state.u, state.v
+        if resets is not None and resets[t]:
+            state = LIFState(torch.zeros_like(state.u), torch.zeros_like(state.v))
+    state.t = t0 + n
     return s, ({"u": u, "v": v, "s": s} if record else {"s": s}), state
 
 
@@ -1114,7 +1124,8 @@ register_rule(LIReadout, NeuronRule(prepare=lambda program, name, node: ReadoutC
                                     run=_readout_run, torch_run=_readout_torch))
 
 
-def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants, record: bool = False
+def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants, record: bool = False,
+                       resets: np.ndarray | None = None
                        ) -> tuple[torch.Tensor, LIFState] | tuple[torch.Tensor, LIFState, dict]:
     """:func:`lif_step` with ``in_range=True`` over a chunk of steps ``a (n, B, *shape)``, in
     float64: returns the spikes ``(n, B, *shape)`` (bool: the synapses downstream convert
@@ -1129,10 +1140,13 @@ def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants, record
     :func:`eevact.sim.kernels.plif_chunk`, one compiled pass over the chunk; otherwise five
     element-wise torch operations per step. ``record`` (``du = 4095`` only): also return the
     chunk's trace ``{"u", "v", "s"}`` (int64), ``u = a << 6`` and ``v`` from the same pass.
+    ``resets``: bool ``(n,)``, the steps after which ``u`` and ``v`` are set to 0 (the node's
+    periodic reset, :func:`eevact.quantize.ir.resets_after`; None: none); the final state's
+    ``t`` is ``state.t + n``.
     """
     if c.keep_u == 0:
         carry = PlifCarry.of(state, c)
-        s, trace = plif_pass(a, carry, c, record)
+        s, trace = plif_pass(a, carry, c, record, resets)
         return (s, carry.state(), trace) if record else (s, carry.state())
     n = a.shape[0]
     keep_v = c.keep_v / DECAY_UNITY
@@ -1148,7 +1162,10 @@ def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants, record
         v.clamp_(-c.v_limit, c.v_limit)
         torch.gt(v, c.vth, out=spikes[t])
         v.masked_fill_(spikes[t], 0.0)
-    return spikes, LIFState(u.to(torch.int64), v.to(torch.int64))
+        if resets is not None and resets[t]:
+            u.zero_()
+            v.zero_()
+    return spikes, LIFState(u.to(torch.int64), v.to(torch.int64), state.t + n)
 
 
 @dataclass
@@ -1157,39 +1174,48 @@ class PlifCarry:
     works in, so that nothing is converted per chunk: ``v`` float64 ``(B·N,)`` (exact
     integers), ``bias`` float64 ``(B·N,)`` (``bias_mant << bias_exp`` broadcast once), and
     where ``u`` comes from: ``u = a_last << 6`` (``du = 4095``: the current is this step's
-    input only) or, before the first pass, the :class:`LIFState`'s own ``u``."""
+    input only) or, before the first pass or after a periodic reset, ``u`` itself; ``t``:
+    the steps run so far (as :attr:`LIFState.t`)."""
     v: torch.Tensor
     bias: torch.Tensor
     shape: tuple[int, ...]
     u: torch.Tensor | None = None
     a_last: torch.Tensor | None = None
+    t: int = 0
 
     @classmethod
     def of(cls, state: LIFState, c: LIFConstants) -> "PlifCarry":
         shape = tuple(state.v.shape)
         bias = torch.broadcast_to(c.bias, shape).to(torch.float64).contiguous().reshape(-1)
-        return cls(state.v.to(torch.float64).contiguous().reshape(-1), bias, shape, u=state.u)
+        return cls(state.v.to(torch.float64).contiguous().reshape(-1), bias, shape, u=state.u,
+                   t=state.t)
 
     def state(self) -> LIFState:
         u = self.u if self.a_last is None else self.a_last.to(torch.int64) << ACT_SHIFT
-        return LIFState(u, self.v.to(torch.int64).reshape(self.shape))
+        return LIFState(u, self.v.to(torch.int64).reshape(self.shape), self.t)
 
 
-def plif_pass(a: torch.Tensor, carry: PlifCarry, c: LIFConstants, record: bool = False
-              ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def plif_pass(a: torch.Tensor, carry: PlifCarry, c: LIFConstants, record: bool = False,
+              resets: np.ndarray | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """One in-range chunk ``a (n, B, *shape)`` of a PLIF through
     :func:`eevact.sim.kernels.plif_chunk`, ``carry`` updated in place: the spikes (bool; int64
     when recording) and the chunk's trace (``{"s"}``, or ``{"u", "v", "s"}`` int64 when
-    ``record``: ``u = a << 6`` and ``v`` after each step from the same pass)."""
+    ``record``: ``u = a << 6`` and ``v`` after each step from the same pass). ``resets``:
+    bool ``(n,)``, the steps after which ``u``, ``v`` are set to 0 (recorded before), or
+    None."""
     from eevact.sim.kernels import plif_chunk  # numba: one compiled pass over the chunk
 
     n = a.shape[0]
     spikes = torch.empty(a.shape, dtype=torch.bool)
     v_out = torch.empty(a.shape if record else (1, 1), dtype=torch.float64)
+    reset = np.zeros(n, dtype=np.bool_) if resets is None else np.ascontiguousarray(resets, np.bool_)
     plif_chunk(a.contiguous().reshape(n, -1).numpy(), carry.bias.numpy(), carry.v.numpy(),
                c.keep_v / DECAY_UNITY, float(c.vth), spikes.reshape(n, -1).numpy(),
-               v_out.reshape(v_out.shape[0], -1).numpy(), record, c.v_limit)
+               v_out.reshape(v_out.shape[0], -1).numpy(), record, reset, c.v_limit)
     carry.a_last, carry.u = a[-1].clone(), None
+    if reset[-1]:  # the chunk ends with a periodic reset: the next step starts from u = 0
+        carry.a_last, carry.u = None, torch.zeros(carry.shape, dtype=torch.int64)
+    carry.t += n
     if not record:
         return spikes, {"s": spikes}
     s = spikes.to(torch.int64)

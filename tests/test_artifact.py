@@ -1,6 +1,7 @@
 """The HDF5 export artifact: exact round trip, damaged and foreign files, atomic writes."""
 import dataclasses
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -16,6 +17,7 @@ from eevact.train.network import PRESETS, TwoStreamNet
 
 ENCODING = {"sensor_size": [24, 16], "crop_size": [16, 16], "downsample": 2, "bin_us": 2000,
             "max_count": 9}
+ROOT = Path(__file__).resolve().parents[1]
 CLASSES = ["wave", "clap", "jump", "run", "sit", "stand", "kick", "punch", "bow", "spin"]
 
 
@@ -107,6 +109,36 @@ def test_initial_states_missing_from_a_version_2_file_read_as_zero(tmp_path):
     with h5py.File(path, "a") as f:
         del f["nodes/egu/bias_z"]
     with pytest.raises(InputError, match="'egu' lacks dataset 'bias_z'"):
+        read_artifact(path)
+
+
+def test_lif_periodic_reset_round_trips_and_is_optional(tmp_path, quantized):
+    """A LIF's ``reset_interval``/``reset_offset`` (added within version 2) are attributes
+    that round-trip; a file without them (every one written before, e.g. the committed
+    ``docs/results`` artifacts) reads as no reset; an offset not below its interval is
+    refused naming the node."""
+    net = dataclasses.replace(quantized[0], nodes=dict(quantized[0].nodes))
+    net.nodes["common.lif"] = dataclasses.replace(net.nodes["common.lif"], reset_interval=17,
+                                                  reset_offset=16)
+    path = write_artifact(tmp_path / "reset.h5", net, report=None)
+    back = read_artifact(path)
+    _assert_same_nodes(net, back)
+    assert (back.nodes["common.lif"].reset_interval, back.nodes["common.lif"].reset_offset) == (17, 16)
+    assert back.nodes["fusion.lif"].reset_interval == 0
+    with h5py.File(path, "a") as f:
+        assert int(f.attrs["format_version"]) == 2
+        assert int(f["nodes/common.lif"].attrs["reset_interval"]) == 17
+        for name in f["nodes"]:
+            for key in ("reset_interval", "reset_offset"):
+                f["nodes"][name].attrs.pop(key, None)
+    assert all(getattr(n, "reset_interval", 0) == 0 for n in read_artifact(path).nodes.values())
+    for old in ("docs/results/report-artifact-tiny/artifact.h5", "docs/results/stream-tiny/trigger.h5"):
+        lifs = [n for n in read_artifact(ROOT / old).nodes.values() if hasattr(n, "reset_interval")]
+        assert lifs and all((n.reset_interval, n.reset_offset) == (0, 0) for n in lifs)
+    with h5py.File(path, "a") as f:
+        f["nodes/common.lif"].attrs["reset_interval"] = np.int64(4)
+        f["nodes/common.lif"].attrs["reset_offset"] = np.int64(4)
+    with pytest.raises(InputError, match="'common.lif': reset_offset 4 must be below reset_interval 4"):
         read_artifact(path)
 
 

@@ -107,3 +107,28 @@ def test_egu_counts_by_hand():
     counts = _observe(_one_unit_network(Dense(weight=np.array([[0], [127]]), weight_exp=3,
                                               num_message_bits=8), unit, 24))
     assert counts["c_saturations"] == 25 + 15 and counts["events"] == 25 + 15
+
+
+def test_a_periodic_reset_starts_the_next_step_from_zero():
+    """A LIF's periodic reset (``reset_interval``) leaves the trace before it, so the
+    observer must recompute the step after it from 0. Neuron 0 of ``hand_network`` gains
+    2088960 per input step (inputs from t = 1 on) and clips at its fifth; reset every 4
+    steps it integrates at most 4 inputs (8355840, below 2²³ − 1) and never clips, and
+    neuron 1's wrapped current never reaches its clip (43 inputs): no saturation, whichever
+    the phase (offset 3: after t = 3, 7, …; offset 0: after t = 0, 4, …), though the
+    recorded 8355840 plus the next input would look like one. Without the reset the hand
+    run's counts come back."""
+    net = hand_network()
+    frames = torch.full((50, 1, 1, 1, 1), 255, dtype=torch.int64)
+    for offset in (3, 0):
+        net.nodes["lif"].reset_interval, net.nodes["lif"].reset_offset = 4, offset
+        observer = Observer(net, torch.tensor([50]))
+        trace = run_reference(net, frames, observe=observer, chunk_steps=3, record=True).trace
+        counts = observer.result()
+        assert int(trace["lif"]["v"][:, 0, 0].max()) == 8355840, offset
+        assert counts["lif"]["v_saturations"] == 0, offset
+        assert counts["lif"]["events"] == 0 and counts["lif"]["u_wraps"] == 49
+    net.nodes["lif"].reset_interval = net.nodes["lif"].reset_offset = 0
+    observer = Observer(net, torch.tensor([50]))
+    run_reference(net, frames, observe=observer, chunk_steps=3)
+    assert observer.result()["lif"]["v_saturations"] == 9 + 7   # the hand run's, without reset

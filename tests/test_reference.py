@@ -7,6 +7,7 @@ batched code a second time.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -185,6 +186,74 @@ def test_lif_float64_chunk_threshold_is_strict():
     spikes, final = lif_chunk_in_range(a, LIFState.zeros(1, (2,)), LIFConstants.of(p))
     assert spikes.to(torch.int64).tolist() == [[[0, 1]], [[1, 0]]]
     assert final.v.tolist() == [[0, 0]] and final.u.tolist() == [[64, 0]]
+
+
+def _input_lif_network(lif: LIF, max_count: int) -> IntNetwork:
+    """Input ``lif.shape`` -> ``lif`` directly (an input layer of neurons, as a netx import
+    has: the counts are its ``a``) -> identity Dense -> a readout that only integrates."""
+    n = int(np.prod(lif.shape))
+    nodes = {"input": Input(shape=(1, 1, n), max_count=max_count),
+             "lif": dataclasses.replace(lif, shape=(1, 1, n), bias_mant=np.asarray(
+                 lif.bias_mant).reshape(() if np.ndim(lif.bias_mant) == 0 else (1, 1, n))),
+             "flat": Flatten(in_shape=(1, 1, n)),
+             "dense": Dense(weight=np.eye(n, dtype=np.int64)),
+             "readout": LIReadout(n_classes=n, dv=np.full(n, 4095), bias=np.zeros(n, np.int64),
+                                  vth_early=0, vth_mean=0, early_on=0, mean_on=0)}
+    return IntNetwork(nodes=nodes, edges=[("input", "lif"), ("lif", "flat"), ("flat", "dense"),
+                                          ("dense", "readout")],
+                      dt_us=1000, class_names=[str(i) for i in range(n)])
+
+
+def test_lif_periodic_reset_by_hand():
+    # No decay (dv = 0), no spikes (vth << 6 far above), a = 1 every step: v grows by 64 a
+    # step. reset_interval 3, offset 1: u and v are zeroed after steps 1 and 4, which the
+    # trace still shows; steps 2 and 5 start from 0. v = 64, 128 | 64, 128, 192 | 64, 128.
+    lif = LIF(shape=(2,), du=4095, dv=0, vth=100_000, bias_mant=np.zeros((), np.int64),
+              reset_interval=3, reset_offset=1)
+    net = _input_lif_network(lif, max_count=1)
+    frames = torch.ones((7, 1, 1, 1, 2), dtype=torch.int64)
+    for engine, chunk in itertools.product(("compiled", "torch"), (None, 1, 2, 3)):
+        trace = run_reference(net, frames, record=True, engine=engine, chunk_steps=chunk).trace
+        assert trace["lif"]["v"][:, 0, 0, 0, 0].tolist() == [64, 128, 64, 128, 192, 64, 128], \
+            (engine, chunk)
+        assert trace["lif"]["u"][:, 0, 0, 0, 0].tolist() == [64] * 7
+    none = dataclasses.replace(lif, reset_interval=0, reset_offset=0)  # the default: no reset
+    trace = run_reference(_input_lif_network(none, 1), frames, record=True).trace
+    assert trace["lif"]["v"][:, 0, 0, 0, 0].tolist() == [64 * t for t in range(1, 8)]
+
+
+@pytest.mark.parametrize("du", [4095, 1000])
+def test_lif_periodic_reset_equals_the_step_rule_with_zeroing(du):
+    """Every path of the LIF rule (the compiled PLIF pass, the float64 chunk, the torch
+    steps; recorded or not; chunks of any length) with a periodic reset equals
+    :func:`lif_step` looped with ``u = v = 0`` after each step ``t`` with ``t mod 5 = 2``;
+    the resets matter (the run without them differs) and land on non-zero states."""
+    rng = np.random.default_rng(8)
+    lif = LIF(shape=(6,), du=du, dv=900, vth=40, bias_mant=rng.integers(-300, 300, 6),
+              bias_exp=3, reset_interval=5, reset_offset=2)
+    counts = rng.integers(0, 9, size=(23, 3, 1, 1, 6))
+    a = torch.from_numpy(counts.reshape(23, 3, 6))
+    state, u, v, s = LIFState.zeros(3, (6,)), [], [], []
+    for t in range(23):
+        st, state = lif_step(a[t], state, lif)
+        u.append(state.u), v.append(state.v), s.append(st)
+        if t % 5 == 2:
+            assert int(state.v.abs().sum()) > 0  # a reset of a non-zero state
+            state = LIFState.zeros(3, (6,))
+    u, v, s = (torch.stack(x).reshape(23, 3, 1, 1, 6) for x in (u, v, s))
+    net = _input_lif_network(lif, max_count=8)
+    for engine, chunk in itertools.product(("compiled", "torch"), (None, 1, 3, 7)):
+        run = run_reference(net, torch.from_numpy(counts), record=True, engine=engine,
+                            chunk_steps=chunk).trace["lif"]
+        for key, want in (("u", u), ("v", v), ("s", s)):
+            assert torch.equal(run[key], want), (engine, chunk, key)
+        # not recorded: the spikes reach the readout (S is 64 × the spikes so far, delayed)
+        S = run_reference(net, torch.from_numpy(counts), engine=engine, chunk_steps=chunk).readout["S"]
+        before = torch.cat([torch.zeros_like(s[:1]), s[:-1]]).reshape(23, 3, 6).cumsum(0)
+        assert torch.equal(S, 64 * before), (engine, chunk)
+    free = run_reference(_input_lif_network(dataclasses.replace(lif, reset_interval=0, reset_offset=0), 8),
+                         torch.from_numpy(counts), record=True).trace["lif"]
+    assert not torch.equal(free["v"], v) and 0 < int(s.sum()) < s.numel() // 2
 
 
 # --- readout -------------------------------------------------------------------------------
