@@ -37,6 +37,12 @@ agree bit for bit. How each node maps, and why:
   behind a conv, ``(N,)`` behind a dense; a per-channel bias is broadcast over ``(H, W)``.
   A LIF with ``state_bits`` < 24 (the report's what-if widths, no chip setting) is
   :class:`eevact.deploy.narrow_lif.process.NarrowLIF`: the stock model at that width.
+  A LIF with a periodic reset (``reset_interval`` I > 0, ``reset_offset`` K) gets two of
+  Lava's own ``lava.proc.io.reset.Reset(interval=I, offset=K)`` processes, one connected
+  to its ``u`` Var, one to its ``v`` (as lava-dl's ``test_tinynet`` does): each writes 0 in
+  the post-management phase of Lava step ``t`` where ``(t − 1) mod I = K``, after that
+  step's update (``LavaGraph.resets``; the runner reads such a node's ``u`` and ``v`` in the
+  pre-management phase, before that write: :mod:`eevact.deploy.prewire`).
 * Every other neuron type -> the Process of our own that :data:`eevact.deploy.processes.OWN_PROCESSES`
   names for it (the readout: :class:`eevact.deploy.readout.process.LIReadout`), built by one
   generic rule (``_Builder._own``): its parameters under their IR names, input ``a_in``,
@@ -56,6 +62,7 @@ from lava.magma.core.process.process import AbstractProcess
 from lava.proc.conv.process import Conv as LavaConv
 from lava.proc.dense.process import Dense as LavaDense
 from lava.proc.io.injector import Injector
+from lava.proc.io.reset import Reset
 from lava.proc.io.source import RingBuffer
 from lava.proc.lif.process import LIF as LavaLIF
 from lava.utils.weightutils import SignMode, determine_sign_mode
@@ -102,7 +109,8 @@ class LavaGraph:
     a Concat (one Dense per concatenated input, whose outputs sum in the next neuron);
     wiring nodes (Flatten, Concat) have none. ``source`` (the Input's RingBuffer) and
     ``readout`` are also in ``processes``. ``layout[node]`` converts its arrays between
-    Lava's and the IR's layout.
+    Lava's and the IR's layout. ``resets[node]``: the ``io.reset.Reset`` processes of a LIF
+    with a periodic reset (one on ``u``, one on ``v``).
     """
     net: IntNetwork
     source: RingBuffer | Injector
@@ -111,6 +119,7 @@ class LavaGraph:
     layout: dict[str, NodeLayout]
     steps: int
     order: list[str] = field(default_factory=list)
+    resets: dict[str, list[AbstractProcess]] = field(default_factory=dict)
 
     def to_ir(self, node: str, values: np.ndarray) -> np.ndarray:
         """A Lava array of ``node`` (leading axes kept) in the IR's layout."""
@@ -197,6 +206,7 @@ class _Builder:
         self.layout: dict[str, NodeLayout] = {}
         self.out_port = {}      # spiking source node -> its Lava OutPort
         self.shape: dict[str, tuple[int, ...]] = {}  # IR output shape of every node
+        self.resets: dict[str, list[AbstractProcess]] = {}
 
     def build(self) -> LavaGraph:
         order = self.net.topological_order()
@@ -217,7 +227,7 @@ class _Builder:
         readout = self.processes[self.net.output_name][0]
         return LavaGraph(net=self.net, source=source, readout=readout,
                          processes=self.processes, layout=self.layout,
-                         steps=self.steps, order=order)
+                         steps=self.steps, order=order, resets=self.resets)
 
     # --- helpers ---------------------------------------------------------------------
     def _pred(self, name: str) -> str:
@@ -366,6 +376,12 @@ class _Builder:
             port.connect(lif.a_in)
         self.processes[name] = [lif]
         self.out_port[name] = lif.s_out
+        if int(node.reset_interval):
+            self.resets[name] = []
+            for var in (lif.u, lif.v):
+                reset = Reset(interval=int(node.reset_interval), offset=int(node.reset_offset))
+                reset.connect_var(var)
+                self.resets[name].append(reset)
 
     def _own(self, name: str, node) -> None:
         """A node type with a Process of our own (:data:`eevact.deploy.processes.OWN_PROCESSES`):

@@ -13,7 +13,9 @@ rejected: its ``get_data()`` moves one scalar per message (``Runtime.get_var``),
   computed from the previous step's input). A Dense split over a Concat records the sum
   of its parts' ``a_out``, wrapped to int32 as the receiving port adds them.
 * ``LIF``: ``u``, ``v`` (Vars, after the step, so ``v`` is after the reset) and
-  ``s`` = ``s_out``.
+  ``s`` = ``s_out``. A LIF with a periodic reset (``LavaGraph.resets``): ``u``, ``v`` read
+  in the pre-management phase (:mod:`eevact.deploy.prewire`), before Lava's ``Reset``
+  writes 0 in the post-management one (in that phase the two would race).
 * ``LIReadout``: ``v``, ``S`` (Vars) and ``early``, ``mean`` = its two OutPorts.
 
 The I/O channels carry float64; every recorded value is an integer far below 2**53, so
@@ -70,6 +72,7 @@ from lava.proc.io.injector import Injector
 
 from eevact.deploy.graph import LavaGraph, build_lava_graph
 from eevact.deploy.injector import PyIntInjectorModel
+from eevact.deploy.prewire.process import PreMgmtWire
 from eevact.errors import InputError
 from eevact.quantize.ir import IntNetwork, LIReadout
 from eevact.sim.reference import trace_vars, wrap_int32
@@ -406,12 +409,14 @@ def _targets(graph: LavaGraph, name: str) -> dict[str, list]:
 class Probe:
     """One recorded Lava Var or OutPort: a ``VarWire`` or an ``Extractor`` and the arrays
     it has delivered so far (one per step). ``label`` names it in errors (default: the
-    target's process and name)."""
+    target's process and name). ``before_post_mgmt``: a Var is read in the pre-management
+    phase (:class:`~eevact.deploy.prewire.process.PreMgmtWire`), before any post-management
+    write (Lava's ``io.reset.Reset``)."""
 
-    def __init__(self, target, label: str | None = None):
+    def __init__(self, target, label: str | None = None, before_post_mgmt: bool = False):
         self.label = label or f"{getattr(target.process, 'name', '?')}.{target.name}"
         if isinstance(target, Var):
-            self.io = VarWire(buffer_size=CHANNEL_BUFFER)
+            self.io = (PreMgmtWire if before_post_mgmt else VarWire)(buffer_size=CHANNEL_BUFFER)
             self.io.connect_var(target)
         else:
             self.io = Extractor(shape=tuple(target.shape), buffer_size=CHANNEL_BUFFER)
@@ -454,7 +459,8 @@ def _attach_probes(graph: LavaGraph, record: bool,
         for var, targets in _targets(graph, name).items():
             parts = probes.setdefault((name, var), [])
             for k, target in enumerate(targets):
-                parts.append(Probe(target, f"{name}.{var}" + (f"[{k}]" if len(targets) > 1 else "")))
+                parts.append(Probe(target, f"{name}.{var}" + (f"[{k}]" if len(targets) > 1 else ""),
+                                   before_post_mgmt=name in graph.resets))
 
 
 def _to_trace(graph: LavaGraph, probes) -> dict[str, dict[str, torch.Tensor]]:

@@ -107,6 +107,46 @@ def test_network_is_active(runs):
     assert min(activity["readout"]["triggers"].values()) > 0
 
 
+def test_periodic_resets_are_bit_exact_on_lava_with_lavas_reset_process():
+    """LIFs with a periodic reset (``reset_interval``, ``reset_offset``) of different
+    phases, a partial current decay (``du`` 2000: ``u`` carries), a start-up ``v_init`` and
+    a 16-bit NarrowLIF: eevact's Lava graph (two ``lava.proc.io.reset.Reset`` processes per
+    such LIF) equals the reference in every value at every step; every reset once the
+    layer's input has arrived lands on a non-zero state, and the resets change the run (the
+    network without them differs)."""
+    from eevact.quantize.ir import resets_after
+
+    net = two_stream_net()
+    schedules = {"lif0": (5, 1), "lif_v1": (4, 3), "lif_d2": (6, 0), "lif_f": (7, 2)}
+    for name, (interval, offset) in schedules.items():
+        net.nodes[name].reset_interval, net.nodes[name].reset_offset = interval, offset
+    net.nodes["lif0"].v_init = np.array([300, -200, 0, 500])
+    net.nodes["lif_f"].state_bits = 16
+    frames = event_frames()
+    graph = build_lava_graph(net, frames)
+    assert sorted(graph.resets) == sorted(schedules)
+    assert all(len(r) == 2 for r in graph.resets.values())
+    ref = run_reference(net, torch.from_numpy(frames)[:, None], record=True)
+    lava = run_lava(net, frames)
+    result = compare_traces(ref.trace, lava.trace, net.topological_order())
+    assert result["mismatches"] == 0, result["first_divergence"]
+    for name in schedules:
+        node = net.nodes[name]
+        trace = lava.trace[name]
+        assert int(trace["s"].sum()) > 0, name
+        reset_steps = np.flatnonzero(resets_after(node, 0, STEPS))
+        live = reset_steps[reset_steps >= net.latency()[name]]   # its input has arrived
+        assert len(live) >= 3, (name, reset_steps)
+        for t in live:
+            assert int(trace["v"][t].abs().sum() + trace["u"][t].abs().sum()) > 0, (name, t)
+    free = two_stream_net()
+    free.nodes["lif0"].v_init = np.array([300, -200, 0, 500])
+    free.nodes["lif_f"].state_bits = 16
+    free_trace = run_reference(free, torch.from_numpy(frames)[:, None], record=True).trace
+    for name in schedules:
+        assert not torch.equal(free_trace[name]["v"], ref.trace[name]["v"]), name
+
+
 def test_the_concat_dense_is_split_per_stream_and_layouts_round_trip():
     net = two_stream_net()
     graph = build_lava_graph(net, event_frames(steps=2))

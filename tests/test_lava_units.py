@@ -214,7 +214,8 @@ def test_our_process_models_check_their_vars_against_the_ir_ranges():
 
 def test_our_process_models_are_tagged_fixed_pt_only():
     """Every ProcessModel of ours is selected by ``Loihi2SimCfg(select_tag="fixed_pt")`` and
-    none claims ``bit_accurate_loihi``: no chip has checked them, and the NarrowLIF's widths
+    none claims ``bit_accurate_loihi`` (the pre-management VarWire of ``prewire`` included):
+    no chip has checked them, and the NarrowLIF's widths
     below 24 bits are no Loihi 2 setting (Lava's @tag adds to the tags a model inherits, so
     the NarrowLIF, a PyLifModelBitAcc, is the one at risk)."""
     import importlib
@@ -223,9 +224,9 @@ def test_our_process_models_are_tagged_fixed_pt_only():
     from lava.magma.core.model.py.model import AbstractPyProcessModel
 
     found = {}
-    for unit in ("adlif", "egru", "egu", "narrow_lif", "readout"):
+    for unit in ("adlif", "egru", "egu", "narrow_lif", "prewire", "readout"):
         module = importlib.import_module(f"eevact.deploy.{unit}.models")
         for name, cls in inspect.getmembers(module, inspect.isclass):
             if issubclass(cls, AbstractPyProcessModel) and cls.__module__ == module.__name__:
                 found[name] = cls.tags
-    assert len(found) == 5 and all(tags == ["fixed_pt"] for tags in found.values()), found
+    assert len(found) == 6 and all(tags == ["fixed_pt"] for tags in found.values()), found
