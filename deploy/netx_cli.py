@@ -42,6 +42,15 @@ def register(subparsers) -> None:
     parser.add_argument("--dt-us", type=int, default=None, metavar="US",
                         help="bin time without --data (default: the file's simulation/Ts in ms, "
                              "else 1000)")
+    parser.add_argument("--reset-interval", type=int, default=None, metavar="N",
+                        help="netx's periodic reset, hdf5.Network(reset_interval=N): every netx "
+                             "neuron layer's u and v are zeroed every N steps (one sample per N "
+                             "steps, as lava-dl's tests feed them); the file holds no reset. "
+                             "Default: none")
+    parser.add_argument("--reset-offset", type=int, default=None, metavar="K",
+                        help="with --reset-interval, hdf5.Network(reset_offset=K): the phase, "
+                             "layer k reset at netx's offset K + k (default 0; lava-dl's "
+                             "test_tinynet schedule is 0)")
     parser.set_defaults(func=import_netx)
 
 
@@ -67,6 +76,10 @@ def import_netx(args: argparse.Namespace) -> int:
         raise InputError(f"--max-count must be at least 1, got {args.max_count}")
     if args.dt_us is not None and args.dt_us < 1:
         raise InputError(f"--dt-us must be at least 1, got {args.dt_us}")
+    if args.reset_interval is not None and args.reset_interval < 1:
+        raise InputError(f"--reset-interval must be at least 1, got {args.reset_interval}")
+    if args.reset_offset is not None and args.reset_interval is None:
+        raise InputError("--reset-offset needs --reset-interval")
     kwargs = {"max_count": args.max_count or 1, "dt_us": args.dt_us}
     encoding = None
     if args.data is not None:
@@ -75,13 +88,15 @@ def import_netx(args: argparse.Namespace) -> int:
         encoding, names = _dataset_encoding(args.data)
         kwargs = {"max_count": encoding.max_count, "dt_us": encoding.bin_us,
                   "class_names": names, "encoding": encoding.to_dict()}
-    net = read_netx(args.net, **kwargs)
+    net = read_netx(args.net, **kwargs, reset_interval=args.reset_interval,
+                    reset_offset=args.reset_offset or 0)
     if encoding is not None and tuple(net.nodes[net.input_name].shape) != tuple(encoding.frame_shape):
         raise InputError(f"{args.net}: the input layer takes {tuple(net.nodes[net.input_name].shape)}, "
                          f"but {args.data} gives frames {tuple(encoding.frame_shape)}")
     argv = ["import-netx", str(args.net), "--out", str(args.out)]
     for flag, value in (("--data", args.data), ("--max-count", args.max_count),
-                        ("--dt-us", args.dt_us)):
+                        ("--dt-us", args.dt_us), ("--reset-interval", args.reset_interval),
+                        ("--reset-offset", args.reset_offset)):
         if value is not None:
             argv += [flag, str(value)]
     net.metadata["provenance"] = {
@@ -94,6 +109,12 @@ def import_netx(args: argparse.Namespace) -> int:
           f"({len(net.class_names)} outputs), input {tuple(net.nodes[net.input_name].shape)} "
           f"max count {net.nodes[net.input_name].max_count}, dt {net.dt_us} us, "
           f"{net.parameter_count():,} integer parameters")
+    reset = net.metadata["netx"].get("reset")
+    if reset:
+        print(f"periodic reset every {reset['interval']} steps (netx reset_offset "
+              f"{reset['offset']}): " + ", ".join(
+                  f"{n} after steps t mod {reset['interval']} = {net.nodes[n].reset_offset}"
+                  for n in layers))
     print(f"wrote {args.out}")
     return 0
 
@@ -124,7 +145,7 @@ def part_path(out, name: str | None):
 def export_netx(args: argparse.Namespace) -> int:
     from eevact.deploy.artifact import read_artifact, write_artifact
     from eevact.deploy.graph import message_bits
-    from eevact.deploy.netx_export import netx_parts, netx_semantics, write_netx
+    from eevact.deploy.netx_export import netx_parts, netx_reset, netx_semantics, write_netx
     from eevact.errors import InputError
     from eevact.paths import check_output_file
 
@@ -144,8 +165,10 @@ def export_netx(args: argparse.Namespace) -> int:
     bits = 0 if int(inp.max_count) <= 1 else message_bits(inp.max_count)
     for part, path in zip(parts, paths):
         write_netx(netx_net, part, path)
+        reset = netx_reset(netx_net, part)
+        extra = "" if reset is None else f", reset_interval={reset[0]}, reset_offset={reset[1]}"
         print(f"wrote {path}: {len(part.neurons)} neuron layers ({', '.join(part.neurons)}); "
-              f"load with netx.hdf5.Network({str(path)!r}, input_message_bits={bits})")
+              f"load with netx.hdf5.Network({str(path)!r}, input_message_bits={bits}{extra})")
     for cost in costs:
         changes = ([f"bias changed by up to {cost.bias_error} state units per step"]
                    if cost.bias_error else []) + \

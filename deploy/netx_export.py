@@ -21,7 +21,12 @@ be measured with ``eevact evaluate`` on the result):
 * **no initial state**: netx starts every ``v`` at 0, so the quantizer's start-up
   cancellation (``LIF.v_init``) is dropped;
 * the input's graded counts need ``input_message_bits`` passed to ``hdf5.Network`` by hand
-  (the file has no field for it): the bits of ``max_count``, printed on export.
+  (the file has no field for it): the bits of ``max_count``, printed on export;
+* so does a periodic reset (``LIF.reset_interval``): netx's ``hdf5.Network(reset_interval=I,
+  reset_offset=R)`` gives block ``k`` the IR offset ``(R + k − 1) mod I``
+  (:func:`eevact.deploy.netx_import.netx_reset_offset`), so a part whose LIFs share one
+  ``I`` and follow that pattern keeps its reset and :func:`netx_reset` gives ``(I, R)`` to
+  pass (printed on export); any other schedule is dropped, with a note.
 
 Layout written (what ``hdf5.Network`` and ``NetDict`` read): ``/layer/<i>/type`` (bytes),
 ``shape`` ``(C, H, W)`` or ``(N,)``; conv ``weight`` ``(out, in, kh, kw)`` float32 as a
@@ -169,11 +174,42 @@ def netx_bias(node: LIF) -> tuple[np.ndarray, int]:
     return new, int(error.max()) if error.size else 0
 
 
+def netx_reset(net: IntNetwork, part: NetxPart) -> tuple[int, int] | None:
+    """``(reset_interval, reset_offset)`` of ``hdf5.Network`` that gives every block of
+    ``part`` its LIF's periodic reset, None when none of them has one; ValueError when the
+    schedules are not netx's (different intervals, some layers without, or offsets off the
+    ``(R + k − 1) mod I`` pattern)."""
+    schedules = [(int(net.nodes[n].reset_interval), int(net.nodes[n].reset_offset))
+                 for n in part.neurons]
+    intervals = {i for i, _ in schedules}
+    if intervals == {0}:
+        return None
+    if len(intervals) != 1:
+        raise ValueError(f"reset intervals {sorted(intervals)} differ between the layers")
+    (interval,) = intervals
+    phases = {(k_off - k + 1) % interval for k, (_, k_off) in enumerate(schedules)}
+    if len(phases) != 1:
+        raise ValueError("reset offsets do not advance by one per layer, as netx's do")
+    return interval, phases.pop()
+
+
 def netx_semantics(net: IntNetwork, parts: list[NetxPart]) -> tuple[IntNetwork, list[LayerCost]]:
     """A copy of ``net`` in which every LIF on a netx part computes what netx gives Lava
-    (bias at exponent 6, ``v_init`` 0), and the cost per LIF."""
+    (bias at exponent 6, ``v_init`` 0, a periodic reset only as :func:`netx_reset` finds
+    one), and the cost per LIF."""
     out = copy.deepcopy(net)
     costs = []
+    for part in parts:
+        try:
+            netx_reset(net, part)
+        except ValueError as exc:
+            for name in part.neurons:
+                node = out.nodes[name]
+                if int(node.reset_interval):
+                    costs.append(LayerCost(node=name, notes=[
+                        f"periodic reset (interval {node.reset_interval}, offset "
+                        f"{node.reset_offset}) dropped: {exc}"]))
+                node.reset_interval = node.reset_offset = 0
     lifs = [n for p in parts for n in p.nodes if isinstance(net.nodes[n], LIF)]
     input_neurons = {p.nodes[1] for p in parts if p.neurons and p.neurons[0] == p.nodes[1]}
     for name in dict.fromkeys(lifs):

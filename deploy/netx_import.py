@@ -24,8 +24,16 @@ compute, reproducing what ``hdf5.Network`` does with each field:
   first synapse (netx's ``net.inp``; graded messages when ``max_count > 1``, netx's
   ``input_message_bits``); with one, the counts are the input neurons' ``a_in`` (as
   lava-dl's PilotNet test feeds ``net.in_layer.neuron.a_in``), with no synapse and so no
-  delay before them. netx's alternative of driving the input neurons through their bias
-  is not what eevact's Input does.
+  delay before them. netx's alternative, driving the input neurons through their bias (one
+  ``bias_mant`` per neuron and sample, as lava-dl's ``test_tinynet`` feeds
+  ``gts/tinynet/input_bias.npy``), is :func:`with_input_bias`: a copy of the network whose
+  input layer of neurons has that bias, run on zero counts;
+* netx's periodic reset (``hdf5.Network(reset_interval=I, reset_offset=R)``, arguments of
+  netx, not fields of the file): ``reset_interval``/``reset_offset`` of :func:`read_netx`
+  give the ``k``-th netx neuron layer (0: the input layer of neurons, when there is one)
+  the IR's ``reset_interval = I``, ``reset_offset = (R + k − 1) mod I``
+  (:func:`netx_reset_offset`, :func:`eevact.quantize.ir.resets_after`); the decoder has
+  none.
 
 The IR needs a readout, netx has none, so the import appends a *decoder* (eevact's own,
 after the netx layers, outside the comparison with netx): the last layer's spikes pass an
@@ -56,8 +64,9 @@ import h5py
 import numpy as np
 
 from eevact.errors import InputError
-from eevact.quantize.ir import (BIAS_MANT_BITS, DECAY_BITS, VTH_BITS, WEIGHT_BITS, Conv, Dense,
-                                Flatten, Input, IntNetwork, LIF, LIReadout, signed, unsigned)
+from eevact.quantize.ir import (BIAS_MANT_BITS, DECAY_BITS, RESET_INTERVAL_MAX, VTH_BITS,
+                                WEIGHT_BITS, Conv, Dense, Flatten, Input, IntNetwork, LIF,
+                                LIReadout, signed, unsigned)
 
 #: netx's neuron bias exponent (``hdf5.Network.get_neuron_params``: ``'bias_exp': 6``).
 NETX_BIAS_EXP = 6
@@ -275,8 +284,22 @@ class _Reader:
                                       early_on=0, mean_on=0), synapse)
 
 
+def netx_reset_offset(reset_offset: int, block: int, interval: int) -> int:
+    """The IR's ``reset_offset`` (:func:`eevact.quantize.ir.resets_after`) of the
+    ``block``-th netx block (0: the input layer of neurons, when there is one) of
+    ``hdf5.Network(reset_interval=interval, reset_offset=reset_offset)``:
+    ``(reset_offset + block − 1) mod interval``. netx's ``LIFReset`` zeroes block ``k``
+    before the update of Lava step ``t`` where ``t mod I = (R + 1 + k) mod I`` (its
+    ``_create``: ``reset_offset + 1``, "time starts from 1 in hardware", then ``+ 1`` per
+    block), which is after the update of reference step ``t − 2``. lava-dl's
+    ``test_tinynet`` connects ``io.reset.Reset(interval=17, offset=k − 1)`` to block ``k``:
+    ``reset_offset = 0``."""
+    return (int(reset_offset) + int(block) - 1) % int(interval)
+
+
 def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[str] | None = None,
-              encoding: dict | None = None, dt_us: int | None = None) -> IntNetwork:
+              encoding: dict | None = None, dt_us: int | None = None,
+              reset_interval: int | None = None, reset_offset: int = 0) -> IntNetwork:
     """The netx network at ``path`` as an :class:`IntNetwork` (see the module docstring).
 
     ``max_count``: the largest input count per step and pixel (1: binary spikes, netx's
@@ -284,10 +307,17 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
     ``class_names``: one per output neuron (default ``"0"``, ``"1"``, ...). ``encoding``:
     how recordings become the input frames (a dataset's, for ``evaluate``/``simulate``).
     ``dt_us``: the bin time (default: the file's ``simulation/Ts`` in ms, else 1 ms).
-    ``metadata["netx"]`` records the source and which IR node is which netx layer."""
+    ``reset_interval``, ``reset_offset``: netx's periodic reset, as
+    ``hdf5.Network(reset_interval=…, reset_offset=…)`` takes them (None: no reset, netx's
+    default); the file holds neither. ``metadata["netx"]`` records the source, which IR
+    node is which netx layer and the reset (``{"interval", "offset"}`` or absent)."""
     path = Path(path)
     if int(max_count) < 1:
         raise InputError(f"max_count must be at least 1, got {max_count}")
+    if reset_interval is not None and not 1 <= int(reset_interval) <= RESET_INTERVAL_MAX:
+        raise InputError(f"reset_interval must be in [1, {RESET_INTERVAL_MAX}], got {reset_interval}")
+    if reset_interval is None and int(reset_offset) != 0:
+        raise InputError("a reset offset needs a reset interval")
     try:
         f = h5py.File(path, "r")
     except FileNotFoundError:
@@ -337,12 +367,64 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
     names = [str(c) for c in (class_names or range(n))]
     if len(names) != n:
         raise InputError(f"{len(names)} class names for the network's {n} output neurons")
+    meta = {"source": path.name, "layer_types": layer_types, "layers": netx_layers,
+            "decoder": "decoder"}
+    if reset_interval is not None:
+        meta["reset"] = {"interval": int(reset_interval), "offset": int(reset_offset)}
+        for k, name in enumerate(netx_layers):
+            node = reader.nodes[name]
+            node.reset_interval = int(reset_interval)
+            node.reset_offset = netx_reset_offset(reset_offset, k, reset_interval)
     net = IntNetwork(nodes=reader.nodes, edges=reader.edges, dt_us=int(dt_us), class_names=names,
-                     encoding=dict(encoding or {}),
-                     metadata={"netx": {"source": path.name, "layer_types": layer_types,
-                                        "layers": netx_layers, "decoder": "decoder"}})
+                     encoding=dict(encoding or {}), metadata={"netx": meta})
     try:
         net.validate()
     except ValueError as exc:
         raise InputError(f"{path}: {exc}") from None
     return net
+
+
+def input_neurons(net: IntNetwork) -> str:
+    """The name of ``net``'s input layer of neurons: the ``LIF`` that reads the ``Input``
+    directly (a netx input layer with a ``neuron`` group); InputError when it has none."""
+    found = [n for n in net.successors(net.input_name) if isinstance(net.nodes[n], LIF)]
+    if len(found) != 1 or len(net.successors(net.input_name)) != 1:
+        raise InputError("the network has no input layer of neurons (a LIF reading the input "
+                         "directly, as a netx input layer with a neuron): nothing for an input "
+                         "bias to drive")
+    return found[0]
+
+
+def with_input_bias(net: IntNetwork, bias_mant) -> IntNetwork:
+    """A copy of ``net`` whose input layer of neurons (:func:`input_neurons`) is driven by
+    its bias, as netx's tests feed a sample (lava-dl's ``test_tinynet`` sets
+    ``net.in_layer.neuron.bias_mant.init`` to ``gts/tinynet/input_bias.npy``).
+
+    ``bias_mant``: the layer's new bias mantissas in the IR's layout, ``(C, H, W)`` (netx's
+    arrays are Lava's ``(W, H, C)``: ``.transpose(2, 1, 0)``), ``(C,)`` or a scalar;
+    integer-valued (a float array of integers, as lava-dl ships them, is taken exactly),
+    13-bit signed. The layer's ``bias_exp`` is kept (6 in a netx import), so each step adds
+    ``bias_mant << bias_exp`` to its ``v`` (``LIF``: ``v = clip(decay(v) + u + (bias_mant <<
+    bias_exp))``); run the copy on zero counts (``np.zeros((T, B, *Input.shape))``), which
+    the neurons' ``a_in`` then adds as 0. Both interpreters run it unchanged: the reference
+    and eevact's Lava graph take a per-neuron ``bias_mant`` (the artifact stores it as the
+    layer's full shape)."""
+    import copy
+
+    name = input_neurons(net)
+    node = net.nodes[name]
+    values = np.asarray(bias_mant)
+    if values.dtype.kind not in "iuf" or (values.dtype.kind == "f" and not (
+            np.all(np.isfinite(values)) and np.all(values == np.rint(values)))):
+        raise InputError(f"input bias must hold integers, got dtype {values.dtype}"
+                         + (" with non-integer values" if values.dtype.kind == "f" else ""))
+    values = values.astype(np.int64)
+    shape = tuple(int(d) for d in node.shape)
+    if values.ndim and values.shape not in (shape, shape[:1]):
+        raise InputError(f"input bias has shape {values.shape}, expected the input layer's "
+                         f"{shape} (C, H, W), ({shape[0]},) or a scalar")
+    _check_range(f"input layer {name}", "bias", values, *signed(BIAS_MANT_BITS),
+                 "13-bit bias mantissa")
+    out = copy.deepcopy(net)
+    out.nodes[name].bias_mant = values
+    return out

@@ -9,6 +9,19 @@ node names of the import (``metadata["netx"]["layers"]``), so that the reference
 compares with them key for key. The counts enter where the import says they do: the input
 neurons' ``a_in`` when the input layer has neurons, else ``net.inp`` (the first synapse),
 with ``input_message_bits`` = the bits of ``max_count`` when it is above 1.
+
+Two more ways lava-dl's own tests run a network, so that they can be reproduced as they are
+(``tests/lava/lib/dl/netx/test_hdf5.py::test_tinynet``): a sample fed as the input neurons'
+bias (``input_bias``: set as ``net.in_layer.neuron.bias_mant.init``, no source connected),
+and netx's periodic reset (``reset_interval``, ``reset_offset``, ``hdf5.Network``'s own
+arguments), either as Lava's ``io.reset.Reset`` processes connected to every block's ``u``
+and ``v`` (``resets="processes"``: block ``k`` gets ``Reset(interval, offset=reset_offset +
+k − 1)``, which for ``reset_offset = 0`` is test_tinynet's ``offset=i − 1``) or as netx's
+``LIFReset`` neurons (``resets="network"``: ``hdf5.Network(reset_interval=…,
+reset_offset=…)``). The two zero the same states at the same steps; with the Reset
+processes ``u`` and ``v`` are read in the pre-management phase (before the Reset writes in
+the post-management one; :mod:`eevact.deploy.prewire`), so every recorded value is the
+step's own, as ``LIFReset`` (which zeroes at the start of a step) records it anyway.
 """
 from __future__ import annotations
 
@@ -58,43 +71,81 @@ def _to_ir_layout(values: np.ndarray, ir_shape: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(values.reshape((T, 1) + tuple(ir_shape)))
 
 
-def run_netx(path: str | os.PathLike, net: IntNetwork, frames, layers: list[str] | None = None
-             ) -> NetxRun:
+#: How :func:`run_netx` applies netx's periodic reset (module docstring).
+RESET_MODES = ("processes", "network")
+
+
+def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list[str] | None = None,
+             *, steps: int | None = None, input_bias=None, reset_interval: int | None = None,
+             reset_offset: int = 0, resets: str = "processes") -> NetxRun:
     """Runs the netx file ``path`` on one recording ``frames (T, C, H, W)`` of non-negative
     integer counts, clipped to ``net``'s input ``max_count``. ``net`` is the IR the file
     stands for; ``layers`` names its nodes that netx's blocks are, in order (default: the
     import's ``metadata["netx"]["layers"]``; for a file :mod:`eevact.deploy.netx_export`
-    wrote, the part's ``neurons``)."""
+    wrote, the part's ``neurons``).
+
+    ``input_bias``: the input neurons' ``bias_mant`` in the IR's ``(C, H, W)`` layout (as
+    :func:`eevact.deploy.netx_import.with_input_bias` takes it), set as lava-dl's tests set
+    it; then ``frames`` may be None (no source: ``steps`` steps are run). ``reset_interval``
+    (None: no reset), ``reset_offset``, ``resets``: netx's periodic reset (module
+    docstring)."""
     t0 = time.perf_counter()
     from lava.lib.dl import netx
     from lava.magma.core.run_conditions import RunSteps
+    from lava.proc.io.reset import Reset
     from lava.proc.io.source import RingBuffer
 
     if layers is None:
         if "netx" not in net.metadata:
             raise InputError("name the layers: the network was not imported from netx")
         layers = list(net.metadata["netx"]["layers"])
+    if resets not in RESET_MODES:
+        raise InputError(f"unknown reset mode {resets!r} ({', '.join(RESET_MODES)})")
     inp: Input = net.nodes[net.input_name]
-    frames = np.minimum(np.asarray(frames, dtype=np.int64), int(inp.max_count))
-    if frames.ndim != 4 or tuple(frames.shape[1:]) != tuple(inp.shape):
-        raise InputError(f"frames have shape {frames.shape}, expected (T, {inp.shape})")
-    steps = frames.shape[0]
+    if frames is None:
+        if input_bias is None or steps is None or int(steps) < 1:
+            raise InputError("without frames, give the input bias and the steps to run")
+        steps = int(steps)
+    else:
+        frames = np.minimum(np.asarray(frames, dtype=np.int64), int(inp.max_count))
+        if frames.ndim != 4 or tuple(frames.shape[1:]) != tuple(inp.shape):
+            raise InputError(f"frames have shape {frames.shape}, expected (T, {inp.shape})")
+        steps = frames.shape[0]
     bits = 0 if int(inp.max_count) <= 1 else int(inp.max_count).bit_length()
     shapes = net.output_shapes()
     with lava_root_handlers_removed():
-        network = netx.hdf5.Network(net_config=str(path), input_message_bits=bits)
+        reset_args = ({} if reset_interval is None or resets == "processes" else
+                      {"reset_interval": int(reset_interval), "reset_offset": int(reset_offset)})
+        network = netx.hdf5.Network(net_config=str(path), input_message_bits=bits, **reset_args)
         blocks = list(network.layers)
         # an input layer of neurons gets the counts as its a_in (its own inp goes nowhere)
         input_neurons = isinstance(blocks[0], netx.blocks.process.Input)
-        target = network.in_layer.neuron.a_in if input_neurons else network.inp
-        source = RingBuffer(data=_to_netx_layout(frames, tuple(target.shape)).astype(np.int32))
-        source.s_out.connect(target)
+        if input_bias is not None:
+            if not input_neurons:
+                raise InputError(f"{path}: no input layer of neurons for an input bias")
+            bias = np.asarray(input_bias, dtype=np.int64)
+            if bias.ndim == 1 and len(inp.shape) == 3:  # one per channel
+                bias = bias.reshape(-1, 1, 1)
+            bias = np.broadcast_to(bias, tuple(inp.shape))[None]
+            network.in_layer.neuron.bias_mant.init = _to_netx_layout(
+                bias, tuple(network.in_layer.neuron.a_in.shape))[..., 0]
+        if frames is not None:
+            target = network.in_layer.neuron.a_in if input_neurons else network.inp
+            source = RingBuffer(data=_to_netx_layout(frames, tuple(target.shape)).astype(np.int32))
+            source.s_out.connect(target)
+        reset_processes = []
+        if reset_interval is not None and resets == "processes":
+            for k, block in enumerate(blocks):  # lava-dl's test_tinynet, for reset_offset 0
+                for var in (block.neuron.u, block.neuron.v):
+                    reset = Reset(interval=int(reset_interval), offset=int(reset_offset) + k - 1)
+                    reset.connect_var(var)
+                    reset_processes.append(reset)
         probes: dict[tuple[str, str], list[Probe]] = {}
         with supervised(network, probes) as (signals, finished):
             for name, block in zip(layers, blocks):
                 for var, port in (("u", block.neuron.u), ("v", block.neuron.v),
                                   ("s", block.neuron.s_out)):
-                    probes[(name, var)] = [Probe(port)]
+                    probes[(name, var)] = [Probe(port, before_post_mgmt=bool(reset_processes))]
             network.create_runtime(run_cfg=simulator_cfg())
             t_run = time.perf_counter()
             network.run(condition=RunSteps(num_steps=steps, blocking=False))
