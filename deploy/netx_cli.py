@@ -51,6 +51,11 @@ def register(subparsers) -> None:
                         help="with --reset-interval, hdf5.Network(reset_offset=K): the phase, "
                              "layer k reset at netx's offset K + k (default 0; lava-dl's "
                              "test_tinynet schedule is 0)")
+    parser.add_argument("--reset-timing", choices=("lava", "loihi2"), default=None,
+                        help="with --reset-interval, whose schedule netx's arguments give: lava "
+                             "(default: Lava's CPU simulator, every N steps) or loihi2 (the chip: "
+                             "every N + 1 steps, measured on lava-dl's chip traces, "
+                             "docs/results/chip-traces)")
     parser.set_defaults(func=import_netx)
 
 
@@ -80,6 +85,8 @@ def import_netx(args: argparse.Namespace) -> int:
         raise InputError(f"--reset-interval must be at least 1, got {args.reset_interval}")
     if args.reset_offset is not None and args.reset_interval is None:
         raise InputError("--reset-offset needs --reset-interval")
+    if args.reset_timing is not None and args.reset_interval is None:
+        raise InputError("--reset-timing needs --reset-interval")
     kwargs = {"max_count": args.max_count or 1, "dt_us": args.dt_us}
     encoding = None
     if args.data is not None:
@@ -89,14 +96,14 @@ def import_netx(args: argparse.Namespace) -> int:
         kwargs = {"max_count": encoding.max_count, "dt_us": encoding.bin_us,
                   "class_names": names, "encoding": encoding.to_dict()}
     net = read_netx(args.net, **kwargs, reset_interval=args.reset_interval,
-                    reset_offset=args.reset_offset or 0)
+                    reset_offset=args.reset_offset or 0, reset_timing=args.reset_timing or "lava")
     if encoding is not None and tuple(net.nodes[net.input_name].shape) != tuple(encoding.frame_shape):
         raise InputError(f"{args.net}: the input layer takes {tuple(net.nodes[net.input_name].shape)}, "
                          f"but {args.data} gives frames {tuple(encoding.frame_shape)}")
     argv = ["import-netx", str(args.net), "--out", str(args.out)]
     for flag, value in (("--data", args.data), ("--max-count", args.max_count),
                         ("--dt-us", args.dt_us), ("--reset-interval", args.reset_interval),
-                        ("--reset-offset", args.reset_offset)):
+                        ("--reset-offset", args.reset_offset), ("--reset-timing", args.reset_timing)):
         if value is not None:
             argv += [flag, str(value)]
     net.metadata["provenance"] = {
@@ -111,9 +118,9 @@ def import_netx(args: argparse.Namespace) -> int:
           f"{net.parameter_count():,} integer parameters")
     reset = net.metadata["netx"].get("reset")
     if reset:
-        print(f"periodic reset every {reset['interval']} steps (netx reset_offset "
-              f"{reset['offset']}): " + ", ".join(
-                  f"{n} after steps t mod {reset['interval']} = {net.nodes[n].reset_offset}"
+        print(f"periodic reset every {reset['period']} steps ({reset['timing']} timing of netx "
+              f"reset_interval {reset['interval']}, reset_offset {reset['offset']}): " + ", ".join(
+                  f"{n} after steps t mod {reset['period']} = {net.nodes[n].reset_offset}"
                   for n in layers))
     print(f"wrote {args.out}")
     return 0

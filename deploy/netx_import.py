@@ -33,7 +33,11 @@ compute, reproducing what ``hdf5.Network`` does with each field:
   give the ``k``-th netx neuron layer (0: the input layer of neurons, when there is one)
   the IR's ``reset_interval = I``, ``reset_offset = (R + k − 1) mod I``
   (:func:`netx_reset_offset`, :func:`eevact.quantize.ir.resets_after`); the decoder has
-  none.
+  none. That is netx's schedule on Lava's CPU simulator; on a Loihi 2 chip
+  (``reset_timing="loihi2"``, :data:`RESET_TIMINGS`) the same arguments give the period
+  ``I + 1``: measured on lava-dl's chip traces of PilotNet LIF
+  (``docs/results/chip-traces``: ``reset_interval=16``; layer ``k`` starts from zero at
+  steps ``k`` and ``k + 17``, where Lava's model restarts at ``k + 16``);
 
 The IR needs a readout, netx has none, so the import appends a *decoder* (eevact's own,
 after the netx layers, outside the comparison with netx): the last layer's spikes pass an
@@ -297,9 +301,20 @@ def netx_reset_offset(reset_offset: int, block: int, interval: int) -> int:
     return (int(reset_offset) + int(block) - 1) % int(interval)
 
 
+#: How ``hdf5.Network(reset_interval=I)`` resets, per platform: the IR period for ``I``.
+#: ``lava``: Lava's CPU simulator (netx's ``LIFReset`` as Lava's model runs it, and lava-dl's
+#: ``io.reset.Reset(interval=I)``: every ``I`` steps). ``loihi2``: the chip, every ``I + 1``
+#: steps, read off lava-dl's chip traces of PilotNet LIF (two resets per layer in 24 steps,
+#: ``docs/results/chip-traces``; a third is not recorded, so ``k + 17``, ``k + 34``, … is the
+#: simplest schedule that fits, also the one lava-dl's CPU twin of its chip tinynet test
+#: uses: ``Reset(interval=17)`` where the chip test passes 16).
+RESET_TIMINGS = {"lava": lambda interval: interval, "loihi2": lambda interval: interval + 1}
+
+
 def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[str] | None = None,
               encoding: dict | None = None, dt_us: int | None = None,
-              reset_interval: int | None = None, reset_offset: int = 0) -> IntNetwork:
+              reset_interval: int | None = None, reset_offset: int = 0,
+              reset_timing: str = "lava") -> IntNetwork:
     """The netx network at ``path`` as an :class:`IntNetwork` (see the module docstring).
 
     ``max_count``: the largest input count per step and pixel (1: binary spikes, netx's
@@ -309,8 +324,10 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
     ``dt_us``: the bin time (default: the file's ``simulation/Ts`` in ms, else 1 ms).
     ``reset_interval``, ``reset_offset``: netx's periodic reset, as
     ``hdf5.Network(reset_interval=…, reset_offset=…)`` takes them (None: no reset, netx's
-    default); the file holds neither. ``metadata["netx"]`` records the source, which IR
-    node is which netx layer and the reset (``{"interval", "offset"}`` or absent)."""
+    default); the file holds neither. ``reset_timing``: whose schedule those arguments
+    give (:data:`RESET_TIMINGS`: ``lava``, the default, or ``loihi2``). ``metadata["netx"]``
+    records the source, which IR node is which netx layer and the reset (``{"interval",
+    "offset", "timing", "period"}`` or absent)."""
     path = Path(path)
     if int(max_count) < 1:
         raise InputError(f"max_count must be at least 1, got {max_count}")
@@ -318,6 +335,13 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
         raise InputError(f"reset_interval must be in [1, {RESET_INTERVAL_MAX}], got {reset_interval}")
     if reset_interval is None and int(reset_offset) != 0:
         raise InputError("a reset offset needs a reset interval")
+    if reset_timing not in RESET_TIMINGS:
+        raise InputError(f"reset timing must be one of {', '.join(RESET_TIMINGS)}, got {reset_timing!r}")
+    if reset_interval is not None:
+        period = RESET_TIMINGS[reset_timing](int(reset_interval))
+        if period > RESET_INTERVAL_MAX:
+            raise InputError(f"reset_interval {reset_interval} gives a {reset_timing} period "
+                             f"above {RESET_INTERVAL_MAX}")
     try:
         f = h5py.File(path, "r")
     except FileNotFoundError:
@@ -370,11 +394,12 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
     meta = {"source": path.name, "layer_types": layer_types, "layers": netx_layers,
             "decoder": "decoder"}
     if reset_interval is not None:
-        meta["reset"] = {"interval": int(reset_interval), "offset": int(reset_offset)}
+        meta["reset"] = {"interval": int(reset_interval), "offset": int(reset_offset),
+                         "timing": reset_timing, "period": period}
         for k, name in enumerate(netx_layers):
             node = reader.nodes[name]
-            node.reset_interval = int(reset_interval)
-            node.reset_offset = netx_reset_offset(reset_offset, k, reset_interval)
+            node.reset_interval = period
+            node.reset_offset = netx_reset_offset(reset_offset, k, period)
     net = IntNetwork(nodes=reader.nodes, edges=reader.edges, dt_us=int(dt_us), class_names=names,
                      encoding=dict(encoding or {}), metadata={"netx": meta})
     try:

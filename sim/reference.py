@@ -845,11 +845,39 @@ def _prepare_frames(frames, node: Input) -> torch.Tensor:
     return frames
 
 
+#: What each platform's probe reports as a LIF's ``v`` on a step the neuron spikes: Lava's
+#: CPU model (the default) records the state after the step, 0 after the spike's reset; a
+#: Loihi 2 chip's probe reports 128, while the next step still starts from 0 (measured on
+#: every one of the 275,436 spike steps of lava-dl's chip traces of PilotNet LIF, refDelay 1
+#: in every layer, so whether it scales with the refractory delay is not known:
+#: ``docs/results/chip-traces``). A probe's view only: no state changes.
+SPIKE_STEP_V = {"lava": None, "loihi2": 128}
+
+
+def probe_view(net: IntNetwork, trace: dict, probes: str = "lava") -> dict:
+    """``trace`` as ``probes``' platform reports it (:data:`SPIKE_STEP_V`): with
+    ``"loihi2"`` every ``LIF``'s ``v`` is 128 where its ``s`` fired (a new dict; the other
+    variables are the same tensors); with ``"lava"`` the trace itself."""
+    if probes not in SPIKE_STEP_V:
+        raise InputError(f"probes must be one of {', '.join(SPIKE_STEP_V)}, got {probes!r}")
+    value = SPIKE_STEP_V[probes]
+    if value is None:
+        return trace
+    out = dict(trace)
+    for name, node in net.nodes.items():
+        if isinstance(node, LIF) and name in trace:
+            variables = dict(trace[name])
+            variables["v"] = torch.where(variables["s"] != 0, torch.full_like(variables["v"], value),
+                                         variables["v"])
+            out[name] = variables
+    return out
+
+
 def run_reference(net: IntNetwork, frames, *, record: bool = False,
                   batch_size: int | None = None, progress: bool = False,
                   chunk_steps: int | None = None, count_synops: bool = True,
                   observe: Callable | None = None, device="cpu",
-                  engine: str | None = None) -> ReferenceResult:
+                  engine: str | None = None, probes: str = "lava") -> ReferenceResult:
     """Runs the integer network on event-count frames, bit-exact with the Lava graph.
 
     ``frames``: integer tensor or array ``(T, B, *Input.shape)`` of non-negative counts;
@@ -871,7 +899,13 @@ def run_reference(net: IntNetwork, frames, *, record: bool = False,
     holding a whole trace. ``device``, ``engine``: where and how it computes
     (:data:`ENGINES`; default the compiled engine on the CPU, the torch engine on any other
     device); results always come back on the CPU, the same integers either way.
+    ``probes``: how the recorded trace reads the states (:func:`probe_view`): ``"lava"``
+    (default: Lava's CPU model, bit-exact with eevact's Lava graph) or ``"loihi2"`` (what a
+    Loihi 2 chip's probes report; the dynamics are the same). The chip's reset timing is
+    the network's own (``import-netx --reset-timing loihi2``).
     """
+    if probes not in SPIKE_STEP_V:
+        raise InputError(f"probes must be one of {', '.join(SPIKE_STEP_V)}, got {probes!r}")
     program = _Program(net, device, engine)
     frames = _prepare_frames(frames, net.nodes[program.input])
     T, B = frames.shape[:2]
@@ -890,7 +924,10 @@ def run_reference(net: IntNetwork, frames, *, record: bool = False,
             parts.append(_run_batch(program, sub, record, steps, bar, count_synops,
                                     None if observe is None else
                                     (lambda *args, b0=b0: observe(b0, *args))))
-    return _concat_batches(parts)
+    result = _concat_batches(parts)
+    if record and probes != "lava":
+        result = dataclasses.replace(result, trace=probe_view(net, result.trace, probes))
+    return result
 
 
 def _run_batch(program: _Program, frames: torch.Tensor, record: bool, steps: int,

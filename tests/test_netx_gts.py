@@ -70,7 +70,8 @@ def test_import_netx_records_the_reset_in_the_artifact(tinynet, capsys):
     Lava step ``t`` with ``t mod 17 = (0 + 1 + k) mod 17``, i.e. after reference step
     ``(k − 1) mod 17``; lava-dl's test connects ``Reset(interval=17, offset=k − 1)``: the
     same. The artifact holds it per layer and in the metadata; the decoder has none."""
-    assert tinynet.metadata["netx"]["reset"] == {"interval": 17, "offset": 0}
+    assert tinynet.metadata["netx"]["reset"] == {"interval": 17, "offset": 0, "timing": "lava",
+                                                 "period": 17}
     assert "--reset-interval 17 --reset-offset 0" in tinynet.metadata["provenance"]["command"]
     schedule = {n: (tinynet.nodes[n].reset_interval, tinynet.nodes[n].reset_offset)
                 for n in ("layer0", "layer1", "layer2")}
@@ -232,3 +233,113 @@ def test_export_netx_of_an_import_with_a_reset_prints_the_netx_arguments(tinynet
     out = tmp_path / "again.net"
     assert main(["export-netx", str(artifact), "--out", str(out)]) == 0
     assert "reset_interval=17, reset_offset=0)" in capsys.readouterr().out
+
+
+# --- lava-dl's Loihi 2 chip traces of PilotNet LIF (test_hdf5_nx.py::test_pilotnet_lif) ----
+PILOT = NETX_TESTS / "gts" / "pilotnet_lif"
+#: the chip run's hdf5.Network(reset_interval=16) and its 24 recorded steps
+PILOT_INTERVAL, PILOT_STEPS = 16, 24
+#: chip trace file stem -> the IR node of that netx layer (layer6 is netx's flatten)
+PILOT_LAYERS = {"input": "layer0", "conv-0": "layer1", "conv-1": "layer2", "conv-2": "layer3",
+                "conv-3": "layer4", "conv-4": "layer5", "fc-0": "layer7", "fc-1": "layer8",
+                "fc-2": "layer9"}
+
+
+def _chip(stem: str) -> np.ndarray:
+    """A chip trace in the IR's layout, int64: conv and input files are Lava's ``(W, H, C,
+    T)`` → ``(T, C, H, W)``, dense ones ``(N, T)`` → ``(T, N)``; index ``t`` is the state
+    after step ``t`` (lava-dl compares ``u`` after 15 steps with ``[..., 14]``)."""
+    raw = np.load(PILOT / f"{stem}.npy")
+    return (raw.transpose(3, 2, 1, 0) if raw.ndim == 4 else raw.T).astype(np.int64)
+
+
+def _pilot(tmp_path, timing: str):
+    out = tmp_path / f"pilot-{timing}.h5"
+    assert main(["import-netx", str(PILOT / "network.net"), "--out", str(out), "--reset-interval",
+                 str(PILOT_INTERVAL), "--reset-timing", timing]) == 0
+    return with_input_bias(read_artifact(out), np.load(PILOT / "image.npy").transpose(2, 1, 0))
+
+
+def _chip_mismatches(trace) -> dict:
+    """Differing values per (layer, var) between a trace (recording 0) and the chip's."""
+    bad = {}
+    for stem, node in PILOT_LAYERS.items():
+        files = {"s": stem} if stem == "input" else {"u": f"{stem}-u", "v": f"{stem}-v", "s": stem}
+        for var, f in files.items():
+            chip, ours = _chip(f), trace[node][var][:, 0].numpy()
+            if var == "s":
+                chip, ours = chip != 0, ours != 0
+            assert chip.shape == ours.shape, (stem, var, chip.shape, ours.shape)
+            bad[stem, var] = int((chip != ours).sum())
+    return bad
+
+
+def test_pilotnet_lif_chip_traces_reproduced_in_every_layer_and_step(tmp_path, capsys):
+    """The chip run, as ``test_pilotnet_lif`` sets it up (``reset_interval=16``, the sample
+    ``image.npy`` as the input layer's ``bias_mant`` at ``bias_exp`` 6, no input spikes),
+    through ``import-netx --reset-interval 16 --reset-timing loihi2`` and the reference with
+    ``probes="loihi2"``: every one of the 9,511,776 values (the input layer's spikes; u, v
+    and spikes of conv-0 … fc-2) at every one of the 24 steps equals the chip's, lava-dl's
+    own check (fc-1's u after 15 steps) among them, every layer firing and reset within the
+    24 steps (the input layer and fc-2 once, the others twice), each time from a non-zero
+    state. Each of the two chip conventions is
+    needed: Lava's reset timing or Lava's probe view each leave mismatches, the probe view
+    exactly on the spike steps' v. fc-3 is left out (next test)."""
+    net = _pilot(tmp_path, "loihi2")
+    assert "periodic reset every 17 steps (loihi2 timing of netx reset_interval 16" in capsys.readouterr().out
+    frames = np.zeros((PILOT_STEPS, 1) + tuple(net.nodes[net.input_name].shape), dtype=np.int64)
+    result = run_reference(net, frames, record=True, probes="loihi2")
+    bad = _chip_mismatches(result.trace)
+    assert sum(bad.values()) == 0, {k: n for k, n in bad.items() if n}
+    compared = sum(_chip(stem if var == "s" else f"{stem}-{var}").size for stem, var in bad)
+    assert compared == 9_511_776
+    assert np.array_equal(result.trace["layer8"]["u"][14, 0].numpy(), _chip("fc-1-u")[14])  # lava-dl's
+    for k, (stem, node) in enumerate(PILOT_LAYERS.items()):
+        spikes = int((result.trace[node]["s"] != 0).sum())
+        # netx's k-th neuron layer (its flatten is none) starts from zero at steps
+        # k + 17·j, so it resets after steps k − 1 + 17·j within the 24
+        expected = [t for t in (k - 1, k + 16) if 0 <= t < PILOT_STEPS]
+        resets = np.flatnonzero(resets_after(net.nodes[node], 0, PILOT_STEPS)).tolist()
+        assert spikes >= 8 and resets == expected, (stem, spikes, resets, expected)
+        if stem != "input":   # the state zeroed after each reset step was not zero
+            assert all(bool(result.trace[node]["v"][t].any()) for t in resets), stem
+    # Lava's conventions instead: its probes (v 0 on a spike step) differ exactly there ...
+    lava_view = run_reference(net, frames, record=True).trace
+    spike_v = sum(int((lava_view[n]["s"] != 0).sum()) for s, n in PILOT_LAYERS.items() if s != "input")
+    assert spike_v == 275_436 and sum(_chip_mismatches(lava_view).values()) == spike_v
+    # ... and its reset timing (a period of 16) breaks the traces from the second reset on
+    lava_timed = _pilot(tmp_path, "lava")
+    late = _chip_mismatches(run_reference(lava_timed, frames, record=True, probes="loihi2").trace)
+    assert late["conv-0", "v"] > 60_000 and late["fc-1", "v"] == 50
+
+
+def test_pilotnet_lif_fc3_chip_files_are_left_out_for_the_measured_reason(tmp_path):
+    """fc-3's files are not from the chip run the others record: float64 with 25 steps
+    where the other files hold 24, and its u does not follow the chip's own
+    fc-2 spikes (which the reference reproduces exactly) through fc-3's weights: with
+    ``iDecay`` 4096 the current keeps nothing of the step before, so by hand ``u[t] =
+    (W·s_fc2[t − 1]) << 6``; the file breaks that at steps 8, 11, 18, 20 and 22."""
+    for stem in ("fc-3-u", "fc-3-v", "fc-3-s"):
+        raw = np.load(PILOT / f"{stem}.npy")
+        assert raw.shape == (1, 25) and raw.dtype == np.float64
+    assert all(np.load(PILOT / f"{s}.npy").shape[-1] == PILOT_STEPS for s in ("fc-2", "fc-2-u", "conv-0-v"))
+    net = _pilot(tmp_path, "loihi2")
+    synapse = net.nodes["layer10.synapse"]
+    assert int(synapse.weight_exp) == 0 and int(net.nodes["layer10"].du) == 4095
+    fc2 = _chip("fc-2").astype(np.int64)
+    expected = np.zeros((PILOT_STEPS, 1), dtype=np.int64)
+    expected[1:] = (fc2[:-1] @ np.asarray(synapse.weight, np.int64).T) << 6
+    recorded = _chip("fc-3-u")[:PILOT_STEPS]
+    breaks = np.flatnonzero((recorded != expected).any(1)).tolist()
+    assert breaks == [8, 11, 18, 20, 22]
+    assert (int(recorded[8, 0]), int(expected[8, 0])) == (0, -1536)
+
+
+def test_chip_convention_options_refuse_what_they_do_not_know(tmp_path, capsys, tinynet):
+    from eevact.errors import InputError
+    with pytest.raises(InputError, match="probes must be one of lava, loihi2, got 'chip'"):
+        run_reference(tinynet, _zeros(tinynet, 2)[:, None], record=True, probes="chip")
+    assert main(["import-netx", str(NETX_TESTS / "tiny.net"), "--out", str(tmp_path / "t.h5"),
+                 "--reset-timing", "loihi2"]) == 2
+    assert capsys.readouterr().err == "eevact: error: --reset-timing needs --reset-interval\n"
+    assert not (tmp_path / "t.h5").exists()
