@@ -51,6 +51,13 @@ def register(subparsers) -> None:
                         help="with --reset-interval, hdf5.Network(reset_offset=K): the phase, "
                              "layer k reset at netx's offset K + k (default 0; lava-dl's "
                              "test_tinynet schedule is 0)")
+    parser.add_argument("--num-layers", type=int, default=None, metavar="N",
+                        help="hdf5.Network(num_layers=N): only the file's first N layers, the "
+                             "input layer counted (default: all)")
+    parser.add_argument("--skip-layers", type=int, default=None, metavar="K",
+                        help="hdf5.Network(skip_layers=K): 1 leaves out the input layer of "
+                             "neurons, so that the counts (spikes) go straight to the next "
+                             "layer's synapse (default 0)")
     parser.add_argument("--reset-timing", choices=("lava", "loihi2"), default=None,
                         help="with --reset-interval, whose schedule netx's arguments give: lava "
                              "(default: Lava's CPU simulator, every N steps) or loihi2 (the chip: "
@@ -96,14 +103,16 @@ def import_netx(args: argparse.Namespace) -> int:
         kwargs = {"max_count": encoding.max_count, "dt_us": encoding.bin_us,
                   "class_names": names, "encoding": encoding.to_dict()}
     net = read_netx(args.net, **kwargs, reset_interval=args.reset_interval,
-                    reset_offset=args.reset_offset or 0, reset_timing=args.reset_timing or "lava")
+                    reset_offset=args.reset_offset or 0, reset_timing=args.reset_timing or "lava",
+                    num_layers=args.num_layers, skip_layers=args.skip_layers or 0)
     if encoding is not None and tuple(net.nodes[net.input_name].shape) != tuple(encoding.frame_shape):
         raise InputError(f"{args.net}: the input layer takes {tuple(net.nodes[net.input_name].shape)}, "
                          f"but {args.data} gives frames {tuple(encoding.frame_shape)}")
     argv = ["import-netx", str(args.net), "--out", str(args.out)]
     for flag, value in (("--data", args.data), ("--max-count", args.max_count),
                         ("--dt-us", args.dt_us), ("--reset-interval", args.reset_interval),
-                        ("--reset-offset", args.reset_offset), ("--reset-timing", args.reset_timing)):
+                        ("--reset-offset", args.reset_offset), ("--reset-timing", args.reset_timing),
+                        ("--num-layers", args.num_layers), ("--skip-layers", args.skip_layers)):
         if value is not None:
             argv += [flag, str(value)]
     net.metadata["provenance"] = {

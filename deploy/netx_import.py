@@ -188,11 +188,14 @@ class _Reader:
                          f"channel ({shape[0]},)")
 
     # --- layers --------------------------------------------------------------------
-    def input(self, g: h5py.Group, where: str) -> None:
+    def input(self, g: h5py.Group, where: str, neurons: bool = True) -> None:
+        """The ``Input`` node of the input layer's shape and, unless ``neurons`` is False
+        (netx's ``skip_layers = 1``: the counts go straight to the next layer's synapse),
+        its layer of neurons."""
         shape = _as_chw(_shape(g, where), where)
         self.add("input", Input(shape=shape, max_count=self.max_count))
         self.last, self.shape = "input", shape
-        if "neuron" in g:
+        if "neuron" in g and neurons:
             # netx's Input block: the neurons get no bias (its `bias` field is a transform it
             # stores and never applies); eevact sends the counts into their a_in
             self.add("layer0", self.lif(g["neuron"], f"{where} neuron", shape, None), "input")
@@ -314,7 +317,8 @@ RESET_TIMINGS = {"lava": lambda interval: interval, "loihi2": lambda interval: i
 def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[str] | None = None,
               encoding: dict | None = None, dt_us: int | None = None,
               reset_interval: int | None = None, reset_offset: int = 0,
-              reset_timing: str = "lava") -> IntNetwork:
+              reset_timing: str = "lava", num_layers: int | None = None,
+              skip_layers: int = 0) -> IntNetwork:
     """The netx network at ``path`` as an :class:`IntNetwork` (see the module docstring).
 
     ``max_count``: the largest input count per step and pixel (1: binary spikes, netx's
@@ -325,7 +329,12 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
     ``reset_interval``, ``reset_offset``: netx's periodic reset, as
     ``hdf5.Network(reset_interval=…, reset_offset=…)`` takes them (None: no reset, netx's
     default); the file holds neither. ``reset_timing``: whose schedule those arguments
-    give (:data:`RESET_TIMINGS`: ``lava``, the default, or ``loihi2``). ``metadata["netx"]``
+    give (:data:`RESET_TIMINGS`: ``lava``, the default, or ``loihi2``). ``num_layers``,
+    ``skip_layers``: ``hdf5.Network``'s: only the file's first ``num_layers`` layers (the
+    input layer counted), and the first ``skip_layers`` of them not built, so that the
+    input goes straight to the next one's synapse (0 or 1: netx's input layer of neurons;
+    lava-dl's ``test_pilotnet_lif_spike_input`` skips it to inject spikes); a skipped
+    block takes no reset phase, as in netx. ``metadata["netx"]``
     records the source, which IR node is which netx layer and the reset (``{"interval",
     "offset", "timing", "period"}`` or absent)."""
     path = Path(path)
@@ -335,6 +344,11 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
         raise InputError(f"reset_interval must be in [1, {RESET_INTERVAL_MAX}], got {reset_interval}")
     if reset_interval is None and int(reset_offset) != 0:
         raise InputError("a reset offset needs a reset interval")
+    if skip_layers not in (0, 1):
+        raise InputError(f"skip_layers {skip_layers}: eevact skips netx's input layer of "
+                         "neurons (1) or nothing (0)")
+    if num_layers is not None and int(num_layers) < 2:
+        raise InputError(f"num_layers must be at least 2 (the input and one layer), got {num_layers}")
     if reset_timing not in RESET_TIMINGS:
         raise InputError(f"reset timing must be one of {', '.join(RESET_TIMINGS)}, got {reset_timing!r}")
     if reset_interval is not None:
@@ -354,6 +368,7 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
         keys = sorted(f["layer"].keys(), key=lambda k: int(k) if k.isdigit() else -1)
         if not all(k.isdigit() for k in keys):
             raise InputError(f"{path}: /layer holds non-numeric groups {keys}")
+        keys = keys[:num_layers]
         reader = _Reader(max_count)
         layer_types = []
         for pos, key in enumerate(keys):
@@ -367,7 +382,10 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
                 if ltype != "input":
                     raise InputError(f"{where}: the first layer is {ltype!r}, eevact needs an "
                                      f"input layer that gives the input shape")
-                reader.input(g, where)
+                if skip_layers and "neuron" not in g:
+                    raise InputError(f"{where}: skip_layers 1 skips an input layer of neurons, "
+                                     "and this one has none")
+                reader.input(g, where, neurons=not skip_layers)
             elif ltype == "conv":
                 reader.conv(g, where, int(key))
             elif ltype == "dense":
@@ -392,7 +410,8 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
     if len(names) != n:
         raise InputError(f"{len(names)} class names for the network's {n} output neurons")
     meta = {"source": path.name, "layer_types": layer_types, "layers": netx_layers,
-            "decoder": "decoder"}
+            "decoder": "decoder", "num_layers": None if num_layers is None else int(num_layers),
+            "skip_layers": int(skip_layers)}
     if reset_interval is not None:
         meta["reset"] = {"interval": int(reset_interval), "offset": int(reset_offset),
                          "timing": reset_timing, "period": period}

@@ -343,3 +343,32 @@ def test_chip_convention_options_refuse_what_they_do_not_know(tmp_path, capsys, 
                  "--reset-timing", "loihi2"]) == 2
     assert capsys.readouterr().err == "eevact: error: --reset-timing needs --reset-interval\n"
     assert not (tmp_path / "t.h5").exists()
+
+
+def test_pilotnet_lif_spike_input_reproduces_the_chip_traces(capsys):
+    """lava-dl's ``test_pilotnet_lif_spike_input`` (on a chip): ``hdf5.Network(network.net,
+    num_layers=5, skip_layers=1, reset_interval=16, reset_offset=1)`` fed ``input-s.npy``'s
+    spikes straight into conv-0's synapse for 16 steps; it asserts conv-3's ``u`` after them
+    equals ``conv-3-u.npy[..., 15]``, the bias-driven chip run's. Here ``read_netx`` with
+    those arguments (the skipped input layer takes no reset phase, so conv-0 keeps the bias
+    run's schedule) and the reference with the chip's probes reproduce that, and more: every
+    ``u``, ``v`` and spike of conv-0 … conv-3 at every one of the 16 steps, each layer firing."""
+    net = read_netx(PILOT / "network.net", num_layers=5, skip_layers=1, reset_interval=PILOT_INTERVAL,
+                    reset_offset=1, reset_timing="loihi2")
+    assert net.metadata["netx"]["layers"] == ["layer1", "layer2", "layer3", "layer4"]
+    assert "layer0" not in net.nodes and net.edges[0] == ("input", "layer1.synapse")
+    assert net.metadata["netx"]["num_layers"] == 5 and net.metadata["netx"]["skip_layers"] == 1
+    spikes = np.load(PILOT / "input-s.npy").transpose(3, 2, 1, 0).astype(np.int64)
+    trace = run_reference(net, spikes[:16, None], record=True, probes="loihi2").trace
+    assert np.array_equal(trace["layer4"]["u"][15, 0].numpy(), _chip("conv-3-u")[15])  # lava-dl's
+    for stem, node in (("conv-0", "layer1"), ("conv-1", "layer2"), ("conv-2", "layer3"), ("conv-3", "layer4")):
+        for var in ("u", "v", "s"):
+            chip, ours = _chip(stem if var == "s" else f"{stem}-{var}")[:16], trace[node][var][:, 0].numpy()
+            if var == "s":
+                chip, ours = chip != 0, ours != 0
+            assert int((chip != ours).sum()) == 0, (stem, var)
+        assert int((trace[node]["s"] != 0).sum()) > 9_000, stem
+    for bad, needle in ((["--skip-layers", "2"], "skip_layers 2: eevact skips netx's input layer"),
+                        (["--num-layers", "1"], "num_layers must be at least 2")):
+        assert main(["import-netx", str(PILOT / "network.net"), "--out", "/nonexistent/x.h5", *bad]) == 2
+        assert needle in capsys.readouterr().err
