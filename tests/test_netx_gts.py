@@ -372,3 +372,26 @@ def test_pilotnet_lif_spike_input_reproduces_the_chip_traces(capsys):
                         (["--num-layers", "1"], "num_layers must be at least 2")):
         assert main(["import-netx", str(PILOT / "network.net"), "--out", "/nonexistent/x.h5", *bad]) == 2
         assert needle in capsys.readouterr().err
+
+
+def test_tinynet_chip_test_reproduced_with_the_chip_reset_timing():
+    """lava-dl's chip version of test_tinynet (``test_hdf5_nx.py``): ``hdf5.Network(tiny.net,
+    num_layers=3, reset_interval=16)`` on a Loihi 2 board, ``16 + len(net)`` steps, the same
+    assertion against ``gts/tinynet/output.npy``, met by the reference with the chip's reset
+    timing (every 17 steps, measured on the PilotNet chip traces:
+    ``test_pilotnet_lif_chip_traces…``). The compared window (steps 2…16) ends before any
+    periodic reset can reach the output (the input layer's, after step 15 on Lava or 16 on
+    the chip, reaches layer 2 at step 17 at the earliest), so Lava's timing of the same
+    arguments meets it too: this test cannot tell the two apart, the PilotNet traces do."""
+    gt = _gt("output").reshape(36, 16)
+    errors = {}
+    for timing in ("loihi2", "lava"):
+        net = with_input_bias(read_netx(NETX_TESTS / "tiny.net", num_layers=3, reset_interval=16,
+                                        reset_timing=timing), _input_bias())
+        steps = 16 + len(net.metadata["netx"]["layers"])
+        output = run_reference(net, _zeros(net, steps)[:, None], record=True).trace["layer2"]["s"]
+        output = output.reshape(steps, 36).numpy().T
+        errors[timing] = int(np.abs(output[:, 2:17] - gt[:, 1:]).sum())
+        if timing == "loihi2":
+            assert int(output[:, 2:17].sum()) == 92
+    assert errors == {"loihi2": 0, "lava": 0}, errors
