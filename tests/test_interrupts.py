@@ -26,6 +26,9 @@ import numpy as np
 import pytest
 import torch
 
+sys.path.insert(0, str(Path(__file__).parent))
+from test_verify import _group  # noqa: E402  (live processes of a process group)
+
 ROOT = Path(__file__).resolve().parents[1]
 #: the committed tiny PLIF (dense fusion), trained on the synthetic benchmark's encoding
 MODEL = next((ROOT / "docs/results/integer-tiny/models").glob("e8d0f976*/model.pt"))
@@ -80,21 +83,6 @@ def inputs(tmp_path_factory):
 
 
 # --- running a command as a terminal does ------------------------------------------------------
-
-def _group(pgid: int) -> set[int]:
-    """Live processes of process group ``pgid`` (from /proc; zombies have ended)."""
-    out = set()
-    for pid in os.listdir("/proc"):
-        if pid.isdigit():
-            try:
-                with open(f"/proc/{pid}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[2]) == pgid and fields[0] != "Z":
-                out.add(int(pid))
-    return out
-
 
 class Command:
     """``python -m eevact ARGV`` in a session (process group) of its own with SIGINT at its
@@ -295,9 +283,17 @@ def check_report_folder(out: Path) -> None:
 
 
 @BOTH_SIGNALS
-def test_interrupted_report_keeps_its_finished_points_only(inputs, tmp_path, signum):
+@pytest.mark.parametrize("jobs", [1, 2], ids=["one process", "two processes"])
+def test_interrupted_report_keeps_its_finished_points_only(inputs, tmp_path, signum, jobs):
+    """In one process, or over ``--jobs 2`` (a spawn ProcessPoolExecutor). Before
+    sim/report.py's workers ignored SIGINT and SIGTERM and its main process cancelled the
+    points not started and killed them on any exception, SIGTERM killed the workers first
+    and multiprocessing's resource tracker printed a "leaked semaphore objects" warning
+    after "eevact: interrupted" (the two-process case failed), and on Ctrl-C the workers
+    evaluated the whole remaining grid before the command exited (71 s against 17 s: not
+    asserted, there is no speed-free way)."""
     out = tmp_path / "report"
-    with command(report_argv(inputs, out, jobs=1)) as cmd:
+    with command(report_argv(inputs, out, jobs=jobs)) as cmd:
         cmd.wait_for(lambda err: _points_done(err)[0] >= 2, "the report's first grid point")
         done, total = _points_done(cmd.stderr)
         assert done < total
@@ -337,20 +333,3 @@ def test_interrupted_evaluate_streams_leaves_whole_stream_outputs_and_no_summary
         assert len(npz["t_us"]) == len(npz["v"]) == -(-long["steps"] // 10)  # every 10th step
 
 
-@BOTH_SIGNALS
-def test_interrupted_report_over_two_processes_stops_them_and_keeps_its_points(inputs, tmp_path,
-                                                                               signum):
-    """--jobs 2 (a spawn ProcessPoolExecutor). Before sim/report.py's workers ignored SIGINT
-    and SIGTERM and its main process cancelled the points not started and killed them on
-    any exception, SIGTERM killed the workers first and multiprocessing's resource tracker
-    printed a "leaked semaphore objects" warning after "eevact: interrupted" (this test
-    failed), and on Ctrl-C the workers evaluated the whole remaining grid before the
-    command exited (71 s against 17 s: not asserted, there is no speed-free way)."""
-    out = tmp_path / "report"
-    with command(report_argv(inputs, out, jobs=2)) as cmd:
-        cmd.wait_for(lambda err: _points_done(err)[0] >= 2, "the report's first grid point")
-        done, total = _points_done(cmd.stderr)
-        assert done < total
-        code, left = cmd.interrupt(signum)
-        check_interrupted(code, left, cmd.stderr, signum)
-    check_report_folder(out)
