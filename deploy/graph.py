@@ -43,6 +43,10 @@ agree bit for bit. How each node maps, and why:
   the post-management phase of Lava step ``t`` where ``(t − 1) mod I = K``, after that
   step's update (``LavaGraph.resets``; the runner reads such a node's ``u`` and ``v`` in the
   pre-management phase, before that write: :mod:`eevact.deploy.prewire`).
+* ``Delta``, ``SigmaDelta``, ``Sigma`` (netx's SDNN layers) -> Lava's stock
+  ``lava.proc.sdn`` processes of those names (``PyDeltaModelFixed``, ...), their shapes and
+  parameters laid out as a LIF's; a conv reading their graded payloads gets
+  ``num_message_bits`` 24 (Lava's CPU model only asks whether it is above 0).
 * Every other neuron type -> the Process of our own that :data:`eevact.deploy.processes.OWN_PROCESSES`
   names for it (the readout: :class:`eevact.deploy.readout.process.LIReadout`), built by one
   generic rule (``_Builder._own``): its parameters under their IR names, input ``a_in``,
@@ -65,13 +69,17 @@ from lava.proc.io.injector import Injector
 from lava.proc.io.reset import Reset
 from lava.proc.io.source import RingBuffer
 from lava.proc.lif.process import LIF as LavaLIF
+from lava.proc.sdn.process import ActivationMode
+from lava.proc.sdn.process import Delta as LavaDelta
+from lava.proc.sdn.process import Sigma as LavaSigma
+from lava.proc.sdn.process import SigmaDelta as LavaSigmaDelta
 from lava.utils.weightutils import SignMode, determine_sign_mode
 
 from eevact.deploy.processes import OWN_PROCESSES
 from eevact.deploy.readout.process import LIReadout as LavaLIReadout
 from eevact.errors import InputError
-from eevact.quantize.ir import (STATE_BITS, Concat, Conv, Dense, Flatten, Input, IntNetwork, LIF,
-                                parameter_fields)
+from eevact.quantize.ir import (PAYLOAD_BITS_MAX, STATE_BITS, Concat, Conv, Dense, Delta, Flatten,
+                                Input, IntNetwork, LIF, Sigma, SigmaDelta, parameter_fields)
 
 
 @dataclass(frozen=True)
@@ -180,9 +188,10 @@ def prepare_frames(net: IntNetwork, frames) -> np.ndarray:
                          f"{', '.join(str(d) for d in node.shape)})")
     if arr.shape[0] == 0:
         raise InputError("frames have no time steps")
-    if arr.size and arr.min() < 0:
+    low = int(node.min_count)
+    if arr.size and arr.min() < 0 and low >= 0:
         raise InputError("frames hold negative event counts")
-    return np.minimum(arr.astype(np.int64), int(node.max_count))
+    return np.clip(arr.astype(np.int64), min(low, 0), int(node.max_count))
 
 
 def _per_neuron(values, shape: tuple[int, ...], what: str) -> np.ndarray:
@@ -213,8 +222,8 @@ class _Builder:
         for name in order:
             node = self.net.nodes[name]
             handler = {Input: self._input, Conv: self._conv, Dense: self._dense,
-                       Flatten: self._flatten, Concat: self._concat,
-                       LIF: self._lif}.get(type(node))
+                       Flatten: self._flatten, Concat: self._concat, LIF: self._lif,
+                       Delta: self._sdn, SigmaDelta: self._sdn, Sigma: self._sdn}.get(type(node))
             if handler is None and type(node) in OWN_PROCESSES:
                 handler = self._own
             if handler is None:
@@ -257,6 +266,14 @@ class _Builder:
             return [s for p in self.net.predecessors(name) for s in self._segments(p, consumer)]
         return [self._spike_source(name, consumer)]
 
+    def _message_bits(self, source: str) -> int:
+        """The graded message width a conv reading ``source`` needs: the bits of the input's
+        range, the widest payload for a node type with graded events, 0 for spikes."""
+        node = self.net.nodes[source]
+        if isinstance(node, Input):
+            return message_bits(max(int(node.max_count), -int(node.min_count)))
+        return PAYLOAD_BITS_MAX if type(node).GRADED else 0
+
     def _synapse_outputs(self, name: str) -> list:
         return [p.a_out for p in self.processes[name]]
 
@@ -292,8 +309,7 @@ class _Builder:
         if w.shape[1] != in_shape[0] or expected != out_shape:
             raise InputError(f"conv {name!r}: weight {w.shape}, stride {stride}, padding "
                              f"{padding} do not map {in_shape} to {out_shape}")
-        graded = isinstance(self.net.nodes[pred], Input)
-        bits = message_bits(self.net.nodes[pred].max_count) if graded else 0
+        bits = self._message_bits(pred)
         conv = LavaConv(weight=conv_weight_to_lava(w), input_shape=lava_shape(in_shape),
                         stride=stride[::-1], padding=padding[::-1],
                         num_message_bits=bits, name=name)
@@ -382,6 +398,33 @@ class _Builder:
                 reset = Reset(interval=int(node.reset_interval), offset=int(node.reset_offset))
                 reset.connect_var(var)
                 self.resets[name].append(reset)
+
+    def _sdn(self, name: str, node) -> None:
+        """A sigma-delta node -> Lava's stock ``lava.proc.sdn`` process of the same name
+        (``Delta``, ``SigmaDelta``, ``Sigma``), which takes the IR's unscaled ``vth`` and
+        ``bias`` and scales them by ``2^(spike_exp + state_exp)`` itself, as the IR's rule
+        does."""
+        shape = tuple(int(d) for d in node.shape)
+        inputs = self._neuron_input(name, shape)
+        self._set_layout(name, shape)
+        # Lava's Sigma and Delta take no name (their __init__ has no **kwargs)
+        if isinstance(node, Sigma):
+            proc = LavaSigma(shape=lava_shape(shape))
+        else:
+            exps = dict(vth=int(node.vth), cum_error=bool(node.cum_error),
+                        spike_exp=int(node.spike_exp), state_exp=int(node.state_exp))
+            if isinstance(node, Delta):
+                proc = LavaDelta(shape=lava_shape(shape), **exps)
+            else:
+                bias = self.layout[name].to_lava(_per_neuron(node.bias, shape,
+                                                             f"SigmaDelta {name!r} bias"))
+                proc = LavaSigmaDelta(shape=lava_shape(shape), bias=np.ascontiguousarray(bias),
+                                      act_mode=ActivationMode(int(node.act_mode)), name=name,
+                                      **exps)
+        for port in inputs:
+            port.connect(proc.a_in)
+        self.processes[name] = [proc]
+        self.out_port[name] = proc.s_out
 
     def _own(self, name: str, node) -> None:
         """A node type with a Process of our own (:data:`eevact.deploy.processes.OWN_PROCESSES`):

@@ -7,11 +7,12 @@ from datetime import datetime, timezone
 
 DESCRIPTION = (
     "Read a lava-dl netx network (the HDF5 layout of lava.lib.dl.netx.hdf5.Network: an input "
-    "layer, conv and dense layers of CUBA/LOIHI neurons, flatten) into eevact's integer network "
+    "layer, conv and dense layers of CUBA/LOIHI or SDNN sigma-delta neurons, flatten) into "
+    "eevact's integer network "
     "and write it as an export artifact, so that evaluate, simulate and verify run it. "
     "The integers are the ones netx gives Lava (bit-exact with netx on Lava's CPU simulator: "
     "tests/test_netx.py); an eevact decoder after the last layer counts its spikes as class "
-    "scores. SDNN, RF and other neurons, graded spikes, synaptic delays, recurrent layers and "
+    "scores. RF and other neurons, graded LIF spikes, recurrent and complex layers and "
     "the layer types netx does not implement are refused. See docs/netx.md.")
 
 
@@ -38,7 +39,8 @@ def register(subparsers) -> None:
     parser.add_argument("--max-count", type=int, default=None, metavar="K",
                         help="largest input count per step and pixel without --data (default 1: "
                              "binary spikes, netx's input_message_bits=0; K > 1 sends graded "
-                             "messages)")
+                             "messages; an SDNN input layer takes signed values in [-K, K], "
+                             "default K = 2^23 - 1)")
     parser.add_argument("--dt-us", type=int, default=None, metavar="US",
                         help="bin time without --data (default: the file's simulation/Ts in ms, "
                              "else 1000)")
@@ -58,6 +60,9 @@ def register(subparsers) -> None:
                         help="hdf5.Network(skip_layers=K): 1 leaves out the input layer of "
                              "neurons, so that the counts (spikes) go straight to the next "
                              "layer's synapse (default 0)")
+    parser.add_argument("--spike-exp", type=int, default=None, metavar="E",
+                        help="hdf5.Network(spike_exp=E): the fraction bits of an SDNN layer's "
+                             "graded payload, 0..7 (default 6, netx's)")
     parser.add_argument("--reset-timing", choices=("lava", "loihi2"), default=None,
                         help="with --reset-interval, whose schedule netx's arguments give: lava "
                              "(default: Lava's CPU simulator, every N steps) or loihi2 (the chip: "
@@ -94,7 +99,7 @@ def import_netx(args: argparse.Namespace) -> int:
         raise InputError("--reset-offset needs --reset-interval")
     if args.reset_timing is not None and args.reset_interval is None:
         raise InputError("--reset-timing needs --reset-interval")
-    kwargs = {"max_count": args.max_count or 1, "dt_us": args.dt_us}
+    kwargs = {"max_count": args.max_count, "dt_us": args.dt_us}
     encoding = None
     if args.data is not None:
         if args.max_count is not None or args.dt_us is not None:
@@ -104,7 +109,8 @@ def import_netx(args: argparse.Namespace) -> int:
                   "class_names": names, "encoding": encoding.to_dict()}
     net = read_netx(args.net, **kwargs, reset_interval=args.reset_interval,
                     reset_offset=args.reset_offset or 0, reset_timing=args.reset_timing or "lava",
-                    num_layers=args.num_layers, skip_layers=args.skip_layers or 0)
+                    num_layers=args.num_layers, skip_layers=args.skip_layers or 0,
+                    **({} if args.spike_exp is None else {"spike_exp": args.spike_exp}))
     if encoding is not None and tuple(net.nodes[net.input_name].shape) != tuple(encoding.frame_shape):
         raise InputError(f"{args.net}: the input layer takes {tuple(net.nodes[net.input_name].shape)}, "
                          f"but {args.data} gives frames {tuple(encoding.frame_shape)}")
@@ -112,7 +118,8 @@ def import_netx(args: argparse.Namespace) -> int:
     for flag, value in (("--data", args.data), ("--max-count", args.max_count),
                         ("--dt-us", args.dt_us), ("--reset-interval", args.reset_interval),
                         ("--reset-offset", args.reset_offset), ("--reset-timing", args.reset_timing),
-                        ("--num-layers", args.num_layers), ("--skip-layers", args.skip_layers)):
+                        ("--num-layers", args.num_layers), ("--skip-layers", args.skip_layers),
+                        ("--spike-exp", args.spike_exp)):
         if value is not None:
             argv += [flag, str(value)]
     net.metadata["provenance"] = {
@@ -121,10 +128,15 @@ def import_netx(args: argparse.Namespace) -> int:
         "created_by": f"eevact {__version__} import-netx"}
     write_artifact(args.out, net, report=None)
     layers = net.metadata["netx"]["layers"]
-    print(f"{len(layers)} netx neuron layers ({', '.join(layers)}) + decoder "
-          f"({len(net.class_names)} outputs), input {tuple(net.nodes[net.input_name].shape)} "
-          f"max count {net.nodes[net.input_name].max_count}, dt {net.dt_us} us, "
-          f"{net.parameter_count():,} integer parameters")
+    inp = net.nodes[net.input_name]
+    values = (f"values in [{inp.min_count}, {inp.max_count}]" if int(inp.min_count) < 0
+              else f"max count {inp.max_count}")
+    kinds = sorted({type(net.nodes[n]).__name__ for n in layers})
+    print(f"{len(layers)} netx neuron layers ({', '.join(layers)}: {', '.join(kinds)}) + decoder "
+          f"({len(net.class_names)} outputs), input {tuple(inp.shape)} {values}, dt {net.dt_us} "
+          f"us, {net.parameter_count():,} integer parameters"
+          + (f", spike_exp {net.metadata['netx']['spike_exp']}"
+             if "spike_exp" in net.metadata["netx"] else ""))
     reset = net.metadata["netx"].get("reset")
     if reset:
         print(f"periodic reset every {reset['period']} steps ({reset['timing']} timing of netx "

@@ -18,6 +18,11 @@ compute, reproducing what ``hdf5.Network`` does with each field:
   ``vth = vThMant``, ``bias_mant = bias`` (per channel or per neuron) and ``bias_exp = 6``
   fixed; ``refDelay`` and the training fields (``theta``, ``tauRho``, ``scaleRho``) are
   ignored, as netx ignores them;
+* an ``SDNN`` neuron (netx's sigma-delta, ``get_neuron_params``) is Lava's stock
+  ``Delta`` in the input layer, ``Sigma`` in a ``sigma_output`` layer and ``SigmaDelta``
+  (ReLU) elsewhere, ``vth = vThMant``, ``spike_exp`` netx's argument (default 6),
+  ``state_exp = 6``; the synapse after it takes graded payloads (``messageBits``, default
+  16), and an SDNN input layer takes signed values (``Input.min_count = −max_count``);
 * a flatten layer flattens ``(C, H, W)`` in C order before the next dense layer (netx
   transposes Lava's ``(W, H, C)`` output to ``(C, H, W)`` and flattens it);
 * the input layer: without a ``neuron`` group the recording's counts go straight into the
@@ -53,7 +58,8 @@ its synaptic input: netx's integrated current ``u_c``, up to the decoder membran
 ``|v| >> 12`` carry once ``|v| ≥ 4096``.
 
 Refused, each with a one-line :class:`~eevact.errors.InputError` naming the layer: other
-neuron types (SDNN sigma-delta, RF resonators, ...), graded spikes, synaptic delays,
+neuron types (RF resonators, ...), an SDNN activation other than ReLU (netx ignores the
+field), a reset on SDNN layers (netx drops it), graded LIF spikes, synaptic delays,
 recurrent and complex dense layers, groups or dilation other than 1, and the layer types
 netx itself does not implement (``pool``, ``convT``, ``unpool``, ``average``, ``concat``);
 values outside Loihi 2's fields (8-bit weights, 12-bit decays, 17-bit thresholds, 13-bit
@@ -68,14 +74,23 @@ import h5py
 import numpy as np
 
 from eevact.errors import InputError
-from eevact.quantize.ir import (BIAS_MANT_BITS, DECAY_BITS, RESET_INTERVAL_MAX, VTH_BITS,
-                                WEIGHT_BITS, Conv, Dense, Flatten, Input, IntNetwork, LIF,
-                                LIReadout, signed, unsigned)
+from eevact.quantize.ir import (BIAS_MANT_BITS, DECAY_BITS, PAYLOAD_BITS_MAX, RESET_INTERVAL_MAX,
+                                SDN_BIAS_BITS, SDN_EXP_BITS, SDN_RELU, STATE_MAX, VTH_BITS,
+                                WEIGHT_BITS, Conv, Delta, Dense, Flatten, Input, IntNetwork, LIF,
+                                LIReadout, Sigma, SigmaDelta, signed, unsigned)
 
 #: netx's neuron bias exponent (``hdf5.Network.get_neuron_params``: ``'bias_exp': 6``).
 NETX_BIAS_EXP = 6
 #: netx neuron types that are Lava's LIF.
 LIF_TYPES = ("CUBA", "LOIHI")
+#: netx's sigma-delta neuron type (``lava.proc.sdn``: Delta, SigmaDelta, Sigma).
+SDNN_TYPE = "SDNN"
+#: netx's SDNN constants (``hdf5.Network.get_neuron_params``): ``state_exp`` 6, the graded
+#: message width 16 unless the file's ``messageBits`` says otherwise, and the default of
+#: ``hdf5.Network``'s ``spike_exp`` argument.
+NETX_STATE_EXP = 6
+NETX_SDNN_MESSAGE_BITS = 16
+NETX_SPIKE_EXP = 6
 #: Layer types netx 0.6.0 raises NotImplementedError for.
 NETX_UNIMPLEMENTED = ("pool", "convT", "unpool", "average", "concat")
 #: The decoder's membrane decay: ``4096 − 4095 = 1``, so ``v`` keeps only this step's input.
@@ -132,8 +147,10 @@ def _as_chw(shape: tuple[int, ...], where: str) -> tuple[int, int, int]:
 class _Reader:
     """Builds the IR layer by layer, tracking the current output node and its shape."""
 
-    def __init__(self, max_count: int):
-        self.max_count = int(max_count)
+    def __init__(self, max_count: int | None, spike_exp: int = NETX_SPIKE_EXP):
+        self.max_count = None if max_count is None else int(max_count)
+        self.spike_exp = int(spike_exp)
+        self.out_bits = 0      # netx's input_message_bits of the next layer
         self.nodes: dict = {}
         self.edges: list[tuple[str, str]] = []
         self.last: str | None = None
@@ -146,12 +163,57 @@ class _Reader:
         self.edges.extend((s, name) for s in sources)
 
     # --- neurons -------------------------------------------------------------------
+    def neuron(self, g: h5py.Group, where: str, shape: tuple[int, ...], bias, first: bool = False):
+        """The layer's neuron node: a LIF for CUBA/LOIHI, a sigma-delta node for SDNN
+        (``first``: the input layer's, netx's Delta); sets the next synapse's message
+        width as netx does (its ``output_message_bits``)."""
+        ntype = _text(g["type"]) if "type" in g else "?"
+        if ntype == SDNN_TYPE:
+            node = self.sdn(g, where, shape, bias, first)
+            self.out_bits = int(np.asarray(g["messageBits"][()])) if "messageBits" in g \
+                else NETX_SDNN_MESSAGE_BITS
+            return node
+        self.out_bits = 0
+        return self.lif(g, where, shape, bias)
+
+    def sdn(self, g: h5py.Group, where: str, shape: tuple[int, ...], bias, first: bool):
+        """netx's SDNN neuron (``get_neuron_params``): the input layer's is a ``Delta``, one
+        with ``sigma_output`` a ``Sigma``, every other a ``SigmaDelta`` (ReLU: netx gives no
+        other activation), with ``vth = vThMant``, ``spike_exp`` netx's argument and
+        ``state_exp = 6``; the bias is the layer's (netx's ``bias`` key)."""
+        activation = _text(g["activation"]) if "activation" in g else "relu"
+        if activation.lower() != "relu":
+            raise InputError(f"{where}: SDNN activation {activation!r}: netx runs every SDNN "
+                             f"neuron with ReLU (it ignores this field), so eevact refuses it")
+        if "sigma_output" in g and bool(np.asarray(g["sigma_output"][()])):
+            if bias is not None:
+                raise InputError(f"{where}: a sigma output layer has a bias (netx's Sigma "
+                                 f"takes none)")
+            return Sigma(shape=shape)
+        if "vThMant" not in g:
+            raise InputError(f"{where}: neuron has no vThMant")
+        vth = int(np.asarray(g["vThMant"][()]))
+        _check_range(where, "threshold vThMant", vth, *unsigned(VTH_BITS), "17-bit threshold")
+        exps = dict(vth=vth, spike_exp=self.spike_exp, state_exp=NETX_STATE_EXP)
+        e = self.spike_exp + NETX_STATE_EXP
+        if vth << e > STATE_MAX:
+            raise InputError(f"{where}: threshold vThMant {vth} << {e} exceeds Lava's 24-bit "
+                             f"states")
+        if first:
+            return Delta(shape=shape, **exps)
+        bias = np.zeros((), dtype=np.int64) if bias is None else bias
+        _check_range(where, "bias", bias, *signed(SDN_BIAS_BITS), "16-bit SDNN bias")
+        big = int(np.max(np.abs(bias), initial=0)) << e
+        if big > STATE_MAX:
+            raise InputError(f"{where}: bias {big >> e} << {e} exceeds Lava's 24-bit states")
+        return SigmaDelta(shape=shape, bias=bias, act_mode=SDN_RELU, **exps)
+
     def lif(self, g: h5py.Group, where: str, shape: tuple[int, ...], bias) -> LIF:
         ntype = _text(g["type"]) if "type" in g else "?"
         if ntype not in LIF_TYPES:
-            raise InputError(f"{where}: neuron type {ntype} is not eevact's (only CUBA/LOIHI "
-                             f"neurons, Lava's LIF, map onto the integer network; SDNN, RF and "
-                             f"other netx neurons do not)")
+            raise InputError(f"{where}: neuron type {ntype} is not eevact's (CUBA/LOIHI "
+                             f"neurons, Lava's LIF, and SDNN sigma-delta neurons map onto the "
+                             f"integer network; RF resonators and other netx neurons do not)")
         if "gradedSpike" in g and bool(np.asarray(g["gradedSpike"][()])):
             raise InputError(f"{where}: graded spikes are not supported (the IR's LIF sends "
                              f"binary spikes)")
@@ -193,14 +255,24 @@ class _Reader:
         (netx's ``skip_layers = 1``: the counts go straight to the next layer's synapse),
         its layer of neurons."""
         shape = _as_chw(_shape(g, where), where)
-        self.add("input", Input(shape=shape, max_count=self.max_count))
+        sdnn = "neuron" in g and "type" in g["neuron"] and _text(g["neuron"]["type"]) == SDNN_TYPE
+        if sdnn:  # a signed graded input: pixel values, or a skipped Delta's payloads
+            top = STATE_MAX if self.max_count is None else self.max_count
+            self.add("input", Input(shape=shape, max_count=top, min_count=-top))
+        else:
+            self.add("input", Input(shape=shape, max_count=self.max_count or 1))
         self.last, self.shape = "input", shape
         if "neuron" in g and neurons:
             # netx's Input block: the neurons get no bias (its `bias` field is a transform it
             # stores and never applies); eevact sends the counts into their a_in
-            self.add("layer0", self.lif(g["neuron"], f"{where} neuron", shape, None), "input")
+            self.add("layer0", self.neuron(g["neuron"], f"{where} neuron", shape, None,
+                                           first=True), "input")
             self.last = "layer0"
             self.netx_layers.append("layer0")
+        elif sdnn:  # skipped: the values go straight to the next synapse, graded (netx's)
+            self.out_bits = NETX_SDNN_MESSAGE_BITS
+        else:
+            self.out_bits = 0 if (self.max_count or 1) <= 1 else (self.max_count or 1).bit_length()
 
     def conv(self, g: h5py.Group, where: str, i: int) -> None:
         if len(self.shape) != 3:
@@ -230,8 +302,8 @@ class _Reader:
         syn, neuron = f"layer{i}.synapse", f"layer{i}"
         self.add(syn, Conv(weight=w, stride=stride, padding=padding, in_shape=self.shape,
                            out_shape=out_shape), self.last)
-        self.add(neuron, self.lif(g["neuron"], f"{where} neuron", out_shape,
-                                  self.bias(g, where, out_shape)), syn)
+        self.add(neuron, self.neuron(g["neuron"], f"{where} neuron", out_shape,
+                                     self.bias(g, where, out_shape)), syn)
         self.last, self.shape = neuron, out_shape
         self.netx_layers.append(neuron)
 
@@ -257,8 +329,7 @@ class _Reader:
             raise InputError(f"{where}: dense weight has shape {w.shape}, expected "
                              f"({n_out}, {self.shape[0]})")
         _check_range(where, "weight", w, *signed(WEIGHT_BITS), "8-bit weight mantissa")
-        graded = isinstance(self.nodes[self.last], Input) and self.max_count > 1
-        bits = max(1, self.max_count.bit_length()) if graded else 0
+        bits = self.out_bits
         syn = f"layer{i}.synapse"
         self.add(syn, Dense(weight=w, weight_exp=0, num_message_bits=bits), source)
         if "neuron" not in g:
@@ -268,8 +339,8 @@ class _Reader:
             self.last, self.shape = syn, (n_out,)
             return
         neuron = f"layer{i}"
-        self.add(neuron, self.lif(g["neuron"], f"{where} neuron", (n_out,),
-                                  self.bias(g, where, (n_out,))), syn)
+        self.add(neuron, self.neuron(g["neuron"], f"{where} neuron", (n_out,),
+                                     self.bias(g, where, (n_out,))), syn)
         self.last, self.shape = neuron, (n_out,)
         self.netx_layers.append(neuron)
 
@@ -284,7 +355,9 @@ class _Reader:
                 source, self.shape = "decoder.flatten", (int(np.prod(self.shape)),)
             n = self.shape[0]
             synapse = "decoder.dense"
-            self.add(synapse, Dense(weight=np.eye(n, dtype=np.int64), weight_exp=0), source)
+            graded = type(self.nodes[self.last]).GRADED
+            self.add(synapse, Dense(weight=np.eye(n, dtype=np.int64), weight_exp=0,
+                                    num_message_bits=PAYLOAD_BITS_MAX if graded else 0), source)
         n = int(self.nodes[synapse].weight.shape[0])
         self.add("decoder", LIReadout(n_classes=n, dv=np.full(n, DECODER_DV, dtype=np.int64),
                                       bias=np.zeros(n, dtype=np.int64), vth_early=0, vth_mean=0,
@@ -314,15 +387,18 @@ def netx_reset_offset(reset_offset: int, block: int, interval: int) -> int:
 RESET_TIMINGS = {"lava": lambda interval: interval, "loihi2": lambda interval: interval + 1}
 
 
-def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[str] | None = None,
-              encoding: dict | None = None, dt_us: int | None = None,
-              reset_interval: int | None = None, reset_offset: int = 0,
+def read_netx(path: str | os.PathLike, *, max_count: int | None = None,
+              class_names: list[str] | None = None, encoding: dict | None = None,
+              dt_us: int | None = None, reset_interval: int | None = None, reset_offset: int = 0,
               reset_timing: str = "lava", num_layers: int | None = None,
-              skip_layers: int = 0) -> IntNetwork:
+              skip_layers: int = 0, spike_exp: int = NETX_SPIKE_EXP) -> IntNetwork:
     """The netx network at ``path`` as an :class:`IntNetwork` (see the module docstring).
 
-    ``max_count``: the largest input count per step and pixel (1: binary spikes, netx's
-    default ``input_message_bits = 0``; more: graded messages of ``bit_length`` bits).
+    ``max_count``: the largest input count per step and pixel (default 1: binary spikes,
+    netx's default ``input_message_bits = 0``; more: graded messages of ``bit_length``
+    bits). An SDNN input layer takes signed values, ``±max_count`` (default ``±(2²³ − 1)``,
+    Lava's 24-bit messages). ``spike_exp``: ``hdf5.Network``'s (default 6), the fraction
+    bits of an SDNN layer's graded payload (``Delta``/``SigmaDelta``).
     ``class_names``: one per output neuron (default ``"0"``, ``"1"``, ...). ``encoding``:
     how recordings become the input frames (a dataset's, for ``evaluate``/``simulate``).
     ``dt_us``: the bin time (default: the file's ``simulation/Ts`` in ms, else 1 ms).
@@ -335,11 +411,14 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
     input goes straight to the next one's synapse (0 or 1: netx's input layer of neurons;
     lava-dl's ``test_pilotnet_lif_spike_input`` skips it to inject spikes); a skipped
     block takes no reset phase, as in netx. ``metadata["netx"]``
-    records the source, which IR node is which netx layer and the reset (``{"interval",
-    "offset", "timing", "period"}`` or absent)."""
+    records the source, which IR node is which netx layer, the reset (``{"interval",
+    "offset", "timing", "period"}`` or absent) and, with SDNN layers, ``spike_exp``."""
     path = Path(path)
-    if int(max_count) < 1:
+    if max_count is not None and int(max_count) < 1:
         raise InputError(f"max_count must be at least 1, got {max_count}")
+    if not 0 <= int(spike_exp) < (1 << SDN_EXP_BITS):
+        raise InputError(f"spike_exp must be in [0, {(1 << SDN_EXP_BITS) - 1}] (Lava's 3-bit "
+                         f"field), got {spike_exp}")
     if reset_interval is not None and not 1 <= int(reset_interval) <= RESET_INTERVAL_MAX:
         raise InputError(f"reset_interval must be in [1, {RESET_INTERVAL_MAX}], got {reset_interval}")
     if reset_interval is None and int(reset_offset) != 0:
@@ -369,7 +448,7 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
         if not all(k.isdigit() for k in keys):
             raise InputError(f"{path}: /layer holds non-numeric groups {keys}")
         keys = keys[:num_layers]
-        reader = _Reader(max_count)
+        reader = _Reader(max_count, spike_exp)
         layer_types = []
         for pos, key in enumerate(keys):
             g = f["layer"][key]
@@ -412,7 +491,13 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
     meta = {"source": path.name, "layer_types": layer_types, "layers": netx_layers,
             "decoder": "decoder", "num_layers": None if num_layers is None else int(num_layers),
             "skip_layers": int(skip_layers)}
+    if any(not isinstance(reader.nodes[n], LIF) for n in netx_layers):
+        meta["spike_exp"] = int(spike_exp)
     if reset_interval is not None:
+        sdnn = [n for n in netx_layers if not isinstance(reader.nodes[n], LIF)]
+        if sdnn:
+            raise InputError(f"{path}: a reset interval on SDNN layers ({', '.join(sdnn)}): "
+                             f"netx ignores it with a warning, eevact refuses it")
         meta["reset"] = {"interval": int(reset_interval), "offset": int(reset_offset),
                          "timing": reset_timing, "period": period}
         for k, name in enumerate(netx_layers):
@@ -439,22 +524,12 @@ def input_neurons(net: IntNetwork) -> str:
     return found[0]
 
 
-def with_input_bias(net: IntNetwork, bias_mant) -> IntNetwork:
-    """A copy of ``net`` whose input layer of neurons (:func:`input_neurons`) is driven by
-    its bias, as netx's tests feed a sample (lava-dl's ``test_tinynet`` sets
-    ``net.in_layer.neuron.bias_mant.init`` to ``gts/tinynet/input_bias.npy``).
-
-    ``bias_mant``: the layer's new bias mantissas in the IR's layout, ``(C, H, W)`` (netx's
-    arrays are Lava's ``(W, H, C)``: ``.transpose(2, 1, 0)``), ``(C,)`` or a scalar;
-    integer-valued (a float array of integers, as lava-dl ships them, is taken exactly),
-    13-bit signed. The layer's ``bias_exp`` is kept (6 in a netx import), so each step adds
-    ``bias_mant << bias_exp`` to its ``v`` (``LIF``: ``v = clip(decay(v) + u + (bias_mant <<
-    bias_exp))``); run the copy on zero counts (``np.zeros((T, B, *Input.shape))``), which
-    the neurons' ``a_in`` then adds as 0. Both interpreters run it unchanged: the reference
-    and eevact's Lava graph take a per-neuron ``bias_mant`` (the artifact stores it as the
-    layer's full shape)."""
-    import copy
-
+def check_input_bias(net: IntNetwork, bias_mant, batched: bool = False) -> tuple[str, np.ndarray]:
+    """``(input neurons' name, bias_mant as int64)`` after checking ``bias_mant`` for
+    ``net``'s input layer of neurons (:func:`input_neurons`): integer-valued (a float array
+    of integers, as lava-dl ships them, is taken exactly), 13-bit signed, shaped ``(C, H,
+    W)`` (the IR's layout; netx's arrays are Lava's ``(W, H, C)``: ``.transpose(2, 1, 0)``),
+    ``(C,)`` or a scalar; with ``batched``, one of those per recording, ``(B, ...)``."""
     name = input_neurons(net)
     node = net.nodes[name]
     values = np.asarray(bias_mant)
@@ -464,11 +539,43 @@ def with_input_bias(net: IntNetwork, bias_mant) -> IntNetwork:
                          + (" with non-integer values" if values.dtype.kind == "f" else ""))
     values = values.astype(np.int64)
     shape = tuple(int(d) for d in node.shape)
-    if values.ndim and values.shape not in (shape, shape[:1]):
-        raise InputError(f"input bias has shape {values.shape}, expected the input layer's "
-                         f"{shape} (C, H, W), ({shape[0]},) or a scalar")
+    each = values.shape[1:] if batched else values.shape
+    if (batched and values.ndim == 0) or (len(each) and each not in (shape, shape[:1])):
+        raise InputError(f"input bias has shape {values.shape}, expected "
+                         + ("(recordings, ...) with ... " if batched else "")
+                         + f"the input layer's {shape} (C, H, W), ({shape[0]},) or a scalar")
     _check_range(f"input layer {name}", "bias", values, *signed(BIAS_MANT_BITS),
                  "13-bit bias mantissa")
+    return name, values
+
+
+def with_input_bias(net: IntNetwork, bias_mant) -> IntNetwork:
+    """A copy of ``net`` whose input layer of neurons (:func:`input_neurons`) is driven by
+    its bias, as netx's tests feed a sample (lava-dl's ``test_tinynet`` sets
+    ``net.in_layer.neuron.bias_mant.init`` to ``gts/tinynet/input_bias.npy``).
+
+    ``bias_mant``: the layer's new bias mantissas (:func:`check_input_bias`). The layer's
+    ``bias_exp`` is kept (6 in a netx import), so each step adds ``bias_mant << bias_exp``
+    to its ``v`` (``LIF``: ``v = clip(decay(v) + u + (bias_mant << bias_exp))``); run the copy
+    on zero counts (``np.zeros((T, B, *Input.shape))``), which the neurons' ``a_in`` then
+    adds as 0. Both interpreters run it unchanged: the reference and eevact's Lava graph
+    take a per-neuron ``bias_mant`` (the artifact stores it as the layer's full shape). The
+    reference also takes one bias per recording in one batched run
+    (:func:`eevact.sim.reference.run_reference`'s ``input_bias``)."""
+    import copy
+
+    name, values = check_input_bias(net, bias_mant)
     out = copy.deepcopy(net)
     out.nodes[name].bias_mant = values
     return out
+
+
+def recordings_as_input_bias(frames) -> tuple[np.ndarray, np.ndarray]:
+    """Recordings ``(T, B, C, H, W)`` as lava-dl's tests feed a sample: ``(zero counts of
+    the same shape, each recording's first frame (B, C, H, W))``, the second to become the
+    input neurons' ``bias_mant`` (``simulate``, ``verify`` and ``evaluate`` with
+    ``--input-bias``)."""
+    frames = np.asarray(frames)
+    if frames.ndim != 5 or frames.shape[0] == 0:
+        raise InputError(f"recordings have shape {frames.shape}, expected (T, B, C, H, W)")
+    return np.zeros(frames.shape, dtype=np.int64), frames[0].astype(np.int64)

@@ -6,7 +6,8 @@ limit with its value and its public source; ``docs/resources.md``). It is an est
 compiler that places a network on Loihi 2 (Intel's lava-loihi) is not public, so its
 synapse encodings, partitioning and overheads are not what is counted here.
 
-Layers. Every neuron node (LIF, ADLIF, EGU, EGRU, LIReadout) is one layer, with the synapse
+Layers. Every neuron node (LIF, ADLIF, EGU, EGRU, LIReadout, and netx's Delta, SigmaDelta,
+Sigma) is one layer, with the synapse
 nodes that drive it: its forward Conv or Dense and, for an EGRU, the Dense on its recurrent
 edge. ``Flatten`` and ``Concat`` are wiring and cost nothing; the ``Input`` is fed by the host
 (or an embedded processor) and takes no neuro-core. This is how :mod:`eevact.deploy.graph`
@@ -16,7 +17,8 @@ Counting rules (all counts are integers):
 
 * neurons: the units of the neuron node; each costs the *state words* (24-bit persistent
   variables) of :data:`STATE_WORDS` (LIF ``u, v``: 2; ADLIF ``v, w``: 2; EGU and EGRU
-  ``c, e``: 2; LIReadout ``v`` and the 64-bit running sum ``S``: 1 + 3);
+  ``c, e``: 2; LIReadout ``v`` and the 64-bit running sum ``S``: 1 + 3; netx's Delta
+  ``act, residue, error``: 3, SigmaDelta ``sigma`` and those: 4, Sigma: 1);
 * synapses, counted as stored: a Dense stores ``out × in`` weights; a Conv stores its kernel,
   ``out · in · kh · kw`` weights, shared by every output position. ``connections`` is the
   expanded count a Conv stands for, the (input, output) pairs that a kernel tap joins inside
@@ -63,7 +65,8 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from eevact.quantize.ir import (ADLIF, EGRU, EGU, LIF, SYNAPSES, STATE_BITS, WEIGHT_BITS, Concat,
-                                Conv, Flatten, Input, IntNetwork, LIReadout)
+                                Conv, Delta, Flatten, Input, IntNetwork, LIReadout, Sigma,
+                                SigmaDelta)
 
 
 @dataclass(frozen=True)
@@ -172,6 +175,10 @@ STATE_WORDS: dict[type, tuple[int, str]] = {
     EGRU: (2, "c, e"),
     LIReadout: (4, "v, and the 64-bit running sum S as 3 words; M and the trigger states are "
                    "per layer"),
+    Delta: (3, "act, residue, error (the Vars of Lava's CPU model; the chip's sigma-delta "
+               "microcode may keep fewer)"),
+    SigmaDelta: (4, "sigma, act, residue, error (Lava's CPU model's Vars)"),
+    Sigma: (1, "sigma"),
 }
 #: The width of a state word in bits: Lava's 24-bit neuron states (:mod:`eevact.quantize.ir`).
 STATE_WORD_BITS = STATE_BITS

@@ -157,6 +157,9 @@ class NodeBase:
     EVENTS: ClassVar[str | None] = None
     #: Whether the node takes one recurrent input (an edge in ``IntNetwork.recurrent_edges``).
     RECURRENT_INPUT: ClassVar[bool] = False
+    #: Whether its events are graded payloads (integers) rather than binary spikes: a synapse
+    #: reading it needs graded messages (Lava's ``num_message_bits > 0``).
+    GRADED: ClassVar[bool] = False
     # Every node type also defines ``output_shape(name, input_shapes) -> shape`` (its shape
     # check); :func:`register_node_type` refuses a type without one.
 
@@ -200,10 +203,14 @@ class Input(NodeBase):
     """Event-count frames entering the network: ``(C, H, W)`` = ``(2, H, W)`` per step.
 
     ``max_count`` bounds a pixel's count per step (larger counts are clipped by the
-    encoder); it sets the graded message width of the first synapse layer.
+    encoder); it sets the graded message width of the first synapse layer. ``min_count``
+    (0 for event counts, the default) is the smallest value a step may hold: below 0 for a
+    signed graded input, as netx's SDNN tests feed pixel values or the payloads of a
+    skipped delta layer; values outside ``[min_count, max_count]`` are clipped.
     """
     shape: tuple[int, int, int]
     max_count: int
+    min_count: int = 0
     ARITY: ClassVar = 0
     TRACE: ClassVar = ("s",)
     EVENTS: ClassVar = "s"
@@ -445,6 +452,129 @@ class ADLIF(NodeBase):
         return tuple(self.shape)
 
 
+#: Widths of the sigma-delta neurons' fields (Lava's ``lava.proc.sdn`` Vars): ``spike_exp``
+#: and ``state_exp`` are 3-bit (``precision=3``), the bias is a 16-bit mantissa.
+SDN_EXP_BITS = 3
+SDN_BIAS_BITS = 16
+#: ``act_mode`` values (Lava's ``lava.proc.sdn.process.ActivationMode``).
+SDN_UNIT, SDN_RELU = 0, 1
+
+#: The delta encoder both :class:`Delta` and :class:`SigmaDelta` end with (Lava's
+#: ``AbstractDeltaModel.delta_dynamics``); ``x`` is the value encoded, ``E = spike_exp +
+#: state_exp`` and ``θ = vth << E``.
+DELTA_RULE = """::
+
+        d  = x − act + residue
+        without cum_error:  s' = d where |d| ≥ θ, else 0
+        with cum_error:     error = error + d;  s' = d where |error| ≥ θ, else 0;
+                            error = 0 where s' ≠ 0
+        residue = d − s';   act = x
+        s  = s' >> state_exp                      (the graded payload sent; floor)
+
+    All in Lava's int32 arithmetic (its ``precision=24`` annotations are not enforced by the
+    CPU model: nothing saturates)."""
+
+
+def _sdn_check(node, name: str) -> None:
+    """``vth << E`` and (for a SigmaDelta) ``bias << E`` must stay within Lava's int32 Vars."""
+    e = int(node.spike_exp) + int(node.state_exp)
+    for key in ("vth", "bias"):
+        if hasattr(node, key):
+            big = int(np.max(np.abs(np.asarray(getattr(node, key))), initial=0)) << e
+            if big > STATE_MAX:
+                raise ValueError(f"node {name!r}: {key} << (spike_exp + state_exp) = {big} "
+                                 f"exceeds 2^23 - 1")
+
+
+@dataclass
+class Delta(NodeBase):
+    """Lava's stock delta encoder (``lava.proc.sdn.process.Delta``, ``PyDeltaModelFixed``):
+    netx's SDNN input layer. Graded input ``a`` (a synapse's output, or the recording's
+    values themselves when it reads the :class:`Input`), ``x = a << E`` with ``E =
+    spike_exp + state_exp``, then the delta rule (:data:`DELTA_RULE`)::
+
+        x = a << E;   d = x − act + residue;   s' = d where |d| ≥ vth << E, else 0
+        residue = d − s';   act = x;   s = s' >> state_exp
+
+    so a payload ``s`` carries ``spike_exp`` fractional bits (``s = Δa · 2^spike_exp``).
+    ``vth``: the unscaled threshold (netx's ``vThMant``); ``cum_error`` 0/1; ``spike_exp``,
+    ``state_exp``: 3-bit (netx: ``spike_exp`` its argument, 6 by default; ``state_exp``
+    6). ``shape``: ``(C, H, W)`` or ``(N,)``.
+    """
+    shape: tuple[int, ...]
+    vth: int = param("threshold", *unsigned(VTH_BITS))
+    cum_error: int = param("config", 0, 1, default=0)
+    spike_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
+    state_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
+    TRACE: ClassVar = ("act", "residue", "error", "s")
+    EVENTS: ClassVar = "s"
+    GRADED: ClassVar = True
+
+    def check_parameters(self, name, shape=None):
+        super().check_parameters(name, shape)
+        _sdn_check(self, name)
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], tuple(self.shape))
+        return tuple(self.shape)
+
+
+@dataclass
+class SigmaDelta(NodeBase):
+    """Lava's stock sigma-delta neuron (``lava.proc.sdn.process.SigmaDelta``,
+    ``PySigmaDeltaModelFixed``): netx's SDNN layer. Graded input ``a``, ``E = spike_exp +
+    state_exp``::
+
+        sigma = sigma + a                                   (the sigma decoder)
+        x = max(sigma + (bias << E), 0)                     (act_mode 1, ReLU; 0: no max)
+        then the delta rule (DELTA_RULE) on x, θ = vth << E:
+        d = x − act + residue;   s' = d where |d| ≥ θ, else 0
+        residue = d − s';   act = x;   s = s' >> state_exp
+
+    ``sigma`` integrates the payloads, which carry ``spike_exp`` fractional bits, times the
+    weights; ``bias``: the unscaled bias, one per channel or neuron (16-bit); ``vth``: the
+    unscaled threshold (netx's ``vThMant``); ``act_mode``: :data:`SDN_RELU` (netx's only
+    one) or :data:`SDN_UNIT`; ``cum_error``, ``spike_exp``, ``state_exp`` as in
+    :class:`Delta`. All in int32, unsaturated, as Lava's CPU model computes.
+    """
+    shape: tuple[int, ...]
+    vth: int = param("threshold", *unsigned(VTH_BITS))
+    bias: np.ndarray = param("bias", *signed(SDN_BIAS_BITS), per="channel", zero_array=True)
+    act_mode: int = param("config", SDN_UNIT, SDN_RELU, default=SDN_RELU)
+    cum_error: int = param("config", 0, 1, default=0)
+    spike_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
+    state_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
+    TRACE: ClassVar = ("sigma", "act", "residue", "error", "s")
+    EVENTS: ClassVar = "s"
+    GRADED: ClassVar = True
+
+    def check_parameters(self, name, shape=None):
+        super().check_parameters(name, shape)
+        _sdn_check(self, name)
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], tuple(self.shape))
+        return tuple(self.shape)
+
+
+@dataclass
+class Sigma(NodeBase):
+    """Lava's stock sigma decoder (``lava.proc.sdn.process.Sigma``, ``PySigmaModelFixed``):
+    netx's SDNN output layer (``sigma_output``)::
+
+        sigma = sigma + a;   s = sigma
+
+    the running sum of its graded input, sent every step (int32, unsaturated)."""
+    shape: tuple[int, ...]
+    TRACE: ClassVar = ("sigma", "s")
+    EVENTS: ClassVar = "s"
+    GRADED: ClassVar = True
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], tuple(self.shape))
+        return tuple(self.shape)
+
+
 #: How EGU and EGRU compute their sigmoid and tanh (both interpreters; docs/units.md).
 PWL_RULE = """A piecewise-linear function ``f(x)`` of an integer ``x`` is given by ``lo`` (the
     first knot), ``shift`` (knots every ``2^shift``) and ``table`` (``K + 1`` values at the
@@ -494,6 +624,7 @@ class EGU(NodeBase):
     state_bits: int = state_bits_field()
     TRACE: ClassVar = ("c", "e", "s")
     EVENTS: ClassVar = "s"
+    GRADED: ClassVar = True
 
     def n_units(self):
         return int(self.n)
@@ -542,6 +673,7 @@ class EGRU(NodeBase):
     state_bits: int = state_bits_field()
     TRACE: ClassVar = ("c", "e", "s")
     EVENTS: ClassVar = "s"
+    GRADED: ClassVar = True
     RECURRENT_INPUT: ClassVar = True
 
     def n_units(self):
@@ -555,7 +687,8 @@ class EGRU(NodeBase):
         _expect(name, "recurrent input", shape, (3 * self.n,))
 
 
-Node = Union[Input, Conv, Dense, Flatten, Concat, LIF, LIReadout, ADLIF, EGU, EGRU]
+Node = Union[Input, Conv, Dense, Flatten, Concat, LIF, LIReadout, ADLIF, EGU, EGRU, Delta,
+             SigmaDelta, Sigma]
 NODE_TYPES: dict[str, type] = {}
 SYNAPSES: tuple[type, ...] = ()
 
@@ -574,7 +707,8 @@ def register_node_type(cls: type) -> type:
     return cls
 
 
-for _cls in (Input, Conv, Dense, Flatten, Concat, LIF, LIReadout, ADLIF, EGU, EGRU):
+for _cls in (Input, Conv, Dense, Flatten, Concat, LIF, LIReadout, ADLIF, EGU, EGRU, Delta, SigmaDelta,
+             Sigma):
     register_node_type(_cls)
 
 

@@ -14,6 +14,12 @@ from eevact.paths import check_output_file, dataset_inputs
 from eevact.eventdata.cli import add_format_argument
 
 SPLITS = ("test", "train", "all")
+#: ``--input-bias``'s help, shared by verify, simulate and evaluate.
+INPUT_BIAS_HELP = ("feed each recording as lava-dl's netx tests feed a sample: its first frame "
+                   "becomes the bias_mant of the network's input layer of neurons (integers, "
+                   "13-bit; the input layer's (C, H, W)), and the network runs on zero counts "
+                   "for the recording's steps; needs an input layer of neurons (an import-netx "
+                   "of a file whose input layer has a neuron)")
 
 
 def register(subparsers) -> None:
@@ -67,6 +73,7 @@ def _add_input_arguments(p) -> None:
     p.add_argument("--data", required=True, metavar="DIR", help="dataset root (see --format)")
     add_format_argument(p)
     p.add_argument("--split", default="test", choices=SPLITS, help="dataset split (default test)")
+    p.add_argument("--input-bias", action="store_true", help=INPUT_BIAS_HELP)
 
 
 def _register_verify(subparsers) -> None:
@@ -149,9 +156,9 @@ def _verify(args) -> int:
     from eevact.sim.verify import verify_artifact
 
     report = verify_artifact(net, dataset, samples, steps, progress=True, fast=args.fast,
-                             allow_silent=args.allow_silent)
+                             allow_silent=args.allow_silent, input_bias=args.input_bias)
     report = {"artifact": str(args.file), "data": str(args.data), "format": args.format,
-              "split": args.split, **report}
+              "split": args.split, "input_bias": args.input_bias, **report}
     _write_json(args.json, report)
     print(_verdict(report))
     return 0 if report["passed"] else 1
@@ -212,7 +219,11 @@ def _simulate(args) -> int:
     import torch
     from tqdm import tqdm
 
+    from eevact.deploy.netx_import import input_neurons, recordings_as_input_bias, with_input_bias
     from eevact.sim.lava_runner import fit_steps
+
+    if args.input_bias:
+        input_neurons(net)  # the network has an input layer to drive, before any run
 
     n = len(dataset) if count is None else min(count, len(dataset))
     items = [dataset[i] for i in range(n)]
@@ -226,7 +237,11 @@ def _simulate(args) -> int:
         batch = np.zeros((max(lengths), n) + frames[0].shape[1:], dtype=np.int64)
         for b, f in enumerate(frames):
             batch[:f.shape[0], b] = f  # zero frames after the end: later steps are dropped
-        result = run_reference(net, torch.from_numpy(batch), record=False, progress=True)
+        bias = None
+        if args.input_bias:
+            batch, bias = recordings_as_input_bias(batch)
+        result = run_reference(net, torch.from_numpy(batch), record=False, progress=True,
+                               input_bias=bias)
         for b, (_, label) in enumerate(items):
             readout = {k: v[:, b] for k, v in result.readout.items()}
             recordings.append(summarize_readout(readout, lengths[b], label, net))
@@ -234,12 +249,17 @@ def _simulate(args) -> int:
         from eevact.sim.lava_runner import run_lava
 
         for b in tqdm(range(n), desc="lava", unit="recording"):
-            run = run_lava(net, frames[b], record=False)
+            one = net
+            if args.input_bias:
+                zeros, bias = recordings_as_input_bias(frames[b][:, None])
+                one, frames[b] = with_input_bias(net, bias[0]), zeros[:, 0]
+            run = run_lava(one, frames[b], record=False)
             readout = {k: v[:, 0] for k, v in run.readout.items()}
             recordings.append(summarize_readout(readout, lengths[b], items[b][1], net))
     accuracy = sum(r["correct"] for r in recordings) / len(recordings)
     _write_json(args.out, {"artifact": str(args.file), "data": str(args.data),
                            "format": args.format, "split": args.split, "backend": args.backend,
+                           "input_bias": args.input_bias,
                            "dt_us": net.dt_us, "class_names": list(net.class_names), "final_accuracy": accuracy,
                            "recordings": recordings})
     print(f"simulate: {n} recording(s) on {args.backend}, final accuracy {accuracy:.3f} "

@@ -19,6 +19,7 @@ from pathlib import Path
 from eevact.errors import InputError
 from eevact.paths import check_output_dir, dataset_inputs
 from eevact.eventdata.cli import add_format_argument
+from eevact.sim.cli import INPUT_BIAS_HELP
 
 #: eevact.early.evaluate.READOUTS, spelled out so that ``--help`` does not import torch
 #: (tests/test_evaluate_cli.py checks that the two agree).
@@ -48,6 +49,8 @@ def register(subparsers) -> None:
     p.add_argument("--readout", choices=READOUT_CHOICES, default="mean",
                    help="mean: the running mean of the readout membrane (the paper's Avg. Mem., "
                         "default); last: its value at each step (Last Mem.)")
+    p.add_argument("--input-bias", action="store_true",
+                   help="--backend fixed: " + INPUT_BIAS_HELP)
     add_device_argument(p)
     add_format_argument(p)
     p.set_defaults(func=evaluate)
@@ -71,6 +74,9 @@ def evaluate(args: argparse.Namespace) -> int:
     if not args.model.is_file():
         raise InputError(f"model file not found: {args.model}")
     if args.backend == "float":
+        if args.input_bias:
+            raise InputError("--input-bias drives an integer network's input neurons: use it "
+                             "with --backend fixed")
         if args.model.suffix in ARTIFACT_SUFFIXES:
             raise InputError(f"{args.model} is an exported integer network: evaluate it with "
                              "--backend fixed (--backend float needs the model.pt)")
@@ -82,7 +88,8 @@ def evaluate(args: argparse.Namespace) -> int:
             raise InputError(f"--float-model {args.float_model} does not exist")
         report = run_fixed_evaluation(args.model, args.data, args.out, args.batch_size,
                                       data_format=args.format, readout=args.readout,
-                                      float_model=args.float_model, device=args.device)
+                                      float_model=args.float_model, device=args.device,
+                                      input_bias=args.input_bias)
     row = report["table"]
     table = ", ".join(f"{t}s {v['1']:.3f}" for t, v in row.items())
     agreement = report.get("agreement")
@@ -133,7 +140,8 @@ def open_test_split(net, data_dir: Path, data_format: str = "folder", source: st
 
 def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", progress: bool = True,
                   info: dict | None = None, float_scores=None, observe: bool = False,
-                  device: str = "cpu", scores_out: dict | None = None) -> dict:
+                  device: str = "cpu", scores_out: dict | None = None,
+                  input_bias: bool = False) -> dict:
     """Early-recognition report of an :class:`~eevact.quantize.ir.IntNetwork` on ``dataset``.
 
     Runs the batched integer reference (:func:`eevact.sim.reference.run_reference`) over
@@ -151,7 +159,9 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
     node) as ``observed`` (else None); the integers are the same, the run several times
     slower. ``device``: where the reference computes (:func:`eevact.sim.reference.run_reference`;
     the same integers). ``scores_out``: a dict that receives the scores ``(T, N, n)`` as
-    ``"scores"``, for another row to be compared with. Writes nothing; the one scoring loop of ``eevact evaluate --backend fixed`` and
+    ``"scores"``, for another row to be compared with. ``input_bias``: each recording's
+    first frame drives the input neurons' bias, on zero counts
+    (:func:`eevact.deploy.netx_import.recordings_as_input_bias`). Writes nothing; the one scoring loop of ``eevact evaluate --backend fixed`` and
     ``eevact report``.
     """
     import torch
@@ -173,7 +183,13 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
         from eevact.sim.observe import Observer
         observer = Observer(net)
     for frames, y, n in tqdm(loader, desc="evaluate (fixed)", unit="batch", disable=not progress):
-        result = run_reference(net, frames, device=device,
+        bias = None
+        if input_bias:
+            from eevact.deploy.netx_import import recordings_as_input_bias
+
+            frames, bias = recordings_as_input_bias(frames)
+            frames = torch.from_numpy(frames)
+        result = run_reference(net, frames, device=device, input_bias=bias,
                                observe=None if observer is None else observer.next_batch(n))
         chunks.append((scores_mean(result) if readout == "mean" else result.readout["v"]).double())
         labels.append(y)
@@ -200,7 +216,8 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
 
 def run_fixed_evaluation(model: Path, data_dir: Path, out_dir: Path, batch_size: int = 8,
                          progress: bool = True, data_format: str = "folder", readout: str = "mean",
-                         float_model: Path | None = None, device: str = "cpu") -> dict:
+                         float_model: Path | None = None, device: str = "cpu",
+                         input_bias: bool = False) -> dict:
     """The whole fixed evaluation: ``model.pt`` (quantized in memory at 8 bits, percentile 100,
     as ``export-lava`` does) or an exported ``.h5`` + dataset → ``eval.json`` + PNG in
     ``out_dir``: :func:`load_network`, :func:`open_test_split`, :func:`score_network`,
@@ -211,6 +228,9 @@ def run_fixed_evaluation(model: Path, data_dir: Path, out_dir: Path, batch_size:
     if readout not in READOUT_CHOICES:
         raise InputError(f"unknown readout {readout!r} (choose from {', '.join(READOUT_CHOICES)})")
     net = load_network(model)
+    if input_bias:
+        from eevact.deploy.netx_import import input_neurons
+        input_neurons(net)  # the network has an input layer to drive, before any run
     dataset = open_test_split(net, data_dir, data_format, source=model)
     float_model = model if model.suffix not in ARTIFACT_SUFFIXES else float_model
     reference = None
@@ -227,7 +247,7 @@ def run_fixed_evaluation(model: Path, data_dir: Path, out_dir: Path, batch_size:
                            info={"model": str(model), "data": str(data_dir), "format": data_format,
                                  "split": "test",
                                  "float_model": None if float_model is None else str(float_model),
-                                 "device": str(device)},
-                           float_scores=reference, device=device)
+                                 "device": str(device), "input_bias": input_bias},
+                           float_scores=reference, device=device, input_bias=input_bias)
     write_report(report, out_dir)
     return report

@@ -37,15 +37,22 @@ from eevact.errors import InputError
 from eevact.quantize.ir import Input, IntNetwork
 from eevact.sim.lava_runner import (LavaRunError, Probe, lava_root_handlers_removed,
                                     simulator_cfg, supervised, wait_for_run)
+from eevact.sim.reference import trace_vars
 
-#: The neuron variables compared, as the IR's LIF trace names them.
-NEURON_VARS = ("u", "v", "s")
+
+def _probed(block, node_type: type) -> list[tuple[str, object]]:
+    """``(trace variable, Lava Var or OutPort)`` of a netx block's neuron, for every
+    variable the IR node type records (its ``TRACE``: a LIF's ``u``, ``v``, ``s``, a
+    SigmaDelta's ``sigma``, ``act``, ``residue``, ``error``, ``s``): ``s`` is the neuron's
+    ``s_out``, every other one its Var of that name."""
+    return [(var, block.neuron.s_out if var == "s" else getattr(block.neuron, var))
+            for var in trace_vars(node_type)]
 
 
 @dataclass
 class NetxRun:
-    """``trace``: ``{IR node: {"u"|"v"|"s": int64 (steps, 1, *IR shape)}}`` for every netx
-    block the import maps (its ``metadata["netx"]["layers"]``); ``run_s``: seconds spent
+    """``trace``: ``{IR node: {var: int64 (steps, 1, *IR shape)}}``, the variables of the node
+    type's ``TRACE`` (a LIF's ``u``, ``v``, ``s``), for every netx block the import maps (its ``metadata["netx"]["layers"]``); ``run_s``: seconds spent
     stepping; ``steps_per_s``; ``wall_s``: the whole call, lava-dl import and build included."""
     trace: dict[str, dict[str, torch.Tensor]]
     steps: int
@@ -78,8 +85,9 @@ RESET_MODES = ("processes", "network")
 def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list[str] | None = None,
              *, steps: int | None = None, input_bias=None, reset_interval: int | None = None,
              reset_offset: int = 0, resets: str = "processes") -> NetxRun:
-    """Runs the netx file ``path`` on one recording ``frames (T, C, H, W)`` of non-negative
-    integer counts, clipped to ``net``'s input ``max_count``. ``net`` is the IR the file
+    """Runs the netx file ``path`` on one recording ``frames (T, C, H, W)`` of integer
+    counts, clipped to ``net``'s input range ``[min_count, max_count]`` (signed values for
+    an SDNN input). ``net`` is the IR the file
     stands for; ``layers`` names its nodes that netx's blocks are, in order (default: the
     import's ``metadata["netx"]["layers"]``; for a file :mod:`eevact.deploy.netx_export`
     wrote, the part's ``neurons``).
@@ -88,7 +96,8 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list
     :func:`eevact.deploy.netx_import.with_input_bias` takes it), set as lava-dl's tests set
     it; then ``frames`` may be None (no source: ``steps`` steps are run). ``reset_interval``
     (None: no reset), ``reset_offset``, ``resets``: netx's periodic reset (module
-    docstring)."""
+    docstring). The import's ``num_layers``, ``skip_layers`` and ``spike_exp``
+    (``metadata["netx"]``) are passed to ``hdf5.Network`` as they were given to it."""
     t0 = time.perf_counter()
     from lava.lib.dl import netx
     from lava.magma.core.run_conditions import RunSteps
@@ -107,7 +116,8 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list
             raise InputError("without frames, give the input bias and the steps to run")
         steps = int(steps)
     else:
-        frames = np.minimum(np.asarray(frames, dtype=np.int64), int(inp.max_count))
+        frames = np.clip(np.asarray(frames, dtype=np.int64), min(int(inp.min_count), 0),
+                         int(inp.max_count))
         if frames.ndim != 4 or tuple(frames.shape[1:]) != tuple(inp.shape):
             raise InputError(f"frames have shape {frames.shape}, expected (T, {inp.shape})")
         steps = frames.shape[0]
@@ -116,6 +126,12 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list
     with lava_root_handlers_removed():
         reset_args = ({} if reset_interval is None or resets == "processes" else
                       {"reset_interval": int(reset_interval), "reset_offset": int(reset_offset)})
+        meta = net.metadata.get("netx", {})
+        for key in ("num_layers", "spike_exp"):
+            if meta.get(key) is not None:
+                reset_args[key] = int(meta[key])
+        if meta.get("skip_layers"):
+            reset_args["skip_layers"] = int(meta["skip_layers"])
         network = netx.hdf5.Network(net_config=str(path), input_message_bits=bits, **reset_args)
         blocks = list(network.layers)
         # an input layer of neurons gets the counts as its a_in (its own inp goes nowhere)
@@ -143,8 +159,7 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list
         probes: dict[tuple[str, str], list[Probe]] = {}
         with supervised(network, probes) as (signals, finished):
             for name, block in zip(layers, blocks):
-                for var, port in (("u", block.neuron.u), ("v", block.neuron.v),
-                                  ("s", block.neuron.s_out)):
+                for var, port in _probed(block, type(net.nodes[name])):
                     probes[(name, var)] = [Probe(port, before_post_mgmt=bool(reset_processes))]
             network.create_runtime(run_cfg=simulator_cfg())
             t_run = time.perf_counter()

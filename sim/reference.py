@@ -770,7 +770,7 @@ class _Program:
         preds = self.preds[name]
         in_shape = self.feature_shape[preds[0]] if preds else None
         if isinstance(node, Input):
-            shape, binary = tuple(node.shape), int(node.max_count) <= 1
+            shape, binary = tuple(node.shape), int(node.max_count) <= 1 and int(node.min_count) >= -1
         elif isinstance(node, Conv):
             _check_shape(in_shape, node.in_shape, f"input of conv {name!r}")
             op = self.ops[name] = _ConvOp(node)
@@ -804,7 +804,7 @@ class _Program:
         self.feature_shape[name], self.binary[name] = shape, binary
         # A static bound on max|output| where the node type gives one (saves a pass per synapse).
         if isinstance(node, Input):
-            self.input_max[name] = int(node.max_count)
+            self.input_max[name] = max(int(node.max_count), -int(node.min_count))
         elif type(node) in NEURON_RULES:
             self.input_max[name] = NEURON_RULES[type(node)].output_bound
         elif isinstance(node, (Flatten, Concat)):
@@ -839,8 +839,10 @@ def _prepare_frames(frames, node: Input) -> torch.Tensor:
                          f"{', '.join(str(d) for d in node.shape)})")
     if frames.shape[0] == 0 or frames.shape[1] == 0:
         raise InputError(f"frames have shape {tuple(frames.shape)}: no steps or no recordings")
-    # unsigned counts cannot be negative; a min is one pass without a temporary
-    if frames.dtype not in (torch.bool, torch.uint8) and int(frames.min()) < 0:
+    # unsigned counts cannot be negative; a min is one pass without a temporary (a signed
+    # input, Input.min_count < 0, is clipped to its range instead)
+    if int(node.min_count) >= 0 and frames.dtype not in (torch.bool, torch.uint8) \
+            and int(frames.min()) < 0:
         raise InputError("frames hold negative event counts")
     return frames
 
@@ -877,11 +879,13 @@ def run_reference(net: IntNetwork, frames, *, record: bool = False,
                   batch_size: int | None = None, progress: bool = False,
                   chunk_steps: int | None = None, count_synops: bool = True,
                   observe: Callable | None = None, device="cpu",
-                  engine: str | None = None, probes: str = "lava") -> ReferenceResult:
+                  engine: str | None = None, probes: str = "lava",
+                  input_bias=None) -> ReferenceResult:
     """Runs the integer network on event-count frames, bit-exact with the Lava graph.
 
     ``frames``: integer tensor or array ``(T, B, *Input.shape)`` of non-negative counts;
-    counts above ``Input.max_count`` are clipped to it. Nodes run in
+    counts above ``Input.max_count`` are clipped to it (a signed input, ``Input.min_count
+    < 0``, takes values down to ``min_count``: netx's SDNN inputs). Nodes run in
     ``net.topological_order()``: Flatten is a C-order reshape, Concat joins its inputs
     along the feature axis in edge order, synapses and neurons follow :func:`conv_all_steps`,
     :func:`dense_all_steps`, :func:`lif_step`, :func:`li_readout_step`.
@@ -902,7 +906,11 @@ def run_reference(net: IntNetwork, frames, *, record: bool = False,
     ``probes``: how the recorded trace reads the states (:func:`probe_view`): ``"lava"``
     (default: Lava's CPU model, bit-exact with eevact's Lava graph) or ``"loihi2"`` (what a
     Loihi 2 chip's probes report; the dynamics are the same). The chip's reset timing is
-    the network's own (``import-netx --reset-timing loihi2``).
+    the network's own (``import-netx --reset-timing loihi2``). ``input_bias``: one
+    ``bias_mant`` per recording for the network's input layer of neurons (``(B, C, H, W)``,
+    ``(B, C)`` or ``(B,)``; :func:`eevact.deploy.netx_import.check_input_bias`), replacing the
+    node's own: lava-dl's way to feed a sample, each recording its own, in one batched run
+    (the same integers as :func:`~eevact.deploy.netx_import.with_input_bias` one at a time).
     """
     if probes not in SPIKE_STEP_V:
         raise InputError(f"probes must be one of {', '.join(SPIKE_STEP_V)}, got {probes!r}")
@@ -913,6 +921,7 @@ def run_reference(net: IntNetwork, frames, *, record: bool = False,
         raise InputError(f"batch_size must be at least 1, got {batch_size}")
     if chunk_steps is not None and int(chunk_steps) < 1:
         raise InputError(f"chunk_steps must be at least 1, got {chunk_steps}")
+    bias = None if input_bias is None else _input_bias(program, input_bias, B)
     bs = program.batch_size(B, T) if batch_size is None else min(int(batch_size), B)
     from tqdm import tqdm
     parts = []
@@ -921,13 +930,42 @@ def run_reference(net: IntNetwork, frames, *, record: bool = False,
         for b0 in range(0, B, bs):
             sub = frames[:, b0:b0 + bs]
             steps = program.chunk_steps(sub.shape[1], T) if chunk_steps is None else int(chunk_steps)
-            parts.append(_run_batch(program, sub, record, steps, bar, count_synops,
+            biased = program if bias is None else _biased(program, *bias, b0, sub.shape[1])
+            parts.append(_run_batch(biased, sub, record, steps, bar, count_synops,
                                     None if observe is None else
                                     (lambda *args, b0=b0: observe(b0, *args))))
     result = _concat_batches(parts)
     if record and probes != "lava":
         result = dataclasses.replace(result, trace=probe_view(net, result.trace, probes))
     return result
+
+
+def _input_bias(program: _Program, input_bias, batch: int) -> tuple[str, torch.Tensor]:
+    """``(input neurons, bias = bias_mant << bias_exp as (B, *shape) int64)``."""
+    from eevact.deploy.netx_import import check_input_bias
+
+    name, values = check_input_bias(program.net, input_bias, batched=True)
+    if values.shape[0] != batch:
+        raise InputError(f"input bias for {values.shape[0]} recordings, frames hold {batch}")
+    node = program.net.nodes[name]
+    shape = tuple(int(d) for d in node.shape)
+    mant = torch.from_numpy(values)
+    if mant.dim() == 1:
+        mant = mant.reshape((batch,) + (1,) * len(shape))
+    elif mant.dim() == 2 and len(shape) == 3 and mant.shape[1] == shape[0]:
+        mant = mant.reshape(batch, shape[0], 1, 1)
+    bias = torch.broadcast_to(mant << int(node.bias_exp), (batch, *shape)).contiguous()
+    return name, bias
+
+
+def _biased(program: _Program, name: str, bias: torch.Tensor, b0: int, b: int) -> _Program:
+    """``program`` with the LIF ``name``'s bias that of recordings ``b0 … b0 + b − 1``: a
+    ``(b, *shape)`` bias broadcasts over the batch as a per-neuron one does."""
+    out = copy.copy(program)
+    out.ops = dict(program.ops)
+    out.ops[name] = dataclasses.replace(program.ops[name],
+                                        bias=bias[b0:b0 + b].to(program.device))
+    return out
 
 
 def _run_batch(program: _Program, frames: torch.Tensor, record: bool, steps: int,
@@ -1030,10 +1068,11 @@ def _run_node(program: _Program, name: str, node, ins: list[torch.Tensor],
     """One node over one chunk of steps: its output ``(t, B, *shape)`` and the trace
     variables of that chunk (a LIF's ``u``, ``v`` only when recording)."""
     if isinstance(node, Input):
+        low = int(node.min_count) if int(node.min_count) < 0 else None
         if record:
-            s = frames.to(torch.int64).clamp_(max=max_count)
+            s = frames.to(torch.int64).clamp_(min=low, max=max_count)
         else:  # counts stay in their (small) dtype; the first synapse converts them once
-            s = frames if frames.dtype == torch.bool else frames.clamp(max=max_count)
+            s = frames if frames.dtype == torch.bool else frames.clamp(min=low, max=max_count)
         return s, {"s": s}
     if isinstance(node, (Conv, Dense)):
         (x,) = ins

@@ -155,7 +155,8 @@ def _merge_per_node(total: dict, part: dict) -> None:
 
 
 def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = True, *,
-                    fast: bool = False, allow_silent: bool = False) -> dict:
+                    fast: bool = False, allow_silent: bool = False,
+                    input_bias: bool = False) -> dict:
     """Runs the reference and Lava on the first ``samples`` recordings of ``dataset``
     (an ``EventDataset``, items ``(frames (T, C, H, W), label)``), each truncated or
     zero-padded to ``steps`` steps, and compares every recorded value.
@@ -179,6 +180,12 @@ def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = Tru
     "first_divergence", "by_var"}`` (None without ``fast``).
 
     ``passed``: bit-exact, the fast readout bit-exact where run, and not ``silent_failed``.
+
+    ``input_bias``: each recording is fed as lava-dl's tests feed a sample
+    (:func:`eevact.deploy.netx_import.recordings_as_input_bias`): its first frame is the
+    input neurons' ``bias_mant`` and the counts are zero; the reference runs all of them in
+    one batch (``run_reference(input_bias=…)``), Lava each one's own network
+    (:func:`~eevact.deploy.netx_import.with_input_bias`).
     """
     import torch
     from tqdm import tqdm
@@ -197,15 +204,22 @@ def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = Tru
     items = [dataset[i] for i in range(samples)]
     frames = np.stack([fit_steps(np.asarray(f), steps) for f, _ in items], axis=1)
     order = net.topological_order()
+    bias = None
+    if input_bias:
+        from eevact.deploy.netx_import import recordings_as_input_bias, with_input_bias
+
+        frames, bias = recordings_as_input_bias(frames)
+        with_input_bias(net, bias[0])  # the network has an input layer to drive
 
     t0 = time.perf_counter()
-    ref = run_reference(net, torch.from_numpy(frames), record=True, progress=False)
+    ref = run_reference(net, torch.from_numpy(frames), record=True, progress=False,
+                        input_bias=bias)
     ref_s = time.perf_counter() - t0
     readout_name = net.output_name
     fast_readout = None
     if fast:
         fast_readout = run_reference(net, torch.from_numpy(frames), record=False,
-                                     progress=False).readout
+                                     progress=False, input_bias=bias).readout
     fast_total = {"values_compared": 0, "mismatches": 0, "first_divergence": None, "by_var": {}}
 
     total = {"values_compared": 0, "mismatches": 0, "first_divergence": None}
@@ -213,7 +227,8 @@ def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = Tru
     per_sample = []
     lava_run_s = lava_wall_s = 0.0
     for i in tqdm(range(samples), desc="lava", unit="recording", disable=not progress):
-        run = run_lava(net, frames[:, i], record=True)
+        run = run_lava(net if bias is None else with_input_bias(net, bias[i]), frames[:, i],
+                       record=True)
         lava_run_s += run.run_s
         lava_wall_s += run.wall_s
         ref_i = {n: {k: v[:, i:i + 1] for k, v in d.items()} for n, d in ref.trace.items()}

@@ -42,7 +42,7 @@ def test_round_trip_is_exact_field_by_field(artifact, quantized):
     net, report = quantized
     back = read_artifact(artifact)
     assert list(back.nodes) == list(net.nodes)
-    assert {type(n).__name__ for n in back.nodes.values()} == set(NODE_TYPES) - GATED_TYPES
+    assert {type(n).__name__ for n in back.nodes.values()} == set(NODE_TYPES) - GATED_TYPES - SDN_TYPES
     _assert_same_nodes(net, back)
     assert back.dt_us == 2000 and back.class_names == CLASSES and back.encoding == {**ENCODING}
     assert read_report(artifact) == report
@@ -50,6 +50,8 @@ def test_round_trip_is_exact_field_by_field(artifact, quantized):
 
 #: Node types the PLIF fixture lacks; ``gated_network`` covers them.
 GATED_TYPES = {"ADLIF", "EGU", "EGRU"}
+#: netx's sigma-delta neurons: ``tests/test_netx_sdnn.py`` round-trips a network of them.
+SDN_TYPES = {"Delta", "SigmaDelta", "Sigma"}
 
 
 def gated_network() -> IntNetwork:

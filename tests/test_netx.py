@@ -77,7 +77,8 @@ def test_imported_network_runs_on_eevacts_lava_graph_and_decodes_spike_counts():
     assert torch.equal(ref.trace["decoder"]["S"].reshape(20, -1), 64 * before)
 
 
-def _write_test_netx(path: Path, weight_scale: int = 1, layer_type: str = "conv", groups: int = 1):
+def _write_test_netx(path: Path, weight_scale: int = 1, layer_type: str = "conv", groups: int = 1,
+                     neuron_type: str = "CUBA"):
     """A netx file as slayer's ``export_hdf5`` writes one: an input layer without neurons
     ``(2, 12, 16)``, a conv (stride (2, 1), padding (1, 0): unequal, to catch an axis swap),
     flatten, a dense CUBA layer, and a final dense layer without a neuron."""
@@ -85,7 +86,7 @@ def _write_test_netx(path: Path, weight_scale: int = 1, layer_type: str = "conv"
 
     def neuron(g, i_decay, v_decay, vth):
         n = g.create_group("neuron")
-        n["type"] = np.array(b"CUBA", dtype=object)
+        n["type"] = np.array(neuron_type.encode(), dtype=object)
         n["iDecay"], n["vDecay"], n["vThMant"] = np.int64(i_decay), np.int64(v_decay), np.int64(vth)
         n["refDelay"], n["gradedSpike"] = np.int64(1), np.bool_(False)
 
@@ -381,7 +382,7 @@ def _error_line(capsys) -> str:
 
 
 @pytest.mark.parametrize("case,needle", [
-    ("sdnn", "neuron type SDNN"),
+    ("rf", "neuron type RF_IZ"),
     ("delays", "synaptic delays"),
     ("pool", "netx itself does not implement 'pool'"),
     ("groups", "groups 2"),
@@ -390,11 +391,12 @@ def _error_line(capsys) -> str:
     ("not-hdf5", "not an HDF5 file"),
 ])
 def test_import_netx_refuses_with_one_line(case, needle, tmp_path, capsys):
-    path = {"sdnn": NETX_TESTS / "gts/pilotnet_sdnn/network.net",
-            "delays": NETX_TESTS / "gts/ntidigits/ntidigits.net",
+    path = {"delays": NETX_TESTS / "gts/ntidigits/ntidigits.net",
             "missing": tmp_path / "missing.net"}.get(case)
     if case == "pool":
         path = _write_test_netx(tmp_path / "pool.net", layer_type="pool")
+    elif case == "rf":  # netx's resonate-and-fire neurons
+        path = _write_test_netx(tmp_path / "rf.net", neuron_type="RF_IZ")
     elif case == "groups":
         path = _write_test_netx(tmp_path / "groups.net", groups=2)
     elif case == "weight":

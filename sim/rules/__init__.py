@@ -4,3 +4,4 @@ unit; importing this package registers each with :func:`eevact.sim.reference.reg
 from eevact.sim.rules import adlif  # noqa: F401
 from eevact.sim.rules import egu  # noqa: F401
 from eevact.sim.rules import egru  # noqa: F401
+from eevact.sim.rules import sdnn  # noqa: F401
