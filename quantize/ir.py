@@ -486,8 +486,25 @@ def _sdn_check(node, name: str) -> None:
                                  f"exceeds 2^23 - 1")
 
 
+class _SigmaDeltaNode(NodeBase):
+    """What the three sigma-delta node types share: a ``shape`` their input has too, graded
+    events ``s``, and (with a delta encoder) ``vth``, ``bias`` that fit Lava's Vars once
+    scaled by ``2^(spike_exp + state_exp)``."""
+    EVENTS: ClassVar = "s"
+    GRADED: ClassVar = True
+
+    def check_parameters(self, name, shape=None):
+        super().check_parameters(name, shape)
+        if hasattr(self, "spike_exp"):
+            _sdn_check(self, name)
+
+    def output_shape(self, name, inputs):
+        _expect(name, "input", inputs[0], tuple(self.shape))
+        return tuple(self.shape)
+
+
 @dataclass
-class Delta(NodeBase):
+class Delta(_SigmaDeltaNode):
     """Lava's stock delta encoder (``lava.proc.sdn.process.Delta``, ``PyDeltaModelFixed``):
     netx's SDNN input layer. Graded input ``a`` (a synapse's output, or the recording's
     values themselves when it reads the :class:`Input`), ``x = a << E`` with ``E =
@@ -507,20 +524,10 @@ class Delta(NodeBase):
     spike_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
     state_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
     TRACE: ClassVar = ("act", "residue", "error", "s")
-    EVENTS: ClassVar = "s"
-    GRADED: ClassVar = True
-
-    def check_parameters(self, name, shape=None):
-        super().check_parameters(name, shape)
-        _sdn_check(self, name)
-
-    def output_shape(self, name, inputs):
-        _expect(name, "input", inputs[0], tuple(self.shape))
-        return tuple(self.shape)
 
 
 @dataclass
-class SigmaDelta(NodeBase):
+class SigmaDelta(_SigmaDeltaNode):
     """Lava's stock sigma-delta neuron (``lava.proc.sdn.process.SigmaDelta``,
     ``PySigmaDeltaModelFixed``): netx's SDNN layer. Graded input ``a``, ``E = spike_exp +
     state_exp``::
@@ -545,20 +552,10 @@ class SigmaDelta(NodeBase):
     spike_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
     state_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
     TRACE: ClassVar = ("sigma", "act", "residue", "error", "s")
-    EVENTS: ClassVar = "s"
-    GRADED: ClassVar = True
-
-    def check_parameters(self, name, shape=None):
-        super().check_parameters(name, shape)
-        _sdn_check(self, name)
-
-    def output_shape(self, name, inputs):
-        _expect(name, "input", inputs[0], tuple(self.shape))
-        return tuple(self.shape)
 
 
 @dataclass
-class Sigma(NodeBase):
+class Sigma(_SigmaDeltaNode):
     """Lava's stock sigma decoder (``lava.proc.sdn.process.Sigma``, ``PySigmaModelFixed``):
     netx's SDNN output layer (``sigma_output``)::
 
@@ -567,12 +564,6 @@ class Sigma(NodeBase):
     the running sum of its graded input, sent every step (int32, unsaturated)."""
     shape: tuple[int, ...]
     TRACE: ClassVar = ("sigma", "s")
-    EVENTS: ClassVar = "s"
-    GRADED: ClassVar = True
-
-    def output_shape(self, name, inputs):
-        _expect(name, "input", inputs[0], tuple(self.shape))
-        return tuple(self.shape)
 
 
 #: How EGU and EGRU compute their sigmoid and tanh (both interpreters; docs/units.md).

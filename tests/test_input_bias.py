@@ -24,7 +24,7 @@ from eevact.deploy.netx_import import read_netx, recordings_as_input_bias, with_
 from eevact.sim.reference import run_reference
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_netx import NETX_TESTS, _write_stream_netx  # noqa: E402
+from test_netx import NETX_TESTS, import_stream  # noqa: E402
 from test_netx_gts import SAMPLE, _input_bias  # noqa: E402
 
 
@@ -75,7 +75,7 @@ def test_input_bias_shapes_and_refusals():
             run_reference(net, zeros, input_bias=bad)
 
 
-def _with_input_neurons(path: Path) -> Path:
+def _with_input_neurons(path: Path) -> None:
     """The synthetic-data netx file with a CUBA neuron on its (2, 32, 32) input layer
     (``iDecay 4096``, ``vDecay 512``, ``vThMant 1``): a first frame's count ``c`` drives
     ``v`` by ``c << 6`` per step, over the threshold ``1 << 6`` within two steps (a
@@ -84,19 +84,12 @@ def _with_input_neurons(path: Path) -> Path:
         n = f["layer/0"].create_group("neuron")
         n["type"], n["iDecay"], n["vDecay"], n["vThMant"] = (np.array(b"CUBA", dtype=object),
                                                              4096, 512, 1)
-    return path
 
 
 @pytest.fixture(scope="module")
 def biased(tmp_path_factory):
-    from eevact.eventdata.synth import generate
-
     tmp = tmp_path_factory.mktemp("input_bias")
-    data = generate(tmp / "data", seed=2, n_subjects=2, test_subjects=1, repeats=1, frame_size=32)
-    artifact = tmp / "net.h5"
-    source = _with_input_neurons(_write_stream_netx(tmp / "stream.net"))
-    assert main(["import-netx", str(source), "--out", str(artifact), "--data", str(data)]) == 0
-    return tmp, data, artifact
+    return (tmp, *import_stream(tmp, _with_input_neurons))
 
 
 def test_verify_simulate_and_evaluate_take_the_input_bias(biased, capsys):
@@ -154,13 +147,7 @@ def test_verify_simulate_and_evaluate_take_the_input_bias(biased, capsys):
 ])
 def test_input_bias_refused_where_there_is_nothing_to_drive(argv, needle, tmp_path, capsys):
     """A network whose input goes straight into a synapse has no input neurons to bias."""
-    from eevact.eventdata.synth import generate
-
-    data = generate(tmp_path / "data", seed=2, n_subjects=2, test_subjects=1, repeats=1,
-                    frame_size=32)
-    artifact = tmp_path / "plain.h5"
-    assert main(["import-netx", str(_write_stream_netx(tmp_path / "plain.net")), "--out",
-                 str(artifact), "--data", str(data)]) == 0
+    data, artifact = import_stream(tmp_path)
     capsys.readouterr()
     command, *rest = argv
     assert main([command, str(artifact), "--data", str(data), "--input-bias",

@@ -206,17 +206,25 @@ def _write_stream_netx(path: Path) -> Path:
     return path
 
 
+def import_stream(tmp: Path, edit=None) -> tuple[Path, Path]:
+    """Synthetic data in ``tmp`` and :func:`_write_stream_netx`'s network for it (``edit(path)``
+    may change the file first), imported with ``--data``: ``(data, .h5)``."""
+    from eevact.eventdata.synth import generate
+
+    data = generate(tmp / "data", seed=2, n_subjects=2, test_subjects=1, repeats=1, frame_size=32)
+    source = _write_stream_netx(tmp / "stream.net")
+    if edit is not None:
+        edit(source)
+    artifact = tmp / "net.h5"
+    assert main(["import-netx", str(source), "--out", str(artifact), "--data", str(data)]) == 0
+    return data, artifact
+
+
 @pytest.fixture(scope="module")
 def netx_stream(tmp_path_factory):
     """Synthetic data and a netx network for it, imported with ``--data``: ``(tmp, data, .h5)``."""
-    from eevact.eventdata.synth import generate
-
     tmp = tmp_path_factory.mktemp("netx_stream")
-    data = generate(tmp / "data", seed=2, n_subjects=2, test_subjects=1, repeats=1, frame_size=32)
-    artifact = tmp / "net.h5"
-    assert main(["import-netx", str(_write_stream_netx(tmp / "stream.net")), "--out", str(artifact),
-                 "--data", str(data)]) == 0
-    return tmp, data, artifact
+    return (tmp, *import_stream(tmp))
 
 
 def test_import_netx_with_a_dataset_runs_evaluate_simulate_and_verify(netx_stream, capsys):
