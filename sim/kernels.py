@@ -179,6 +179,55 @@ def egru_cell(x_u, x_r, x_z, h_z, bias_hz, vth, gate_lo, gate_shift, gate_table,
         c_out[i] = c[i]
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _wrap32(x):
+    """Two's-complement wrap of an int64 to int32's range (numpy's int32 overflow)."""
+    return ((x + 2147483648) & 0xFFFFFFFF) - 2147483648
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def sdn_chunk(a, kind, shift, bias, theta, relu, cum_error, state_exp, sigma, act, residue,
+              error, s_out, sigma_out, act_out, residue_out, error_out):
+    """A sigma-delta node's rule (:mod:`eevact.sim.rules.sdnn`) over a chunk ``a (T, N)``
+    int64: ``kind`` 0 Delta (``x = a << shift``), 1 SigmaDelta (``sigma += a``, ``x = sigma
+    + bias``, ReLU when ``relu``), 2 Sigma (``sigma += a``, sent as it is); then the delta
+    encoder with threshold ``theta`` (``cum_error``: on the accumulated error), payload
+    ``s' >> state_exp``; all int32-wrapped as Lava's models compute. The states ``(N,)`` are
+    updated in place; every step's ``s`` and states are written to the ``*_out`` arrays."""
+    steps, n = a.shape
+    for block in numba.prange((n + BLOCK - 1) // BLOCK):
+        lo, hi = block * BLOCK, min(n, block * BLOCK + BLOCK)
+        for t in range(steps):
+            for i in range(lo, hi):
+                if kind == 0:
+                    x = _wrap32(a[t, i] << shift)
+                else:
+                    sigma[i] = _wrap32(sigma[i] + a[t, i])
+                    sigma_out[t, i] = sigma[i]
+                    if kind == 2:
+                        s_out[t, i] = sigma[i]
+                        continue
+                    x = _wrap32(sigma[i] + bias[i])
+                    if relu and x < 0:
+                        x = 0
+                d = _wrap32(_wrap32(x - act[i]) + residue[i])
+                sent = 0
+                if cum_error:
+                    error[i] = _wrap32(error[i] + d)
+                    if abs(error[i]) >= theta:
+                        sent = d
+                    if sent != 0:
+                        error[i] = 0
+                elif abs(d) >= theta:
+                    sent = d
+                residue[i] = _wrap32(d - sent)
+                act[i] = x
+                s_out[t, i] = sent >> state_exp
+                act_out[t, i] = x
+                residue_out[t, i] = residue[i]
+                error_out[t, i] = error[i]
+
+
 # --- event-driven synapses ------------------------------------------------------------------
 #
 # A spiking layer fires at a few per cent of (step, neuron) pairs and the input frames are

@@ -87,7 +87,35 @@ def sdn_step(a: torch.Tensor, state: dict, node, k: SDNConstants) -> torch.Tenso
     return delta_step(x.clamp(min=0) if k.relu else x, state, k)
 
 
+#: ``kind`` of :func:`eevact.sim.kernels.sdn_chunk` per node type.
+KINDS = {Delta: 0, SigmaDelta: 1, Sigma: 2}
+
+
 def _run(program, name, node, a, state, consts, record, recurrent):
+    """The chunk ``a (n, B, *shape)`` through :func:`eevact.sim.kernels.sdn_chunk` (the rule
+    of :func:`sdn_step`, compiled: one pass instead of about fifteen torch operations per
+    step), every ``TRACE`` variable recorded."""
+    from eevact.sim.kernels import sdn_chunk
+
+    k = consts
+    a = a.to(torch.int64)
+    steps, batch = a.shape[:2]
+    flat = {key: v.to(torch.int64).contiguous().reshape(-1).clone() for key, v in state.items()}
+    for key in ("act", "residue", "error"):
+        flat.setdefault(key, torch.zeros(1, dtype=torch.int64))
+    out = {var: torch.empty_like(a) for var in ("s", "sigma", "act", "residue", "error")}
+    bias = (torch.zeros(1, dtype=torch.int64) if k.bias is None else
+            torch.broadcast_to(k.bias, a.shape[1:]).contiguous().reshape(-1))
+    sdn_chunk(a.contiguous().reshape(steps, -1).numpy(), KINDS[type(node)], k.exp, bias.numpy(),
+              k.theta, k.relu, k.cum_error, k.state_exp,
+              *(flat[key].numpy() for key in ("sigma", "act", "residue", "error")),
+              *(out[var].reshape(steps, -1).numpy() for var in ("s", "sigma", "act", "residue",
+                                                                 "error")))
+    new = {key: flat[key].reshape(batch, *a.shape[2:]) for key in state}
+    return out["s"], {var: out[var] for var in type(node).TRACE}, new
+
+
+def _torch_run(program, name, node, a, state, consts, record, recurrent):
     """The chunk ``a (n, B, *shape)`` one :func:`sdn_step` at a time, every ``TRACE``
     variable recorded (element-wise torch operations: any device)."""
     a = a.to(torch.int64)
@@ -104,4 +132,4 @@ def _run(program, name, node, a, state, consts, record, recurrent):
 for _type in (Delta, SigmaDelta, Sigma):
     register_rule(_type, NeuronRule(prepare=lambda program, name, node: SDNConstants.of(node),
                                     zeros=_zeros, run=_run, output_bound=None,
-                                    binary_output=False, torch_run=_run))
+                                    binary_output=False, torch_run=_torch_run))
