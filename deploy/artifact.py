@@ -23,7 +23,8 @@ value that reproduces version 1's behaviour, its dataclass default (``early_on =
 the initial states 0). An initial state (role ``"initial"``, e.g. ``EGU.c_init``) absent
 from a version 2 file is 0 too: such a file was written before the field existed, when
 that state started at 0. So is a config field added within version 2 (:data:`ADDED_IN_VERSION_2`:
-``state_bits`` 24, ``rest_steps`` 0, a LIF's ``reset_interval`` 0: no periodic reset).
+``state_bits`` 24, ``rest_steps`` 0, a LIF's ``reset_interval`` 0: no periodic reset, a
+Dense's ``delay`` 0: no synaptic delay beyond its one step).
 """
 from __future__ import annotations
 
@@ -46,7 +47,8 @@ from eevact.quantize.ir import NODE_TYPES, IntNetwork, node_fields
 FORMAT = "eevact-ir"
 FORMAT_VERSION = 2
 #: Config fields added within version 2, read as their default from a file that lacks them.
-ADDED_IN_VERSION_2 = {"state_bits", "rest_steps", "M_rest", "reset_interval", "reset_offset"}
+ADDED_IN_VERSION_2 = {"state_bits", "rest_steps", "M_rest", "reset_interval", "reset_offset",
+                      "delay"}
 #: Versions this eevact reads.
 READ_VERSIONS = (1, 2)
 _STR = h5py.string_dtype(encoding="utf-8")

@@ -22,7 +22,11 @@ agree bit for bit. How each node maps, and why:
   ``weight_exp`` one lower: ``(Σ 2m·x) >> 1`` is ``Σ m·x`` exactly (the sum of even
   numbers is even; for a negative IR exponent, ``floor(2Σ / 2^(k+1)) = floor(Σ / 2^k)``).
   A single-sign matrix keeps its 8-bit magnitudes [0, 255] and is stored as it is
-  (:func:`lava_dense_weights`).
+  (:func:`lava_dense_weights`). A Dense with synaptic delays (``delay`` not all 0) is
+  Lava's stock ``lava.proc.dense.process.DelayDense`` instead (``PyDelayDenseModelBitAcc``:
+  an input at Lava step ``t`` through a synapse of delay ``d`` reaches the output at
+  ``t + 1 + d``; each delay's sum shifted by ``weight_exp`` on its own), with the same
+  stored weights and the delays as an ``(out, in)`` matrix in the weights' column order.
 * ``Flatten``: Lava flattens its ``(W, H, C)`` tensors in C order (``ReshapePort``,
   ``.flatten()``), the IR flattens ``(C, H, W)``; the Dense columns are permuted so that
   Lava's flatten order meets the IR's weights.
@@ -60,6 +64,7 @@ import numpy as np
 import eevact.deploy  # noqa: F401  (installs the Python 3.11 shim before lava is imported)
 from lava.magma.core.process.process import AbstractProcess
 from lava.proc.conv.process import Conv as LavaConv
+from lava.proc.dense.process import DelayDense as LavaDelayDense
 from lava.proc.dense.process import Dense as LavaDense
 from lava.proc.io.injector import Injector
 from lava.proc.io.reset import Reset
@@ -314,14 +319,22 @@ class _Builder:
             raise InputError(f"dense {name!r} after a concat has weight_exp {node.weight_exp} "
                              f"and num_message_bits {node.num_message_bits}: Lava can split "
                              f"only a binary Dense with weight_exp >= 0 exactly")
+        delays = node.delays() if node.max_delay() else None
         parts, start = [], 0
         for i, (src, size) in enumerate(zip(sources, sizes)):
             block, exp = lava_dense_weights(
                 dense_columns_to_lava(w[:, start:start + size], self.shape[src]), node.weight_exp)
+            args = dict(weights=block, weight_exp=exp, num_weight_bits=8,
+                        num_message_bits=int(node.num_message_bits),
+                        name=name if len(sources) == 1 else f"{name}[{i}]")
+            if delays is None:
+                dense = LavaDense(**args)
+            else:  # the same column permutation as the weights; int64, as DelayDense wants
+                block_delays = dense_columns_to_lava(delays[:, start:start + size],
+                                                     self.shape[src]).astype(int)
+                dense = LavaDelayDense(delays=block_delays,
+                                       max_delay=max(1, int(block_delays.max())), **args)
             start += size
-            dense = LavaDense(weights=block, weight_exp=exp, num_weight_bits=8,
-                              num_message_bits=int(node.num_message_bits),
-                              name=name if len(sources) == 1 else f"{name}[{i}]")
             port = self.out_port[src]
             (port.flatten() if len(self.shape[src]) > 1 else port).connect(dense.s_in)
             parts.append(dense)

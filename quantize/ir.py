@@ -16,7 +16,8 @@ Conventions (the reference's; ``deploy/`` translates them to Lava's):
   (:class:`Conv`, :class:`Dense`) delays its output by one step, as Lava's stock
   ``PyConvModelFixed`` / ``PyDenseModelBitAcc`` do; :meth:`IntNetwork.latency` gives each
   node's delay from the input, and the inputs of a :class:`Concat` must have equal
-  latency.
+  latency. A :class:`Dense` may add per-synapse delays on top of that step (``delay``,
+  Lava's ``DelayDense``); its latency counts the one step they all have.
 * Neuron arithmetic is that of Lava's ``PyLifModelBitAcc`` (``docs/artifact-format.md``, LIF):
   24-bit states, 12-bit decays applied as ``sign(x)·((|x|·(4096 − d)) >> 12)``, synaptic
   input added as ``a_in << 6``, threshold compared as ``v > vth << 6``.
@@ -55,6 +56,10 @@ PAYLOAD_BITS_MAX = 24
 STATE_BITS_MIN = 12
 #: The readout's quiet counter is 16 bits wide: a trigger rests after at most 65535 steps.
 REST_STEPS_MAX = (1 << 16) - 1
+#: The longest synaptic delay a :class:`Dense` may declare (``delay``), in steps beyond the
+#: one every synapse has: Loihi 2 holds 6 bits (Lava's ``DelayDense`` accepts 0..63), netx
+#: clamps a file's delays to 62 (``hdf5.Network.create_dense``, with ``max_delay=62``).
+DELAY_MAX = 62
 #: The longest periodic reset interval a neuron node may declare (``reset_interval``): Lava's
 #: ``io.reset.Reset`` keeps it (and the step count it compares with) in a Python int Var;
 #: eevact bounds it at int32 (no chip limit is known here).
@@ -243,12 +248,51 @@ class Dense(NodeBase):
 
     ``weight``: int, ``(out, in)``, each in [-128, 127]. ``num_message_bits``: 0 for binary
     input spikes, > 0 for graded (integer-payload) input.
+
+    ``delay``: the synaptic (axonal) delay of each synapse in extra steps, a scalar (every
+    synapse; 0, the default: none) or ``(out, in)`` ints in [0, :data:`DELAY_MAX`]. With
+    ``W_d`` the weights of the synapses whose delay is ``d`` (``W_d = where(delay == d,
+    weight, 0)``; :meth:`delay_groups`) and ``shift`` the exponent's shift::
+
+        a[t] = wrap32( Σ_d shift(W_d @ s[t − 1 − d], weight_exp) )     (s[t] = 0 for t < 0)
+
+    each delay's sum is shifted on its own (for a negative exponent, floored on its own) and
+    the total is stored in Lava's int32 port: Lava's ``DelayDense``
+    (``PyDelayDenseModelBitAcc``): an input at Lava step ``t`` through a synapse of delay
+    ``d`` reaches the output at step ``t + 1 + d``. With every delay 0 this is the rule
+    above. The node's ``DELAY`` stays 1: the *minimum* delay of its synapses (what
+    :meth:`IntNetwork.latency` counts and a :class:`Concat` aligns); a delayed Dense may not
+    sit on a recurrent edge.
     """
     weight: np.ndarray = param("weight", *signed(WEIGHT_BITS), per="any")
     weight_exp: int = param("exponent", -23, 23, default=0)
     num_message_bits: int = param("config", 0, PAYLOAD_BITS_MAX, default=0)
+    delay: np.ndarray = param("config", 0, DELAY_MAX, per="any", zero_array=True)
     DELAY: ClassVar = 1
     TRACE: ClassVar = ("a",)
+
+    def max_delay(self) -> int:
+        """The largest synaptic delay (0: an undelayed Dense)."""
+        d = np.asarray(self.delay)
+        return int(d.max()) if d.size else 0
+
+    def delays(self) -> np.ndarray:
+        """``delay`` as an ``(out, in)`` int64 array (a scalar broadcast)."""
+        w = np.asarray(self.weight)
+        return np.broadcast_to(np.asarray(self.delay, dtype=np.int64), w.shape)
+
+    def delay_groups(self) -> dict[int, np.ndarray]:
+        """``{d: W_d}`` for every delay ``d`` some synapse has: ``W_d = where(delay == d,
+        weight, 0)`` (int64 ``(out, in)``); their sum is ``weight``."""
+        w, d = np.asarray(self.weight, dtype=np.int64), self.delays()
+        return {int(k): np.where(d == k, w, 0) for k in np.unique(d)}
+
+    def check_parameters(self, name, shape=None):
+        super().check_parameters(name, shape)
+        d, w = np.asarray(self.delay), np.asarray(self.weight)
+        if d.ndim and d.shape != w.shape:
+            raise ValueError(f"node {name!r}: delay has shape {d.shape}, expected a scalar or "
+                             f"the weight's {w.shape} (out, in)")
 
     def output_shape(self, name, inputs):
         _expect(name, "input width", inputs[0], (self.weight.shape[1],))
@@ -693,6 +737,9 @@ class IntNetwork:
             if not type(self.nodes[src]).DELAY:
                 raise ValueError(f"recurrent edge ({src!r}, {dst!r}) must start at a synapse "
                                  f"(its one-step delay makes the cycle causal)")
+            if isinstance(self.nodes[src], Dense) and self.nodes[src].max_delay():
+                raise ValueError(f"recurrent edge ({src!r}, {dst!r}) starts at a Dense with "
+                                 f"synaptic delays (a recurrent synapse delays by one step)")
             if dst not in self.ancestors(src):
                 raise ValueError(f"recurrent edge ({src!r}, {dst!r}) closes no cycle: {src!r} "
                                  f"does not read {dst!r}")

@@ -18,7 +18,8 @@ Layout of a run: the network is fed forward node by node in topological order ov
 chunk of time steps at once. Synapses are batched over (steps × recordings) as one conv
 or matmul; neuron dynamics loop over the steps only, vectorised over recordings and
 neurons. States carried between chunks (neuron states, each synapse's last input frame
-for the delay) make the chunk length invisible in the result; it only bounds memory.
+for the delay, a delayed Dense's sums still owed to the next ``1 + max delay`` steps) make
+the chunk length invisible in the result; it only bounds memory.
 
 Exactness of the batched synapses: CPU torch has no int64 convolution, so conv (and, for
 speed, dense) run in floating point on integer-valued tensors. With
@@ -577,6 +578,82 @@ class _DenseOp(_EventDriven):
         return (self.w != 0).sum(dim=0).to(torch.int64)
 
 
+class _DelayDenseOp(_DenseOp):
+    """A Dense node with synaptic delays (``Dense.delay`` not all 0): Lava's ``DelayDense``
+    (``PyDelayDenseModelBitAcc``). ``frames`` maps ``(N, in)`` int64 to ``(N, R)`` int64:
+    the shifted sum of every (output, delay) pair some synapse has, one column per pair
+    (``rows_out``: its output; ``groups``: ``(d, start, stop)``, the columns of delay
+    ``d``), unwrapped; :func:`_delay_dense_steps` places each column ``1 + d`` steps later
+    and wraps the total to int32.
+
+    Lava's step (``run_spk``, after sending ``a_buff[:, 0]``)::
+
+        a_accum = (vstack([where(delays == k, weights, 0) for k in 0..D]) * s_in).sum(1)
+        a_buff[:, 0] = 0;  a_buff = roll(a_buff, -1)        # column k now holds step t+1+k
+        a_buff += shift(a_accum.reshape(D + 1, out).T, weight_exp)   # int32 buffer
+
+    so every delay's sum is shifted on its own (``np.left_shift``/``right_shift`` of the
+    int64 sum: a floor for a negative exponent), and the int32 buffer wraps the total. The
+    weights are Lava's stored ones (a mixed-sign matrix as ``2w`` with ``weight_exp − 1``,
+    as :class:`_DenseOp`). A graded input is multiplied element-wise in int32 before the
+    (int64) sum; that product cannot wrap while ``max|stored w| · max|x| < 2**31``, which is
+    checked (a payload beyond it is refused: not modelled)."""
+
+    def __init__(self, p: Dense):
+        super().__init__(p)
+        rows_out, blocks, self.groups, start = [], [], [], 0
+        for d, wd in p.delay_groups().items():
+            live = np.flatnonzero((wd != 0).any(axis=1))
+            if live.size:
+                rows_out.append(live)
+                blocks.append(wd[live])
+                self.groups.append((d, start, start + live.size))
+                start += live.size
+        if not blocks:  # every weight 0: one zero column, so that the sums have a shape
+            rows_out, blocks = [np.zeros(1, dtype=np.int64)], [np.zeros((1, self.w.shape[1]), np.int64)]
+        wc = torch.from_numpy(np.concatenate(blocks).astype(np.int64))
+        self.rows_out = torch.from_numpy(np.concatenate(rows_out).astype(np.int64))
+        self.max_delay = int(p.max_delay())
+        self.width = int(wc.shape[0])
+        self.wt64 = wc.t().to(torch.float64).contiguous()
+        self.wt32 = wc.t().to(torch.float32).contiguous()
+        self.max_stored = int(self.w.abs().max()) * (2 if self.doubled else 1) if self.w.numel() else 0
+        from eevact.sim.kernels import scatter_dense
+        self._init_events(scatter_dense, wc.t(), (), (self.width,))
+
+    def frames(self, x: torch.Tensor, x_max: int | None = None, as_float: bool = False) -> torch.Tensor:
+        if not self.graded:
+            x, x_max = (x != 0), 1
+        elif x_max is None:
+            x_max = int(x.abs().max()) if x.numel() else 0
+        if self.graded and self.max_stored * x_max >= (1 << 31):
+            raise InputError(f"a graded Dense with synaptic delays and payloads up to {x_max}: "
+                             f"Lava's DelayDense multiplies in int32, and a weight of "
+                             f"{self.max_stored} times that can wrap (not modelled)")
+        acc = self._exact_sums(x, x_max, False)
+        exp = self.exp
+        if self.doubled:
+            acc, exp = acc * 2, exp - 1
+        return acc << exp if exp > 0 else acc >> -exp
+
+
+def _delay_dense_steps(op: _DelayDenseOp, s: torch.Tensor, pending: torch.Tensor | None,
+                       x_max: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """A delayed Dense over the chunk ``s (T, B, in)``: ``a[t] = wrap32(Σ_d shift(W_d @
+    s[t − 1 − d]))`` and the new ``pending (D + 1, B, out)``: what the chunk's inputs (and
+    earlier ones) still owe the next ``D + 1`` steps, unwrapped (Lava's ``a_buff``);
+    ``pending`` of the previous chunk (None: zeros) is added to this chunk's first steps."""
+    T, B = s.shape[:2]
+    sums = op.frames(s.reshape(T * B, *s.shape[2:]), x_max).reshape(T, B, -1)
+    D, n_out = op.max_delay, op.w.shape[0]
+    out = torch.zeros((T + D + 1, B, n_out), dtype=torch.int64, device=sums.device)
+    if pending is not None:
+        out[:D + 1] += pending
+    for d, start, stop in op.groups:
+        out[d + 1:d + 1 + T].index_add_(2, op.rows_out[start:stop], sums[:, :, start:stop])
+    return wrap_int32(out[:T]), out[T:].clone()
+
+
 def _delayed(s: torch.Tensor, previous: torch.Tensor | None) -> torch.Tensor:
     """``out[t] = s[t − 1]`` with ``out[0] = previous`` (zeros when None): the one-step
     synaptic delay of Lava's send-then-compute ``run_spk``."""
@@ -619,14 +696,19 @@ def conv_all_steps(s, p: Conv) -> torch.Tensor:
 
 
 def dense_all_steps(s, p: Dense) -> torch.Tensor:
-    """All steps of a Dense node at once: ``a[t] = wrap32(shift(W @ s[t − 1], weight_exp))``.
+    """All steps of a Dense node at once: ``a[t] = wrap32(shift(W @ s[t − 1], weight_exp))``;
+    with synaptic delays ``a[t] = wrap32(Σ_d shift(W_d @ s[t − 1 − d], weight_exp))``
+    (:class:`~eevact.quantize.ir.Dense`, :class:`_DelayDenseOp`).
 
     ``s``: integer ``(T, B, N)``, binary (``s != 0``) when ``num_message_bits == 0``; the
     shift is ``<< weight_exp`` or, for a negative exponent, an arithmetic ``>>`` (rounds
     toward −∞, as ``np.right_shift``); ``a[0] = 0``. Returns int64 ``(T, B, out)``.
     """
     w = np.asarray(p.weight)
-    return _synapse_all_steps(_DenseOp(p), _time_major(s, (w.shape[1],), "dense input"))
+    s = _time_major(s, (w.shape[1],), "dense input")
+    if p.max_delay():
+        return _delay_dense_steps(_DelayDenseOp(p), s, None)[0]
+    return _synapse_all_steps(_DenseOp(p), s)
 
 
 def _check_shape(got, expected, what: str) -> None:
@@ -754,6 +836,7 @@ class _Program:
         self.a_bound: dict[str, int] = {}
         self.float_out: set[str] = set()  # synapses whose (non-recorded) output stays float
         self.recurrent = {dst: src for src, dst in net.recurrent_edges}
+        self.work_width: dict[str, int] = {}  # a node's widest per-step tensor, where wider than its output
         for name in self.order:
             self._prepare(name, net.nodes[name])
         if self.engine == "torch":
@@ -777,7 +860,9 @@ class _Program:
             self.fanouts[name] = op.fanout()
             shape, binary = tuple(node.out_shape), False
         elif isinstance(node, Dense):
-            op = self.ops[name] = _DenseOp(node)
+            op = self.ops[name] = _DelayDenseOp(node) if node.max_delay() else _DenseOp(node)
+            if isinstance(op, _DelayDenseOp):
+                self.work_width[name] = op.width  # its per-(output, delay) sums
             _check_shape(in_shape, (op.w.shape[1],), f"input of dense {name!r}")
             self.fanouts[name] = op.fanout()
             shape, binary = (op.w.shape[0],), False
@@ -819,12 +904,16 @@ class _Program:
         a block of neurons in cache over the steps of a chunk, so one step per chunk of a
         wide batch (a paper-size layer is 80,000 neurons per recording) would stream every
         state through memory at every step."""
-        widest = max(int(np.prod(s)) for s in self.feature_shape.values())
+        widest = self._widest()
         fit = CHUNK_ELEMENTS // max(1, MIN_CHUNK_STEPS * widest)
         return max(1, min(batch, fit)) if T >= MIN_CHUNK_STEPS else batch
 
+    def _widest(self) -> int:
+        return max([int(np.prod(s)) for s in self.feature_shape.values()]
+                   + list(self.work_width.values()))
+
     def chunk_steps(self, batch: int, T: int) -> int:
-        widest = max(int(np.prod(s)) for s in self.feature_shape.values())
+        widest = self._widest()
         return max(1, min(T, CHUNK_ELEMENTS // max(1, batch * widest)))
 
 
@@ -1041,7 +1130,11 @@ def _run_node(program: _Program, name: str, node, ins: list[torch.Tensor],
         if synops is not None:
             nonzero = (x != 0).sum(dim=0)
             synops[name] += (nonzero * program.fanouts[name]).reshape(nonzero.shape[0], -1).sum(dim=1)
-        a = _synapse_all_steps(op, x, carry.get(name), program.input_max[program.preds[name][0]],
+        x_max = program.input_max[program.preds[name][0]]
+        if isinstance(op, _DelayDenseOp):  # carries what its delays still owe (Lava's a_buff)
+            a, carry[name] = _delay_dense_steps(op, x, carry.get(name), x_max)
+            return a, {"a": a}
+        a = _synapse_all_steps(op, x, carry.get(name), x_max,
                                as_float=not record and name in program.float_out)
         carry[name] = x[-1].clone()
         return a, {"a": a}
