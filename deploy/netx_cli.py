@@ -81,6 +81,7 @@ def import_netx(args: argparse.Namespace) -> int:
     from eevact.deploy.artifact import write_artifact
     from eevact.deploy.netx_import import read_netx
     from eevact.errors import InputError
+    from eevact.quantize.ir import Dense
     from eevact.paths import check_output_file, dataset_inputs
 
     check_output_file(args.out, "--out", inputs=[("NET", args.net), *dataset_inputs("--data", args.data)])
@@ -131,6 +132,13 @@ def import_netx(args: argparse.Namespace) -> int:
               f"reset_interval {reset['interval']}, reset_offset {reset['offset']}): " + ", ".join(
                   f"{n} after steps t mod {reset['period']} = {net.nodes[n].reset_offset}"
                   for n in layers))
+    delayed = {n: node.max_delay() for n, node in net.nodes.items()
+               if isinstance(node, Dense) and node.max_delay()}
+    if delayed:
+        clamped = net.metadata["netx"].get("clamped_delays", [])
+        print("synaptic delays (netx's DelayDense): " + ", ".join(
+            f"{n} up to {d} steps" for n, d in delayed.items())
+              + (f"; clamped to 62 as netx does: {', '.join(clamped)}" if clamped else ""))
     print(f"wrote {args.out}")
     return 0
 

@@ -94,8 +94,8 @@ def _blocker(net: IntNetwork, name: str) -> bool:
 
 def _dense_ok(node) -> bool:
     """netx derives a dense layer's exponent from its weights (``optimize_weight_bits``), so
-    only the IR's exponent 0 reaches Lava unchanged."""
-    return not isinstance(node, Dense) or int(node.weight_exp) == 0
+    only the IR's exponent 0 reaches Lava unchanged; synaptic delays are not written (yet)."""
+    return not isinstance(node, Dense) or (int(node.weight_exp) == 0 and not node.max_delay())
 
 
 def _why_not(net: IntNetwork, name: str) -> str:
@@ -106,6 +106,8 @@ def _why_not(net: IntNetwork, name: str) -> str:
         return REASONS[type(node)]
     if isinstance(node, LIF) and not _stock_lif(node):
         return f"a {node.state_bits}-bit LIF (netx's LIF has 24-bit states)"
+    if not _dense_ok(node) and node.max_delay():
+        return "a dense layer with synaptic delays (export-netx does not write delays)"
     if not _dense_ok(node):
         return (f"a dense layer with weight_exp {node.weight_exp} (netx computes the exponent "
                 f"from the weights itself)")

@@ -13,7 +13,16 @@ compute, reproducing what ``hdf5.Network`` does with each field:
 * weights and biases are read as ``float -> int`` truncations (``NetDict``: ``astype(int)``);
   a dense layer's weights reach Lava's ``Dense`` through ``optimize_weight_bits``, which
   shifts them left by ``k`` with ``weight_exp = −k``: ``(Σ (w << k)·s) >> k = Σ w·s``, so the
-  IR keeps ``w`` with exponent 0;
+  IR keeps ``w`` with exponent 0 when they are within [−128, 127]; beyond that (netx takes
+  up to [−256, 254] mixed, 255 single-sign) the IR gets what Lava then computes with,
+  ``W = m·2^j`` as ``Dense(m, weight_exp = e + j)`` (:func:`netx_lava_weights`,
+  :func:`ir_dense_weights`; lava-dl's ``ntidigits.net``: even weights in [−248, 254] become
+  ``m = w / 2`` with exponent 1), refused where no 8-bit mantissa reproduces them;
+* a dense layer's ``delay`` (synaptic, "axonal" delays: netx's ``DelayDense``) as netx
+  reads it (:func:`netx_delays`): a scalar, one per output neuron, one per input or one per
+  synapse, clamped to 62 (netx warns; recorded as ``metadata["netx"]["clamped_delays"]``),
+  truncated to int; the IR's ``Dense.delay`` (an input at step ``t`` through a synapse of
+  delay ``d`` reaches the neuron at ``t + 1 + d``);
 * a ``CUBA``/``LOIHI`` neuron is Lava's ``LIF`` with ``du = iDecay − 1``, ``dv = vDecay``,
   ``vth = vThMant``, ``bias_mant = bias`` (per channel or per neuron) and ``bias_exp = 6``
   fixed; ``refDelay`` and the training fields (``theta``, ``tauRho``, ``scaleRho``) are
@@ -53,10 +62,10 @@ its synaptic input: netx's integrated current ``u_c``, up to the decoder membran
 ``|v| >> 12`` carry once ``|v| ≥ 4096``.
 
 Refused, each with a one-line :class:`~eevact.errors.InputError` naming the layer: other
-neuron types (SDNN sigma-delta, RF resonators, ...), graded spikes, synaptic delays,
-recurrent and complex dense layers, groups or dilation other than 1, and the layer types
+neuron types (SDNN sigma-delta, RF resonators, ...), graded spikes, negative or misshapen
+delays, recurrent and complex dense layers, groups or dilation other than 1, and the layer types
 netx itself does not implement (``pool``, ``convT``, ``unpool``, ``average``, ``concat``);
-values outside Loihi 2's fields (8-bit weights, 12-bit decays, 17-bit thresholds, 13-bit
+values outside Loihi 2's fields (8-bit weights: a conv's, or a dense layer's as netx stores them, 12-bit decays, 17-bit thresholds, 13-bit
 bias mantissas).
 """
 from __future__ import annotations
@@ -129,6 +138,118 @@ def _as_chw(shape: tuple[int, ...], where: str) -> tuple[int, int, int]:
     raise InputError(f"{where}: shape {shape} is neither (N,) nor (C, H, W)")
 
 
+def netx_lava_weights(weight: np.ndarray, where: str = "dense layer") -> tuple[np.ndarray, int]:
+    """The weights and exponent Lava's ``Dense``/``DelayDense`` compute with for a netx dense
+    layer's integer weights: lava-dl's ``lava.lib.dl.netx.utils.optimize_weight_bits``
+    (clip a mixed matrix beyond [−256, 254]; ``scale_bits`` from the largest magnitude;
+    ``weight << scale_bits``, ``weight_exp = −scale_bits``, ``num_weight_bits`` from the
+    trailing zero bits), then the Lava model's own ``clip_weights(…, num_bits=8)`` and
+    ``truncate_weights(…, num_weight_bits)`` (``lava/utils/weightutils.py``) under Lava's
+    ``determine_sign_mode`` (netx passes no sign mode to its synapse). Returns int64
+    ``(W, e)``: Lava's ``a = shift(W @ s, e)``. Reproduced line by line (lava-dl is not
+    imported here; ``tests/test_netx_delays.py`` checks it against lava-dl's own).
+    InputError (naming ``where``) where netx's arithmetic is undefined: a negative shift."""
+    w = np.asarray(weight, dtype=np.int64)
+    if not w.size or (w.max() == 0 and w.min() == 0):
+        return np.zeros_like(w), 0   # (netx's own scale is infinite here: it fails)
+    max_w, min_w = int(w.max()), int(w.min())
+    if max_w > 254 and min_w < 0:          # netx warns, then clips
+        w = np.clip(w, -256, 254)
+        max_w = int(w.max())
+    if min_w < -256 and max_w > 0:
+        w = np.clip(w, -256, 254)
+        min_w = int(w.min())
+    if max_w < 0:
+        netx_mode, signed_ = "inhibitory", 0
+        scale = -256 / min_w
+    elif min_w >= 0:
+        netx_mode, signed_ = "excitatory", 0
+        scale = 255 / max_w
+    else:
+        netx_mode, signed_ = "mixed", 1
+        scale = min(127 / max_w if max_w > 0 else np.inf, -128 / min_w)
+    scale_bits = int(np.floor(np.log2(scale))) + signed_
+    n = 8
+    while n > 0 and np.sum(np.abs(w / 2 ** n - np.round(w / 2 ** n))) != 0:
+        n -= 1
+    n -= signed_
+    num_weight_bits = 8 - scale_bits - n
+    if scale_bits < 0:
+        raise InputError(f"{where}: weights in [{min_w}, {max_w}] ({netx_mode}) make netx "
+                         f"shift them by {scale_bits} bits (optimize_weight_bits): undefined")
+    w = w << scale_bits
+    # Lava's model: determine_sign_mode, clip_weights(num_bits=8), truncate_weights
+    lava_mode = "excitatory" if w.min() >= 0 else "inhibitory" if w.max() <= 0 else "mixed"
+    mixed = int(lava_mode == "mixed")
+    mag = -w if lava_mode == "inhibitory" else w
+    mag = np.clip(mag, -256 * mixed, 255)
+    truncate = 8 - num_weight_bits + mixed
+    if truncate < 0:
+        raise InputError(f"{where}: weights in [{min_w}, {max_w}] make Lava truncate by "
+                         f"{truncate} bits (num_weight_bits {num_weight_bits}): undefined")
+    mag = (mag >> truncate) << truncate
+    return (-mag if lava_mode == "inhibitory" else mag).astype(np.int64), -scale_bits
+
+
+def ir_dense_weights(weight: np.ndarray, where: str = "dense layer") -> tuple[np.ndarray, int]:
+    """A netx dense layer's weights as the IR's ``Dense(weight, weight_exp)`` computing
+    exactly what netx's Lava synapse computes (:func:`netx_lava_weights`: ``shift(W @ s,
+    e)``): ``W = m · 2^j`` with ``m`` in [−128, 127] gives ``shift(m @ s, e + j)`` for every
+    input, so ``(m, e + j)`` with the exponent nearest 0 (a netx file's weights within
+    [−128, 127] come back unchanged with exponent 0). InputError, one line naming
+    ``where``, when no such ``m`` exists (netx keeps more than an 8-bit mantissa)."""
+    w_lava, e = netx_lava_weights(weight, where)
+    lo, hi = signed(WEIGHT_BITS)
+    found = []
+    for j in range(0, 40):
+        if np.any(w_lava % (1 << j)):
+            break
+        m = w_lava >> j
+        if m.min() >= lo and m.max() <= hi and abs(e + j) <= 23:
+            found.append((abs(e + j), j, m))
+    if not found:
+        w = np.asarray(weight)
+        raise InputError(f"{where}: weights in [{w.min()}, {w.max()}] reach Lava as "
+                         f"[{w_lava.min()}, {w_lava.max()}] with weight_exp {e} "
+                         f"(optimize_weight_bits), which no 8-bit mantissa and exponent "
+                         f"reproduce exactly")
+    _, j, m = min(found, key=lambda c: c[:2])
+    return m.astype(np.int64), int(e + j)
+
+
+def netx_delays(g: h5py.Group, where: str, shape: tuple[int, int]) -> tuple[np.ndarray, bool]:
+    """A dense layer's ``delay`` as netx's ``create_dense`` and its ``DelayDense`` take it,
+    in the IR's ``(out, in)`` (or a scalar 0 when every delay is 0): above 62 anywhere, the
+    whole array clipped to [0, 62] (netx warns); then truncated to int (``astype(int)``); a
+    scalar for every synapse, a 1-D array of ``out`` values one per output neuron (netx's
+    "axonal delays") or of ``in`` values one per input, or the full ``(out, in)``. Returns
+    ``(delay, clamped)``; InputError for a negative delay (Lava's ``DelayDense`` refuses it)
+    or another shape."""
+    raw = np.asarray(g["delay"][()])
+    if raw.dtype.kind not in "iuf" or not np.all(np.isfinite(raw)):
+        raise InputError(f"{where}: delay must hold finite numbers, got {raw.dtype}")
+    clamped = bool(raw.size and raw.max() > 62)
+    if clamped:
+        raw = np.clip(raw, 0, 62)
+    d = raw.astype(np.int64)
+    out, inp = shape
+    if d.ndim == 0:
+        d = np.full(shape, int(d), dtype=np.int64)
+    elif d.ndim == 1 and d.size == out:
+        d = np.repeat(d.reshape(-1, 1), inp, axis=1)
+    elif d.ndim == 1 and d.size == inp:
+        d = np.repeat(d.reshape(1, -1), out, axis=0)
+    elif d.shape != shape:
+        raise InputError(f"{where}: delay of shape {raw.shape} fits neither the weight "
+                         f"{shape} (out, in) nor one per output ({out},) or input ({inp},)")
+    if d.size and d.min() < 0:
+        raise InputError(f"{where}: negative synaptic delay {int(d.min())} (Lava's DelayDense "
+                         f"takes 0..63)")
+    if not np.any(d):
+        return np.zeros((), dtype=np.int64), clamped
+    return d, clamped
+
+
 class _Reader:
     """Builds the IR layer by layer, tracking the current output node and its shape."""
 
@@ -140,6 +261,7 @@ class _Reader:
         self.shape: tuple[int, ...] | None = None
         self.flatten_next = False
         self.netx_layers: list[str] = []   # the IR nodes that are netx layers' neurons
+        self.clamped_delays: list[str] = []  # layers whose delays netx clamps to 62
 
     def add(self, name: str, node, *sources: str) -> None:
         self.nodes[name] = node
@@ -238,9 +360,6 @@ class _Reader:
     def dense(self, g: h5py.Group, where: str, i: int, final: bool) -> None:
         if "weight/imag" in g or "weight_rec" in g:
             raise InputError(f"{where}: complex and recurrent dense layers are not in the IR")
-        if "delay" in g and np.any(np.asarray(g["delay"][()]) != 0):
-            raise InputError(f"{where}: synaptic delays are not in the IR (every eevact synapse "
-                             f"delays by exactly one step)")
         source = self.last
         if len(self.shape) == 3:
             if self.shape[1:] != (1, 1) and not self.flatten_next:
@@ -256,11 +375,16 @@ class _Reader:
         if w.shape != (n_out, self.shape[0]):
             raise InputError(f"{where}: dense weight has shape {w.shape}, expected "
                              f"({n_out}, {self.shape[0]})")
-        _check_range(where, "weight", w, *signed(WEIGHT_BITS), "8-bit weight mantissa")
+        w, exp = ir_dense_weights(w, where)
+        delay = np.zeros((), dtype=np.int64)
+        if "delay" in g:
+            delay, clamped = netx_delays(g, where, w.shape)
+            if clamped:
+                self.clamped_delays.append(f"layer{i}")
         graded = isinstance(self.nodes[self.last], Input) and self.max_count > 1
         bits = max(1, self.max_count.bit_length()) if graded else 0
         syn = f"layer{i}.synapse"
-        self.add(syn, Dense(weight=w, weight_exp=0, num_message_bits=bits), source)
+        self.add(syn, Dense(weight=w, weight_exp=exp, num_message_bits=bits, delay=delay), source)
         if "neuron" not in g:
             if not final:
                 raise InputError(f"{where}: a dense layer without a neuron is only read as the "
@@ -412,6 +536,8 @@ def read_netx(path: str | os.PathLike, *, max_count: int = 1, class_names: list[
     meta = {"source": path.name, "layer_types": layer_types, "layers": netx_layers,
             "decoder": "decoder", "num_layers": None if num_layers is None else int(num_layers),
             "skip_layers": int(skip_layers)}
+    if reader.clamped_delays:
+        meta["clamped_delays"] = reader.clamped_delays
     if reset_interval is not None:
         meta["reset"] = {"interval": int(reset_interval), "offset": int(reset_offset),
                          "timing": reset_timing, "period": period}

@@ -77,7 +77,8 @@ RESET_MODES = ("processes", "network")
 
 def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list[str] | None = None,
              *, steps: int | None = None, input_bias=None, reset_interval: int | None = None,
-             reset_offset: int = 0, resets: str = "processes") -> NetxRun:
+             reset_offset: int = 0, resets: str = "processes",
+             num_layers: int | None = None) -> NetxRun:
     """Runs the netx file ``path`` on one recording ``frames (T, C, H, W)`` of non-negative
     integer counts, clipped to ``net``'s input ``max_count``. ``net`` is the IR the file
     stands for; ``layers`` names its nodes that netx's blocks are, in order (default: the
@@ -88,7 +89,9 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list
     :func:`eevact.deploy.netx_import.with_input_bias` takes it), set as lava-dl's tests set
     it; then ``frames`` may be None (no source: ``steps`` steps are run). ``reset_interval``
     (None: no reset), ``reset_offset``, ``resets``: netx's periodic reset (module
-    docstring)."""
+    docstring). ``num_layers``: ``hdf5.Network``'s (only the file's first layers; lava-dl's
+    ``test_axonal_delay_ntidigits`` passes 5 to leave out an ``average`` layer); default: the
+    import's own (``metadata["netx"]["num_layers"]``, ``import-netx --num-layers``)."""
     t0 = time.perf_counter()
     from lava.lib.dl import netx
     from lava.magma.core.run_conditions import RunSteps
@@ -116,6 +119,10 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list
     with lava_root_handlers_removed():
         reset_args = ({} if reset_interval is None or resets == "processes" else
                       {"reset_interval": int(reset_interval), "reset_offset": int(reset_offset)})
+        if num_layers is None:
+            num_layers = net.metadata.get("netx", {}).get("num_layers")
+        if num_layers is not None:
+            reset_args["num_layers"] = int(num_layers)
         network = netx.hdf5.Network(net_config=str(path), input_message_bits=bits, **reset_args)
         blocks = list(network.layers)
         # an input layer of neurons gets the counts as its a_in (its own inp goes nowhere)

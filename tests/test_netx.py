@@ -382,7 +382,6 @@ def _error_line(capsys) -> str:
 
 @pytest.mark.parametrize("case,needle", [
     ("sdnn", "neuron type SDNN"),
-    ("delays", "synaptic delays"),
     ("pool", "netx itself does not implement 'pool'"),
     ("groups", "groups 2"),
     ("weight", "8-bit weight mantissa"),
@@ -391,7 +390,6 @@ def _error_line(capsys) -> str:
 ])
 def test_import_netx_refuses_with_one_line(case, needle, tmp_path, capsys):
     path = {"sdnn": NETX_TESTS / "gts/pilotnet_sdnn/network.net",
-            "delays": NETX_TESTS / "gts/ntidigits/ntidigits.net",
             "missing": tmp_path / "missing.net"}.get(case)
     if case == "pool":
         path = _write_test_netx(tmp_path / "pool.net", layer_type="pool")
