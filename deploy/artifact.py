@@ -24,7 +24,8 @@ the initial states 0). An initial state (role ``"initial"``, e.g. ``EGU.c_init``
 from a version 2 file is 0 too: such a file was written before the field existed, when
 that state started at 0. So is a config field added within version 2 (:data:`ADDED_IN_VERSION_2`:
 ``state_bits`` 24, ``rest_steps`` 0, a LIF's ``reset_interval`` 0: no periodic reset, an
-Input's ``min_count`` 0: counts).
+Input's ``min_count`` 0: counts, a Dense's ``delay`` 0: no synaptic delay beyond its one
+step).
 """
 from __future__ import annotations
 
@@ -48,7 +49,7 @@ FORMAT = "eevact-ir"
 FORMAT_VERSION = 2
 #: Config fields added within version 2, read as their default from a file that lacks them.
 ADDED_IN_VERSION_2 = {"state_bits", "rest_steps", "M_rest", "reset_interval", "reset_offset",
-                      "min_count"}
+                      "min_count", "delay"}
 #: Versions this eevact reads.
 READ_VERSIONS = (1, 2)
 _STR = h5py.string_dtype(encoding="utf-8")

@@ -7,7 +7,8 @@ from datetime import datetime, timezone
 
 DESCRIPTION = (
     "Read a lava-dl netx network (the HDF5 layout of lava.lib.dl.netx.hdf5.Network: an input "
-    "layer, conv and dense layers of CUBA/LOIHI or SDNN sigma-delta neurons, flatten) into "
+    "layer, conv and dense layers of CUBA/LOIHI or SDNN sigma-delta neurons, synaptic delays, "
+    "flatten) into "
     "eevact's integer network "
     "and write it as an export artifact, so that evaluate, simulate and verify run it. "
     "The integers are the ones netx gives Lava (bit-exact with netx on Lava's CPU simulator: "
@@ -86,6 +87,7 @@ def import_netx(args: argparse.Namespace) -> int:
     from eevact.deploy.artifact import write_artifact
     from eevact.deploy.netx_import import read_netx
     from eevact.errors import InputError
+    from eevact.quantize.ir import Dense
     from eevact.paths import check_output_file, dataset_inputs
 
     check_output_file(args.out, "--out", inputs=[("NET", args.net), *dataset_inputs("--data", args.data)])
@@ -143,6 +145,13 @@ def import_netx(args: argparse.Namespace) -> int:
               f"reset_interval {reset['interval']}, reset_offset {reset['offset']}): " + ", ".join(
                   f"{n} after steps t mod {reset['period']} = {net.nodes[n].reset_offset}"
                   for n in layers))
+    delayed = {n: node.max_delay() for n, node in net.nodes.items()
+               if isinstance(node, Dense) and node.max_delay()}
+    if delayed:
+        clamped = net.metadata["netx"].get("clamped_delays", [])
+        print("synaptic delays (netx's DelayDense): " + ", ".join(
+            f"{n} up to {d} steps" for n, d in delayed.items())
+              + (f"; clamped to 62 as netx does: {', '.join(clamped)}" if clamped else ""))
     print(f"wrote {args.out}")
     return 0
 

@@ -84,7 +84,8 @@ RESET_MODES = ("processes", "network")
 
 def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list[str] | None = None,
              *, steps: int | None = None, input_bias=None, reset_interval: int | None = None,
-             reset_offset: int = 0, resets: str = "processes") -> NetxRun:
+             reset_offset: int = 0, resets: str = "processes",
+             num_layers: int | None = None) -> NetxRun:
     """Runs the netx file ``path`` on one recording ``frames (T, C, H, W)`` of integer
     counts, clipped to ``net``'s input range ``[min_count, max_count]`` (signed values for
     an SDNN input). ``net`` is the IR the file
@@ -96,8 +97,11 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list
     :func:`eevact.deploy.netx_import.with_input_bias` takes it), set as lava-dl's tests set
     it; then ``frames`` may be None (no source: ``steps`` steps are run). ``reset_interval``
     (None: no reset), ``reset_offset``, ``resets``: netx's periodic reset (module
-    docstring). The import's ``num_layers``, ``skip_layers`` and ``spike_exp``
-    (``metadata["netx"]``) are passed to ``hdf5.Network`` as they were given to it."""
+    docstring). ``num_layers``: ``hdf5.Network``'s (only the file's first layers; lava-dl's
+    ``test_axonal_delay_ntidigits`` passes 5 to leave out an ``average`` layer); default: the
+    import's own (``metadata["netx"]["num_layers"]``, ``import-netx --num-layers``). The
+    import's ``skip_layers`` and ``spike_exp`` (``metadata["netx"]``) are passed to
+    ``hdf5.Network`` as they were given to it."""
     t0 = time.perf_counter()
     from lava.lib.dl import netx
     from lava.magma.core.run_conditions import RunSteps
@@ -127,9 +131,12 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list
         reset_args = ({} if reset_interval is None or resets == "processes" else
                       {"reset_interval": int(reset_interval), "reset_offset": int(reset_offset)})
         meta = net.metadata.get("netx", {})
-        for key in ("num_layers", "spike_exp"):
-            if meta.get(key) is not None:
-                reset_args[key] = int(meta[key])
+        if num_layers is None:
+            num_layers = meta.get("num_layers")
+        if num_layers is not None:
+            reset_args["num_layers"] = int(num_layers)
+        if meta.get("spike_exp") is not None:
+            reset_args["spike_exp"] = int(meta["spike_exp"])
         if meta.get("skip_layers"):
             reset_args["skip_layers"] = int(meta["skip_layers"])
         network = netx.hdf5.Network(net_config=str(path), input_message_bits=bits, **reset_args)

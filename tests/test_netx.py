@@ -391,7 +391,6 @@ def _error_line(capsys) -> str:
 
 @pytest.mark.parametrize("case,needle", [
     ("rf", "neuron type RF_IZ"),
-    ("delays", "synaptic delays"),
     ("pool", "netx itself does not implement 'pool'"),
     ("groups", "groups 2"),
     ("weight", "8-bit weight mantissa"),
@@ -399,8 +398,7 @@ def _error_line(capsys) -> str:
     ("not-hdf5", "not an HDF5 file"),
 ])
 def test_import_netx_refuses_with_one_line(case, needle, tmp_path, capsys):
-    path = {"delays": NETX_TESTS / "gts/ntidigits/ntidigits.net",
-            "missing": tmp_path / "missing.net"}.get(case)
+    path = {"missing": tmp_path / "missing.net"}.get(case)
     if case == "pool":
         path = _write_test_netx(tmp_path / "pool.net", layer_type="pool")
     elif case == "rf":  # netx's resonate-and-fire neurons
