@@ -79,8 +79,8 @@ resources-table: venv
 report-artifact-results: venv
 	$(VPY) benchmarks/artifact_report.py --out docs/results/report-artifact-tiny
 
-# a published netx network (lava-dl's PilotNet LIF): netx on Lava against the reference, and
-# bit-exact over the Lava steps (a few minutes)
+# published netx networks (lava-dl's PilotNet LIF and PilotNet SDNN): netx on Lava against the
+# reference, and bit-exact over the Lava steps (about a minute)
 bench-netx: venv
 	$(VPY) benchmarks/netx_bench.py --out benchmarks/results
 
