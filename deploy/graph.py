@@ -222,13 +222,15 @@ class _Builder:
         self.shape: dict[str, tuple[int, ...]] = {}  # IR output shape of every node
         self.resets: dict[str, list[AbstractProcess]] = {}
 
+    #: The node types that become Lava's stock processes (or only wiring), by handler.
+    STOCK = {Input: "_input", Conv: "_conv", Dense: "_dense", Flatten: "_flatten",
+             Concat: "_concat", LIF: "_lif", Delta: "_sdn", SigmaDelta: "_sdn", Sigma: "_sdn"}
+
     def build(self) -> LavaGraph:
         order = self.net.topological_order()
         for name in order:
             node = self.net.nodes[name]
-            handler = {Input: self._input, Conv: self._conv, Dense: self._dense,
-                       Flatten: self._flatten, Concat: self._concat, LIF: self._lif,
-                       Delta: self._sdn, SigmaDelta: self._sdn, Sigma: self._sdn}.get(type(node))
+            handler = getattr(self, self.STOCK[type(node)]) if type(node) in self.STOCK else None
             if handler is None and type(node) in OWN_PROCESSES:
                 handler = self._own
             if handler is None:
@@ -478,6 +480,12 @@ class _Builder:
             if src == synapse:
                 for port in self._synapse_outputs(src):
                     port.connect(self.processes[dst][0].r_in)
+
+
+def maps_to_lava(node_type: type) -> bool:
+    """Whether the graph builder has a mapping for ``node_type``: a stock Lava process (or
+    wiring, :attr:`_Builder.STOCK`) or a Process of our own (:data:`OWN_PROCESSES`)."""
+    return node_type in _Builder.STOCK or node_type in OWN_PROCESSES
 
 
 def build_lava_graph(net: IntNetwork, frames: np.ndarray | None, *,

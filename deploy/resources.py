@@ -16,9 +16,10 @@ maps the IR: one Lava process per node.
 Counting rules (all counts are integers):
 
 * neurons: the units of the neuron node; each costs the *state words* (24-bit persistent
-  variables) of :data:`STATE_WORDS` (LIF ``u, v``: 2; ADLIF ``v, w``: 2; EGU and EGRU
-  ``c, e``: 2; LIReadout ``v`` and the 64-bit running sum ``S``: 1 + 3; netx's Delta
-  ``act, residue, error``: 3, SigmaDelta ``sigma`` and those: 4, Sigma: 1);
+  variables) its node type declares (``STATE_WORDS``, :mod:`eevact.quantize.ir`: LIF ``u,
+  v``: 2; ADLIF ``v, w``: 2; EGU and EGRU ``c, e``: 2; LIReadout ``v`` and the 64-bit
+  running sum ``S``: 1 + 3; netx's Delta ``act, residue, error``: 3, SigmaDelta ``sigma``
+  and those: 4, Sigma: 1);
 * synapses, counted as stored: a Dense stores ``out × in`` weights; a Conv stores its kernel,
   ``out · in · kh · kw`` weights, shared by every output position. ``connections`` is the
   expanded count a Conv stands for, the (input, output) pairs that a kernel tap joins inside
@@ -64,9 +65,8 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from eevact.quantize.ir import (ADLIF, EGRU, EGU, LIF, SYNAPSES, STATE_BITS, WEIGHT_BITS, Concat,
-                                Conv, Delta, Flatten, Input, IntNetwork, LIReadout, Sigma,
-                                SigmaDelta)
+from eevact.errors import InputError
+from eevact.quantize.ir import SYNAPSES, STATE_BITS, WEIGHT_BITS, Concat, Conv, Flatten, Input, IntNetwork
 
 
 @dataclass(frozen=True)
@@ -124,7 +124,7 @@ LOIHI2 = CoreLimits(
         "Not published per core. 1,048,576 neurons over 128 cores is 8192 per core; Lava's "
         "compiler puts 10 and 64 CUBA LIF neurons (two states, u and v) at 0.24 % and 1.56 % of "
         "a core (10/4096, 64/4096): 4096 two-state neurons. Assumed: a core holds 8192 state "
-        "words and a unit costs its STATE_WORDS."),
+        "words and a unit costs its node type's STATE_WORDS."),
     synaptic_memory_bits_per_core=Limit(
         1 << 20, "bits", "assumption",
         "github.com/nengo/nengo-loihi, nengo_loihi/block.py (Loihi 1); "
@@ -166,20 +166,6 @@ LOIHI2 = CoreLimits(
         f'million synapses."'),
 )
 
-#: 24-bit state words a unit of each neuron type keeps (its persistent per-unit variables;
-#: per-layer scalars and per-unit parameters are not counted), with what they are.
-STATE_WORDS: dict[type, tuple[int, str]] = {
-    LIF: (2, "u, v (Lava's LIF)"),
-    ADLIF: (2, "v, w"),
-    EGU: (2, "c, e (the event the reset subtracts)"),
-    EGRU: (2, "c, e"),
-    LIReadout: (4, "v, and the 64-bit running sum S as 3 words; M and the trigger states are "
-                   "per layer"),
-    Delta: (3, "act, residue, error (the Vars of Lava's CPU model; the chip's sigma-delta "
-               "microcode may keep fewer)"),
-    SigmaDelta: (4, "sigma, act, residue, error (Lava's CPU model's Vars)"),
-    Sigma: (1, "sigma"),
-}
 #: The width of a state word in bits: Lava's 24-bit neuron states (:mod:`eevact.quantize.ir`).
 STATE_WORD_BITS = STATE_BITS
 
@@ -480,9 +466,10 @@ def estimate(net: IntNetwork, limits: CoreLimits = LOIHI2,
         node = net.nodes[name]
         if not _is_neuron(node):
             continue
-        if type(node) not in STATE_WORDS:
-            raise ValueError(f"node {name!r}: no state-word count for {type(node).__name__}")
-        n, words = _units(node), STATE_WORDS[type(node)][0]
+        if type(node).STATE_WORDS is None:
+            raise InputError(f"node {name!r}: {type(node).__name__} declares no STATE_WORDS "
+                             f"(eevact.quantize.ir): its chip state is not known")
+        n, words = _units(node), type(node).STATE_WORDS[0]
         synapses = tuple(_synapse(net, s, recurrent, cores_of) for s in driving.get(name, []))
         outs = consumers(net, name, shapes)
         fanout = np.zeros(n, np.int64)
@@ -519,7 +506,6 @@ def measured_synops(net: IntNetwork, data_dir, *, samples: int | None = None,
 
     from torch.utils.data import Subset
 
-    from eevact.errors import InputError
     from eevact.sim.evaluate_cli import open_test_split, score_network
 
     dataset = open_test_split(net, Path(data_dir), data_format)

@@ -165,11 +165,28 @@ class NodeBase:
     #: Whether its events are graded payloads (integers) rather than binary spikes: a synapse
     #: reading it needs graded messages (Lava's ``num_message_bits > 0``).
     GRADED: ClassVar[bool] = False
+    #: A neuron type's persistent per-unit variables on the chip, as ``(24-bit words, what
+    #: they are)`` (per-layer scalars and per-unit parameters not counted): what
+    #: ``eevact resources`` charges a unit. None for the input, synapses and wiring.
+    STATE_WORDS: ClassVar[tuple[int, str] | None] = None
+    #: What ``eevact report FILE.h5`` narrows (``quantize/narrow.py``): the decay fields
+    #: rounded to the row's leading bits, and the threshold field rounded to its bits (capped
+    #: at the field's declared range). A neuron type that declares neither says why in
+    #: ``NOT_NARROWED``.
+    DECAY_FIELDS: ClassVar[tuple[str, ...]] = ()
+    THRESHOLD_FIELD: ClassVar[str | None] = None
+    NOT_NARROWED: ClassVar[str | None] = None
     # Every node type also defines ``output_shape(name, input_shapes) -> shape`` (its shape
     # check); :func:`register_node_type` refuses a type without one.
 
     def n_units(self) -> int | None:
         """Units a ``"unit"`` parameter has one value for (None: no such parameters)."""
+        return None
+
+    def firing_level(self) -> int | None:
+        """The state a unit must reach to fire, for the unit that needs the most (its rule's
+        threshold in state units; None: no firing threshold): above :func:`state_limit` some
+        unit can never fire (the report's narrowed rows warn)."""
         return None
 
     def check_recurrent_shape(self, name: str, shape: tuple[int, ...]) -> None:
@@ -219,6 +236,11 @@ class Input(NodeBase):
     ARITY: ClassVar = 0
     TRACE: ClassVar = ("s",)
     EVENTS: ClassVar = "s"
+
+    def check_parameters(self, name, shape=None):
+        if int(self.min_count) > 0 or int(self.max_count) < 1:
+            raise ValueError(f"input {name!r}: values in [{self.min_count}, {self.max_count}]: "
+                             f"min_count must be at most 0 and max_count at least 1")
 
     def output_shape(self, name, inputs):
         return tuple(self.shape)
@@ -365,6 +387,9 @@ class LIF(NodeBase):
     reset_interval: int = param("config", 0, RESET_INTERVAL_MAX, default=0)
     reset_offset: int = param("config", 0, RESET_INTERVAL_MAX - 1, default=0)
     TRACE: ClassVar = ("u", "v", "s")
+    STATE_WORDS: ClassVar = (2, "u, v (Lava's LIF)")
+    DECAY_FIELDS: ClassVar = ("du", "dv")
+    THRESHOLD_FIELD: ClassVar = "vth"
     EVENTS: ClassVar = "s"
 
     def check_parameters(self, name, shape=None):
@@ -374,6 +399,9 @@ class LIF(NodeBase):
             raise ValueError(f"node {name!r}: reset_offset {offset} must be below "
                              f"reset_interval {interval}" + (" (0: no reset, offset 0)"
                                                              if interval == 0 else ""))
+
+    def firing_level(self):
+        return (int(self.vth) << VTH_SHIFT) + 1   # fires where v > vth << 6
 
     def output_shape(self, name, inputs):
         _expect(name, "input", inputs[0], tuple(self.shape))
@@ -435,6 +463,9 @@ class LIReadout(NodeBase):
     M_rest: int = param("config", 0, 1 << 40, default=0)
     state_bits: int = state_bits_field()
     TRACE: ClassVar = ("v", "S", "early", "mean")
+    STATE_WORDS: ClassVar = (4, "v, and the 64-bit running sum S as 3 words; M and the "
+                                "trigger states are per layer")
+    DECAY_FIELDS: ClassVar = ("dv",)
 
     def n_units(self):
         return int(self.n_classes)
@@ -489,7 +520,13 @@ class ADLIF(NodeBase):
     w_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="channel", zero_array=True)
     state_bits: int = state_bits_field()
     TRACE: ClassVar = ("v", "w", "s")
+    STATE_WORDS: ClassVar = (2, "v, w")
+    DECAY_FIELDS: ClassVar = ("dv", "dw")
+    THRESHOLD_FIELD: ClassVar = "vth"
     EVENTS: ClassVar = "s"
+
+    def firing_level(self):
+        return (int(self.vth) << VTH_SHIFT) + 1   # fires where v > vth << 6
 
     def output_shape(self, name, inputs):
         _expect(name, "input", inputs[0], tuple(self.shape))
@@ -502,6 +539,9 @@ SDN_EXP_BITS = 3
 SDN_BIAS_BITS = 16
 #: ``act_mode`` values (Lava's ``lava.proc.sdn.process.ActivationMode``).
 SDN_UNIT, SDN_RELU = 0, 1
+#: Why the report's narrowing leaves the sigma-delta neurons as they are.
+SDN_NOT_NARROWED = ("no decays, and vth is a delta encoder's smallest change to send, not a "
+                    "firing level in a 17-bit field: a netx network's own value")
 
 #: The delta encoder both :class:`Delta` and :class:`SigmaDelta` end with (Lava's
 #: ``AbstractDeltaModel.delta_dynamics``); ``x`` is the value encoded, ``E = spike_exp +
@@ -568,6 +608,9 @@ class Delta(_SigmaDeltaNode):
     spike_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
     state_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
     TRACE: ClassVar = ("act", "residue", "error", "s")
+    STATE_WORDS: ClassVar = (3, "act, residue, error (the Vars of Lava's CPU model; the "
+                                "chip's sigma-delta microcode may keep fewer)")
+    NOT_NARROWED: ClassVar = SDN_NOT_NARROWED
 
 
 @dataclass
@@ -596,6 +639,8 @@ class SigmaDelta(_SigmaDeltaNode):
     spike_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
     state_exp: int = param("exponent", *unsigned(SDN_EXP_BITS), default=0)
     TRACE: ClassVar = ("sigma", "act", "residue", "error", "s")
+    STATE_WORDS: ClassVar = (4, "sigma, act, residue, error (Lava's CPU model's Vars)")
+    NOT_NARROWED: ClassVar = SDN_NOT_NARROWED
 
 
 @dataclass
@@ -608,6 +653,8 @@ class Sigma(_SigmaDeltaNode):
     the running sum of its graded input, sent every step (int32, unsaturated)."""
     shape: tuple[int, ...]
     TRACE: ClassVar = ("sigma", "s")
+    STATE_WORDS: ClassVar = (1, "sigma")
+    NOT_NARROWED: ClassVar = SDN_NOT_NARROWED
 
 
 #: How EGU and EGRU compute their sigmoid and tanh (both interpreters; docs/units.md).
@@ -658,11 +705,16 @@ class EGU(NodeBase):
     c_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="unit", zero_array=True)
     state_bits: int = state_bits_field()
     TRACE: ClassVar = ("c", "e", "s")
+    STATE_WORDS: ClassVar = (2, "c, e (the event the reset subtracts)")
+    THRESHOLD_FIELD: ClassVar = "vth"
     EVENTS: ClassVar = "s"
     GRADED: ClassVar = True
 
     def n_units(self):
         return int(self.n)
+
+    def firing_level(self):
+        return int(np.max(np.asarray(self.vth), initial=0))   # fires where c ≥ vth
 
     def output_shape(self, name, inputs):
         _expect(name, "input", inputs[0], (2 * self.n,))
@@ -707,12 +759,17 @@ class EGRU(NodeBase):
     c_init: np.ndarray = param("initial", -STATE_MAX, STATE_MAX, per="unit", zero_array=True)
     state_bits: int = state_bits_field()
     TRACE: ClassVar = ("c", "e", "s")
+    STATE_WORDS: ClassVar = (2, "c, e")
+    THRESHOLD_FIELD: ClassVar = "vth"
     EVENTS: ClassVar = "s"
     GRADED: ClassVar = True
     RECURRENT_INPUT: ClassVar = True
 
     def n_units(self):
         return int(self.n)
+
+    def firing_level(self):
+        return int(np.max(np.asarray(self.vth), initial=0))   # fires where c ≥ vth
 
     def output_shape(self, name, inputs):
         _expect(name, "input", inputs[0], (3 * self.n,))

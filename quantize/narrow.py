@@ -16,6 +16,9 @@ node type (integers; ``rint`` rounds half to even):
   8-bit field, which matters only for ``q = 128``). At ``B = 8`` the weights are unchanged,
   and so they are at every ``B`` at which they already fit: the rows show the artifact's
   effective width.
+Each node type declares what is narrowed (``DECAY_FIELDS``, ``THRESHOLD_FIELD``, or why
+nothing is: ``NOT_NARROWED``; :class:`~eevact.quantize.ir.NodeBase`):
+
 * decays (LIF ``du``, ``dv``; adLIF ``dv``, ``dw``; readout ``dv``): ``D`` leading bits, as
   the quantizer rounds them (:func:`~eevact.quantize.widths.decay_mantissa` of ``d / 4096``).
   A decay of 4095 (the state is not kept from one step to the next: the PLIF's current, the
@@ -24,8 +27,9 @@ node type (integers; ``rint`` rounds half to even):
   :func:`~eevact.quantize.widths.threshold_mantissa` at ``T`` bits, clipped to the field. The
   quantizer also caps a layer's scale so that its threshold fits; here the scale is the
   artifact's, so the threshold is only rounded.
-* states: every neuron node's ``state_bits`` becomes ``W`` (or stays, if narrower). Nothing is rescaled: a threshold above the
-  narrower state limit can no longer be crossed, and the row's warnings say which.
+* states: every neuron node's ``state_bits`` becomes ``W`` (or stays, if narrower). Nothing
+  is rescaled: a threshold above the narrower state limit can no longer be crossed (a node
+  type's ``firing_level``), and the row's warnings say which.
 
 The readout's trigger levels, biases, the gates' tables and the adLIF coupling keep their
 values, as in the quantizer.
@@ -37,18 +41,12 @@ import copy
 import numpy as np
 
 from eevact.errors import InputError
-from eevact.quantize.ir import (ADLIF, DECAY_BITS, EGRU, EGU, LIF, STATE_BITS, STATE_MAX,
-                                VTH_BITS, VTH_SHIFT, WEIGHT_BITS, Conv, Dense, IntNetwork,
-                                LIReadout, state_limit)
+from eevact.quantize.ir import (DECAY_BITS, STATE_BITS, WEIGHT_BITS, Conv, Dense, IntNetwork,
+                                parameter_fields, state_limit)
 from eevact.quantize.widths import Widths, decay_mantissa, states_warning, threshold_mantissa
 
 #: A decay that keeps nothing of the state from step to step: structural, never rounded.
 STRUCTURAL_DECAY = (1 << DECAY_BITS) - 1
-#: The decay fields of each neuron type.
-DECAY_FIELDS = {LIF: ("du", "dv"), ADLIF: ("dv", "dw"), LIReadout: ("dv",)}
-#: The threshold fields, with their largest value.
-THRESHOLD_FIELDS = {LIF: (1 << VTH_BITS) - 1, ADLIF: (1 << VTH_BITS) - 1, EGU: STATE_MAX,
-                    EGRU: STATE_MAX}
 
 
 def synapse_layers(net: IntNetwork) -> list[str]:
@@ -109,16 +107,20 @@ def narrow_network(net: IntNetwork,
                            "weight_rel_error_mean": float(err.mean()) if w.size else 0.0,
                            "threshold_rel_error": None, "scale_capped_by_threshold": False}
     for name, node in out.nodes.items():
-        for fname in DECAY_FIELDS.get(type(node), ()):
+        kind = type(node)       # what each node type narrows, it declares (quantize/ir.py)
+        for fname in kind.DECAY_FIELDS:
             setattr(node, fname, _narrow_decay(getattr(node, fname), widths.decay_bits))
-        if type(node) in THRESHOLD_FIELDS:
-            node.vth = _narrow_threshold(node.vth, widths.threshold_bits, THRESHOLD_FIELDS[type(node)])
+        if kind.THRESHOLD_FIELD is not None:
+            top = parameter_fields(kind)[kind.THRESHOLD_FIELD]["hi"]
+            setattr(node, kind.THRESHOLD_FIELD, _narrow_threshold(
+                getattr(node, kind.THRESHOLD_FIELD), widths.threshold_bits, top))
         if hasattr(node, "state_bits"):  # narrowing never widens a what-if artifact's states
             node.state_bits = min(int(node.state_bits), widths.state_bits)
-            if isinstance(node, (LIF, ADLIF)) and (int(node.vth) << VTH_SHIFT) >= state_limit(node):
-                warnings.append(f"{name}: vth << 6 = {int(node.vth) << VTH_SHIFT} is not below the "
-                                f"{node.state_bits}-bit state limit {state_limit(node)}: it "
-                                f"cannot fire")
+            level = node.firing_level()
+            if level is not None and level > state_limit(node):
+                warnings.append(f"{name}: firing needs a state of {level}, beyond the "
+                                f"{node.state_bits}-bit state limit {state_limit(node)}: "
+                                f"{'it' if np.ndim(node.vth) == 0 else 'a unit'} cannot fire")
     if widths.state_bits != STATE_BITS:
         warnings.insert(0, states_warning(widths.state_bits))
     out.validate()

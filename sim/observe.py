@@ -10,8 +10,12 @@ its limit and fired is 0 in the trace). A LIF's periodic reset (``reset_interval
 exception: the trace holds the states before it, so the step after a reset step starts from
 0, not from the recorded values.
 
-Per node (``limit`` = 2^(state_bits − 1) − 1, 2²³ − 1 for Loihi 2's 24-bit states; the LIF's
-current wraps at 2^(state_bits − 1); ``steps`` = valid steps × units):
+A neuron node's counts are its unit's own: the ``observe`` of its
+:class:`~eevact.sim.reference.NeuronRule`, next to the rule it recomputes (a unit that
+counts nothing says why in ``unobserved``, which the counts carry as ``"unobserved"`` and
+the report prints). Per node (``limit`` = 2^(state_bits − 1) − 1, 2²³ − 1 for Loihi 2's
+24-bit states; the LIF's current wraps at 2^(state_bits − 1); ``steps`` = valid steps ×
+units):
 
 ========== ================ ================================================================
 node       count            what it counts (steps × units where …)
@@ -26,6 +30,7 @@ EGRU       ``c_saturations`` ``ĉ`` *at* ``±limit`` (``ĉ = e'`` where the unit
                             ``c'``): the recurrent input is no part of the unit's trace, so
                             this counts the clip's hits, not the values beyond it
 LIReadout  ``v_saturations`` ``decay(v) + (a << 6) + bias`` beyond ``±limit``
+Delta, …   —                nothing: Lava's sigma-delta models clip nothing (``unobserved``)
 Conv       ``wraps``        the exact sum left signed 24 bits (Lava's ``signed_clamp``);
                             counted where the chunk's ``max|x|`` times the weights' largest
                             row sum reaches 2²³, else 0 by that bound
@@ -39,31 +44,16 @@ times their fan-out (:mod:`eevact.early.synops`), summed over valid steps.
 """
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 import torch.nn.functional as F
 
 from eevact.early.synops import conv_fanout, dense_fanout
-from eevact.quantize.ir import (ACT_SHIFT, ADLIF, DECAY_SHIFT, EGRU, EGU, GATE_ONE, GATE_SHIFT,
-                                KA_SHIFT, Conv, Dense, LIF, LIReadout, resets_after,
-                                state_limit)
+from eevact.quantize.ir import Conv, Dense
+from eevact.sim import counting
 from eevact.sim import reference as R
-from eevact.sim.rules import adlif as adlif_rule, egru as egru_rule, egu as egu_rule  # noqa: F401 (registers)
 
 #: Where a Conv's output wraps (Lava's 24-bit ``signed_clamp``).
 CONV_WRAP = 1 << 23
-
-
-def _peak(*tensors) -> int:
-    """``Σ max|x|`` over the tensors: a bound on ``|Σ x|`` (0 for none)."""
-    return sum(int(t.abs().max()) if torch.is_tensor(t) and t.numel() else abs(int(t))
-               for t in tensors)
-
-
-def _previous(chunk: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
-    """Each step's value one step earlier: ``before`` then ``chunk[:-1]``."""
-    return torch.cat([before.unsqueeze(0), chunk[:-1]])
 
 
 class Observer:
@@ -82,7 +72,6 @@ class Observer:
                                            node.stride, node.padding) if isinstance(node, Conv)
                                else dense_fanout(torch.as_tensor(node.weight)))
                         for name, node in net.nodes.items() if isinstance(node, (Conv, Dense))}
-        self._consts: dict[str, object] = {}
 
     def next_batch(self, lengths: torch.Tensor) -> "Observer":
         """The next run's recordings (their counts add to the ones so far)."""
@@ -105,14 +94,17 @@ class Observer:
         if isinstance(node, (Conv, Dense)):
             self._synapse(name, node, ins[0], valid, counts)
             return
-        rule = {LIF: self._lif, ADLIF: self._adlif, EGU: self._egu, EGRU: self._egru,
-                LIReadout: self._readout}.get(type(node))
-        if rule is not None:
-            key = (b0, name)
-            if t0 == 0 or key not in self._before:
-                self._before[key] = R.NEURON_RULES[type(node)].zeros(node, batch)
-            self._before[key] = rule(name, node, ins[0].to(torch.int64), recorded,
-                                     self._before[key], valid, counts, t0)
+        rule = R.NEURON_RULES.get(type(node))
+        if rule is None:
+            return
+        if rule.observe is None:  # the unit says why it has nothing to count
+            counts["unobserved"] = rule.unobserved
+            return
+        key = (b0, name)
+        if t0 == 0 or key not in self._before:
+            self._before[key] = rule.zeros(node, batch)
+        self._before[key] = rule.observe(name, node, ins[0].to(torch.int64), recorded,
+                                         self._before[key], valid, counts, t0)
 
     def result(self) -> dict:
         """``{node: {"type", counts…, "steps": valid steps × units, "rate"}}`` (plain ints and
@@ -131,14 +123,9 @@ class Observer:
         return out
 
     # --- per node type --------------------------------------------------------------------
-    @staticmethod
-    def _count(counts: dict, key: str, mask: torch.Tensor, valid: torch.Tensor) -> None:
-        v = valid.reshape(valid.shape + (1,) * (mask.dim() - 2))
-        counts[key] = counts.get(key, 0) + int((mask & v).sum())
-
     def _add_events(self, counts: dict, events: torch.Tensor, valid: torch.Tensor) -> None:
         units = int(events[0, 0].numel())
-        self._count(counts, "events", events != 0, valid)
+        counting.count(counts, "events", events != 0, valid)
         counts["steps"] = counts.get("steps", 0) + int(valid.sum()) * units
 
     def _synapse(self, name, node, x, valid, counts) -> None:
@@ -156,79 +143,4 @@ class Observer:
         xs = x.to(torch.float64).reshape(-1, *x.shape[2:])
         exact = F.conv2d(xs, w, stride=tuple(node.stride), padding=tuple(node.padding))
         wrapped = (exact >= CONV_WRAP) | (exact < -CONV_WRAP)
-        self._count(counts, "wraps", wrapped.reshape(*x.shape[:2], *exact.shape[1:]), valid)
-
-    def _lif(self, name, node, a, rec, before, valid, counts, t0):
-        c = self._consts.setdefault(name, R.LIFConstants.of(node))
-        u_prev, v_prev = _previous(rec["u"], before.u), _previous(rec["v"], before.v)
-        resets = resets_after(node, t0, a.shape[0])
-        if resets is not None:  # the step after a periodic reset starts from 0
-            after = torch.from_numpy(resets[:-1])
-            u_prev[1:][after] = 0
-            v_prev[1:][after] = 0
-        # each recomputation only where its bound (|decay(x)| ≤ |x|) allows a count
-        counts.setdefault("u_wraps", 0)
-        counts.setdefault("v_saturations", 0)
-        if _peak(u_prev, a) * (1 << ACT_SHIFT) >= c.max_uv:
-            current = R.decay(u_prev, c.keep_u) + (a << ACT_SHIFT)
-            self._count(counts, "u_wraps", (current > c.max_uv) | (current <= -c.max_uv), valid)
-        if _peak(v_prev, rec["u"], c.bias) > c.v_limit:
-            self._count(counts, "v_saturations",
-                        (R.decay(v_prev, c.keep_v) + rec["u"] + c.bias).abs() > c.v_limit, valid)
-        if resets is not None and resets[-1]:
-            return R.LIFState(torch.zeros_like(rec["u"][-1]), torch.zeros_like(rec["v"][-1]))
-        return R.LIFState(rec["u"][-1].clone(), rec["v"][-1].clone())
-
-    def _adlif(self, name, node, a, rec, before, valid, counts, t0=0):
-        c = self._consts.setdefault(name, adlif_rule.ADLIFConstants.of(node))
-        ms, limit = adlif_rule.mulshift, c.limit
-        v_prev, w_prev = _previous(rec["v"], before.v), _previous(rec["w"], before.w)
-        counts.setdefault("v_saturations", 0)
-        counts.setdefault("w_saturations", 0)
-        # |mulshift(x, k, n)| ≤ |x|·|k|/2ⁿ ≤ |x| for every k here (|ka| < 2¹⁵, dv ≤ 4096)
-        peak_v, peak_w = _peak(v_prev), _peak(w_prev)
-        if peak_v + peak_w + _peak(a) * (1 << ACT_SHIFT) + _peak(c.bias) > limit:
-            v_hat = adlif_rule.membrane_before_clip(a, v_prev, w_prev, c)
-            self._count(counts, "v_saturations", v_hat.abs() > limit, valid)
-            coupling = v_hat.clamp(-limit, limit) if c.same_step else v_prev
-        else:
-            coupling = None
-        if peak_w + min(max(peak_v, _peak(rec["v"])) if c.same_step else peak_v, limit) \
-                + _peak(c.kb) > limit:
-            if coupling is None:
-                coupling = (v_prev if not c.same_step else
-                            adlif_rule.membrane_before_clip(a, v_prev, w_prev, c)
-                            .clamp(-limit, limit))
-            w_new = (ms(w_prev, c.keep_w, DECAY_SHIFT) + ms(coupling, c.ka, KA_SHIFT)
-                     + c.kb * rec["s"])
-            self._count(counts, "w_saturations", w_new.abs() > limit, valid)
-        return adlif_rule.ADLIFState(rec["v"][-1].clone(), rec["w"][-1].clone())
-
-    def _egu(self, name, node, a, rec, before, valid, counts, t0=0):
-        k = self._consts.setdefault(name, egu_rule.EGUConstants.of(node))
-        limit = k.limit
-        c_prev, e_prev = _previous(rec["c"], before[0]), _previous(rec["e"], before[1])
-        counts.setdefault("c_saturations", 0)
-        g, z = egu_rule.gate_and_candidate(a, k)
-        # a convex blend of c and z, rounded, minus e: |blend| ≤ max(|c|, |z|) + 1 + |e|
-        if max(_peak(c_prev), _peak(z)) + 1 + _peak(e_prev) > limit:
-            blend = ((g * c_prev + (GATE_ONE - g) * z + egu_rule.HALF) >> GATE_SHIFT) - e_prev
-            self._count(counts, "c_saturations", blend.abs() > limit, valid)
-        return rec["c"][-1].clone(), rec["e"][-1].clone()
-
-    def _egru(self, name, node, a, rec, before, valid, counts, t0=0):
-        limit = state_limit(node)
-        c_hat = torch.where(rec["e"] != 0, rec["e"], rec["c"])
-        self._count(counts, "c_saturations", c_hat.abs() >= limit, valid)
-        return rec["c"][-1].clone(), rec["e"][-1].clone()
-
-    def _readout(self, name, node, a, rec, before, valid, counts, t0=0):
-        c = self._consts.setdefault(name, R.ReadoutConstants.of(node))
-        v_prev = _previous(rec["v"], before.v)
-        counts.setdefault("v_saturations", 0)
-        if _peak(v_prev, c.bias) + _peak(a) * (1 << ACT_SHIFT) > c.v_limit:
-            self._count(counts, "v_saturations",
-                        (R.decay(v_prev, c.keep) + (a << ACT_SHIFT) + c.bias).abs() > c.v_limit,
-                        valid)
-        # only v carries into the next chunk's count
-        return dataclasses.replace(before, v=rec["v"][-1].clone())
+        counting.count(counts, "wraps", wrapped.reshape(*x.shape[:2], *exact.shape[1:]), valid)

@@ -45,6 +45,7 @@ import torch
 import torch.nn.functional as F
 
 from eevact.errors import InputError
+from eevact.sim import counting
 from eevact.quantize.ir import (
     ACT_SHIFT, DECAY_SHIFT, STATE_BITS, VTH_SHIFT, Concat, Conv, Dense, Flatten, Input,
     IntNetwork, LIF, LIReadout, resets_after, state_limit,
@@ -739,6 +740,13 @@ class NeuronRule:
     bound on ``max|out|`` (None: unknown), ``binary_output``: outputs only in {0, 1}.
     ``torch_run``: the same as ``run`` with torch operations only, one step of the rule's
     step function at a time (the ``torch`` engine: any device); it always records.
+    ``observe(name, node, a, recorded, before, valid, counts, t0) -> before``: counts, into
+    the dict ``counts``, the (step, unit) pairs of the chunk where the rule's states met
+    their clip or wrap (:mod:`eevact.sim.observe`; ``a`` int64, ``recorded`` the chunk's
+    trace, ``before`` what the observer needs of the step before the chunk, a ``zeros``
+    state at the start, ``valid (T, B)`` the recordings' valid steps, ``t0`` the chunk's
+    first step) and returns ``before`` for the next chunk; or None, with ``unobserved``
+    saying why nothing is counted (the report shows it).
     """
     prepare: Callable
     zeros: Callable
@@ -746,6 +754,8 @@ class NeuronRule:
     output_bound: int | None = None
     binary_output: bool = False
     torch_run: Callable | None = None
+    observe: Callable | None = None
+    unobserved: str | None = None
 
 
 #: Neuron node type -> its rule. A unit module adds its entry with :func:`register_rule`.
@@ -1284,13 +1294,52 @@ def _readout_run(program, name, node, a, state, consts, record, recurrent):
     return v_out, {"v": v_out, "S": S_out, "early": early, "mean": mean}, new
 
 
+def _lif_observe(name, node, a, rec, before, valid, counts, t0):
+    """``u_wraps``: ``decay(u) + (a << 6)`` left ``(−2²³, 2²³]`` (Lava's rule wrapped the
+    current); ``v_saturations``: ``decay(v) + u + bias`` beyond ``±limit`` (clipped). The
+    step after a periodic reset starts from 0 (the trace holds the states before it)."""
+    c = LIFConstants.of(node)
+    u_prev, v_prev = counting.previous(rec["u"], before.u), counting.previous(rec["v"], before.v)
+    resets = resets_after(node, t0, a.shape[0])
+    if resets is not None:  # the step after a periodic reset starts from 0
+        after = torch.from_numpy(resets[:-1])
+        u_prev[1:][after] = 0
+        v_prev[1:][after] = 0
+    # each recomputation only where its bound (|decay(x)| ≤ |x|) allows a count
+    counts.setdefault("u_wraps", 0)
+    counts.setdefault("v_saturations", 0)
+    if counting.peak(u_prev, a) * (1 << ACT_SHIFT) >= c.max_uv:
+        current = decay(u_prev, c.keep_u) + (a << ACT_SHIFT)
+        counting.count(counts, "u_wraps", (current > c.max_uv) | (current <= -c.max_uv), valid)
+    if counting.peak(v_prev, rec["u"], c.bias) > c.v_limit:
+        counting.count(counts, "v_saturations",
+                       (decay(v_prev, c.keep_v) + rec["u"] + c.bias).abs() > c.v_limit, valid)
+    if resets is not None and resets[-1]:
+        return LIFState(torch.zeros_like(rec["u"][-1]), torch.zeros_like(rec["v"][-1]))
+    return LIFState(rec["u"][-1].clone(), rec["v"][-1].clone())
+
+
+def _readout_observe(name, node, a, rec, before, valid, counts, t0):
+    """``v_saturations``: ``decay(v) + (a << 6) + bias`` beyond ``±limit``."""
+    c = ReadoutConstants.of(node)
+    v_prev = counting.previous(rec["v"], before.v)
+    counts.setdefault("v_saturations", 0)
+    if counting.peak(v_prev, c.bias) + counting.peak(a) * (1 << ACT_SHIFT) > c.v_limit:
+        counting.count(counts, "v_saturations",
+                       (decay(v_prev, c.keep) + (a << ACT_SHIFT) + c.bias).abs() > c.v_limit,
+                       valid)
+    # only v carries into the next chunk's count
+    return dataclasses.replace(before, v=rec["v"][-1].clone())
+
+
 register_rule(LIF, NeuronRule(prepare=_lif_prepare,
                               zeros=lambda node, batch: LIFState.initial(node, batch),
                               run=_lif_run, output_bound=1, binary_output=True,
-                              torch_run=_lif_torch))
+                              torch_run=_lif_torch, observe=_lif_observe))
 register_rule(LIReadout, NeuronRule(prepare=lambda program, name, node: ReadoutConstants.of(node),
                                     zeros=lambda node, batch: ReadoutState.initial(node, batch),
-                                    run=_readout_run, torch_run=_readout_torch))
+                                    run=_readout_run, torch_run=_readout_torch,
+                                    observe=_readout_observe))
 
 
 def lif_chunk_in_range(a: torch.Tensor, state: LIFState, c: LIFConstants, record: bool = False,

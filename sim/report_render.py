@@ -265,6 +265,8 @@ def blocks(result: dict) -> list[tuple]:
                          "non-zero outputs per unit and step; SynOps per sample"
                          + ("." if artifact else ", the float model's counted on its own spikes.")))
         out.append(("table", *_observed_table(base, None if artifact else flt)))
+        if _unobserved_text(base["observed"]):
+            out.append(("p", _unobserved_text(base["observed"])))
         out.append(("img", SYNOPS_PNG, "SynOps per layer" + ("" if artifact else ", float vs integer")))
         if len(observed) > 1:
             out.append(("p", "Saturations and wraps of every observed row, summed over nodes:"))
@@ -345,6 +347,19 @@ def _observed_table(base: dict, flt: dict | None) -> tuple[list[str], list[list[
                      *([] if flt is None else
                        ["–" if fl is None else f"{(fl['macs'] + fl['acs']) / 1e6:.3f}"])])
     return head, rows
+
+
+def _unobserved_text(observed: dict) -> str | None:
+    """The nodes whose unit counts no saturations, grouped by the unit's reason (its
+    ``NeuronRule.unobserved``), or None."""
+    reasons: dict[str, list[str]] = {}
+    for name, c in observed.items():
+        if c.get("unobserved"):
+            reasons.setdefault(c["unobserved"], []).append(f"`{name}`")
+    if not reasons:
+        return None
+    return "Saturations not counted (–): " + "; ".join(
+        f"{', '.join(names)}: {why}" for why, names in reasons.items()) + "."
 
 
 def _totals(observed: dict) -> list[str]:

@@ -282,7 +282,10 @@ def test_report_on_an_imported_network_narrows_its_own_integers(netx_stream, cap
     assert (thresholds.nodes["layer1"].vth, thresholds.nodes["layer3"].vth) == (30, 192)
     states, _, warnings = narrow_network(base, Widths.of(state_bits=12))
     assert all(states.nodes[n].state_bits == 12 for n in ("layer1", "layer3", "decoder"))
-    assert any("layer3: vth << 6 = 12800" in m for m in warnings)  # 12800 > 2047
+    # layer3 fires where v > 200 << 6 = 12800: v must reach 12801, beyond 2^11 − 1 = 2047
+    assert any("layer3: firing needs a state of 12801, beyond the 12-bit state limit 2047: it "
+               "cannot fire" in m for m in warnings)
+    assert not any(m.startswith("layer1:") for m in warnings)   # 30 << 6 = 1920 < 2047
 
     # every row is what evaluate reports on the narrowed network, written as an artifact
     narrowed = {"artifact": base, "4 bits, P100": four, "8 bits, P100, decays 6": decays,

@@ -132,3 +132,40 @@ def test_a_periodic_reset_starts_the_next_step_from_zero():
     observer = Observer(net, torch.tensor([50]))
     run_reference(net, frames, observe=observer, chunk_steps=3)
     assert observer.result()["lif"]["v_saturations"] == 9 + 7   # the hand run's, without reset
+
+
+def test_a_unit_without_saturations_says_why_and_the_report_prints_it():
+    """The sigma-delta neurons clip nothing (Lava's models are unsaturated int32): their
+    counts carry the rule's ``unobserved`` reason instead of saturation counts, with their
+    events still counted, and the report's "Observed" section names them with the reason."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_netx_sdnn import HAND_X, _hand_net
+
+    from eevact.sim.report_render import _observed_table, _unobserved_text
+    from eevact.sim.rules.sdnn import UNOBSERVED
+
+    net = _hand_net()
+    observer = Observer(net, torch.tensor([7]))
+    run_reference(net, np.array(HAND_X).reshape(7, 1, 2, 1, 1), observe=observer)
+    result = observer.result()
+    for name in ("delta", "sd", "sigma"):
+        assert result[name]["unobserved"] == UNOBSERVED
+        assert not any(k.endswith("_saturations") for k in result[name])
+    assert result["sd"]["events"] == 4          # (3, 2), (0, −2), (−3, 0): worked in the SDNN test
+    assert "v_saturations" in result["out"] and "unobserved" not in result["out"]
+    assert _unobserved_text(result) == (
+        f"Saturations not counted (–): `delta`, `sd`, `sigma`: {UNOBSERVED}.")
+    rows = {r[0]: r for r in _observed_table({"observed": result}, None)[1]}
+    assert rows["`sd`"][2] == "–" and rows["`out`"][2] != "–"
+    assert _unobserved_text(hand_network_counts()) is None
+
+
+def hand_network_counts() -> dict:
+    """The LIF hand network's counts: every unit there counts its saturations."""
+    net = hand_network()
+    observer = Observer(net, torch.tensor([3]))
+    run_reference(net, np.full((3, 1, 1, 1, 1), 255), observe=observer)
+    return observer.result()

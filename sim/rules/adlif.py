@@ -25,6 +25,7 @@ import torch
 
 from eevact.quantize.ir import (ACT_SHIFT, ADLIF, DECAY_SHIFT, KA_SHIFT, STATE_BITS, VTH_SHIFT,
                                 state_limit)
+from eevact.sim import counting
 from eevact.sim.reference import NeuronRule, _as_long, _per_neuron, register_rule
 
 #: ±(2²³ − 1): both states saturate there.
@@ -178,7 +179,34 @@ def _prepare(program, name, node) -> ADLIFConstants:
     return ADLIFConstants.of(node)
 
 
+def _observe(name, node, a, rec, before, valid, counts, t0=0):
+    """``v_saturations``: ``v̂`` before its clip beyond ``±limit``; ``w_saturations``: ``w'``
+    before its clip beyond ``±limit`` (each recomputed only where its bound allows one)."""
+    c = ADLIFConstants.of(node)
+    limit = c.limit
+    v_prev, w_prev = counting.previous(rec["v"], before.v), counting.previous(rec["w"], before.w)
+    counts.setdefault("v_saturations", 0)
+    counts.setdefault("w_saturations", 0)
+    # |mulshift(x, k, n)| ≤ |x|·|k|/2ⁿ ≤ |x| for every k here (|ka| < 2¹⁵, dv ≤ 4096)
+    peak_v, peak_w = counting.peak(v_prev), counting.peak(w_prev)
+    if peak_v + peak_w + counting.peak(a) * (1 << ACT_SHIFT) + counting.peak(c.bias) > limit:
+        v_hat = membrane_before_clip(a, v_prev, w_prev, c)
+        counting.count(counts, "v_saturations", v_hat.abs() > limit, valid)
+        coupling = v_hat.clamp(-limit, limit) if c.same_step else v_prev
+    else:
+        coupling = None
+    if peak_w + min(max(peak_v, counting.peak(rec["v"])) if c.same_step else peak_v, limit) \
+            + counting.peak(c.kb) > limit:
+        if coupling is None:
+            coupling = (v_prev if not c.same_step else
+                        membrane_before_clip(a, v_prev, w_prev, c).clamp(-limit, limit))
+        w_new = (mulshift(w_prev, c.keep_w, DECAY_SHIFT) + mulshift(coupling, c.ka, KA_SHIFT)
+                 + c.kb * rec["s"])
+        counting.count(counts, "w_saturations", w_new.abs() > limit, valid)
+    return ADLIFState(rec["v"][-1].clone(), rec["w"][-1].clone())
+
+
 register_rule(ADLIF, NeuronRule(
     prepare=_prepare,
     zeros=lambda node, batch: ADLIFState.initial(node, batch),
-    run=_run, output_bound=1, binary_output=True, torch_run=_torch_run))
+    run=_run, output_bound=1, binary_output=True, torch_run=_torch_run, observe=_observe))

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import torch
 
 from eevact.quantize.ir import EGRU, GATE_ONE, GATE_SHIFT, STATE_MAX, state_limit
+from eevact.sim import counting
 from eevact.sim.reference import NeuronRule, _as_long, register_rule
 from eevact.sim.rules.egu import initial_state
 from eevact.sim.rules.pwl import pwl
@@ -125,6 +126,16 @@ def _torch_run(program, name, node, a, state, consts, record, recurrent):
     return s_all, {"c": c_all, "e": e_all, "s": s_all}, (c, e)
 
 
+def _observe(name, node, a, rec, before, valid, counts, t0=0):
+    """``c_saturations``: ``ĉ`` *at* ``±limit`` (``ĉ = e'`` where the unit fired, else
+    ``c'``): the recurrent input is no part of the unit's trace, so this counts the clip's
+    hits, not the values beyond it."""
+    limit = state_limit(node)
+    c_hat = torch.where(rec["e"] != 0, rec["e"], rec["c"])
+    counting.count(counts, "c_saturations", c_hat.abs() >= limit, valid)
+    return rec["c"][-1].clone(), rec["e"][-1].clone()
+
+
 register_rule(EGRU, NeuronRule(prepare=lambda program, name, node: EGRUConstants.of(node),
                                zeros=initial_state, run=_run, output_bound=STATE_MAX,
-                               binary_output=False, torch_run=_torch_run))
+                               binary_output=False, torch_run=_torch_run, observe=_observe))

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from eevact.quantize.ir import ACT_SHIFT, EGU, GATE_ONE, GATE_SHIFT, STATE_MAX, state_limit
+from eevact.sim import counting
 from eevact.sim.reference import NeuronRule, _as_long, register_rule
 from eevact.sim.rules.pwl import pwl
 
@@ -104,6 +105,20 @@ def initial_state(node, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
     return c, torch.zeros((batch, n), dtype=torch.int64)
 
 
+def _observe(name, node, a, rec, before, valid, counts, t0=0):
+    """``c_saturations``: the blend minus ``e`` before its clip beyond ``±limit``."""
+    k = EGUConstants.of(node)
+    limit = k.limit
+    c_prev, e_prev = counting.previous(rec["c"], before[0]), counting.previous(rec["e"], before[1])
+    counts.setdefault("c_saturations", 0)
+    g, z = gate_and_candidate(a, k)
+    # a convex blend of c and z, rounded, minus e: |blend| ≤ max(|c|, |z|) + 1 + |e|
+    if max(counting.peak(c_prev), counting.peak(z)) + 1 + counting.peak(e_prev) > limit:
+        blend = ((g * c_prev + (GATE_ONE - g) * z + HALF) >> GATE_SHIFT) - e_prev
+        counting.count(counts, "c_saturations", blend.abs() > limit, valid)
+    return rec["c"][-1].clone(), rec["e"][-1].clone()
+
+
 register_rule(EGU, NeuronRule(prepare=lambda program, name, node: EGUConstants.of(node),
                               zeros=initial_state, run=_run, output_bound=STATE_MAX,
-                              binary_output=False, torch_run=_torch_run))
+                              binary_output=False, torch_run=_torch_run, observe=_observe))

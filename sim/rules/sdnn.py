@@ -87,6 +87,9 @@ def sdn_step(a: torch.Tensor, state: dict, node, k: SDNConstants) -> torch.Tenso
     return delta_step(x.clamp(min=0) if k.relu else x, state, k)
 
 
+#: Why the observer counts nothing here (``NeuronRule.unobserved``).
+UNOBSERVED = ("Lava's sigma-delta models compute in int32 and clip nothing (their 24-bit "
+              "Vars are not enforced): no saturation to count")
 #: ``kind`` of :func:`eevact.sim.kernels.sdn_chunk` per node type.
 KINDS = {Delta: 0, SigmaDelta: 1, Sigma: 2}
 
@@ -132,4 +135,5 @@ def _torch_run(program, name, node, a, state, consts, record, recurrent):
 for _type in (Delta, SigmaDelta, Sigma):
     register_rule(_type, NeuronRule(prepare=lambda program, name, node: SDNConstants.of(node),
                                     zeros=_zeros, run=_run, output_bound=None,
-                                    binary_output=False, torch_run=_torch_run))
+                                    binary_output=False, torch_run=_torch_run,
+                                    unobserved=UNOBSERVED))
