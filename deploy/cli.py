@@ -6,6 +6,8 @@ import json
 import shlex
 from datetime import datetime, timezone
 
+from eevact.width_flags import WIDTH_FLAGS
+
 DESCRIPTION = ("Quantize a trained float model (model.pt) to Loihi 2 style integers and write "
                "the HDF5 export artifact that the Lava graph builder and the integer reference "
                "read (format: docs/artifact-format.md).")
@@ -26,37 +28,16 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=export_lava)
 
 
-WIDTH_FLAGS = (("--weight-bits", "weight_bits"), ("--weight-percentile", "weight_percentile"),
-               ("--decay-bits", "decay_bits"), ("--threshold-bits", "threshold_bits"),
-               ("--layer-bits", "layer_bits"), ("--state-bits", "state_bits"))
-
-
 def add_width_arguments(parser: argparse.ArgumentParser, from_checkpoint: bool = False) -> None:
-    """The integer widths (``eevact.quantize.widths``) as flags, each ``None`` when not given.
+    """The integer widths (``eevact.quantize.widths``) as flags, each ``None`` when not given,
+    described by :data:`eevact.width_flags.WIDTH_FLAGS`, and ``--layer-bits``.
     ``from_checkpoint``: a fine-tuned model's own widths are the defaults."""
     own = (" (default: a fine-tuned model's own widths, else %s)" if from_checkpoint
            else " (default %s)")
-    parser.add_argument("--weight-bits", type=int, default=None, metavar="B",
-                        help="signed weight mantissa width of every synapse layer, readout "
-                             "included, 2..8; B maps the P-th percentile |weight| of a layer to "
-                             "2^(B-1)-1 and clips to [-2^(B-1), 2^(B-1)-1]"
-                             + own % "8: Loihi 2's full mantissa")
-    parser.add_argument("--weight-percentile", type=float, default=None, metavar="P",
-                        help="the |weight| percentile mapped to the largest mantissa, in (0, 100]"
-                             + own % "100: no weight clips")
-    parser.add_argument("--decay-bits", type=int, default=None, metavar="D",
-                        help="leading bits kept of every 12-bit decay (LIF/adLIF dv, adLIF dw, "
-                             "readout dv), 2..12" + own % "12: all of them")
-    parser.add_argument("--threshold-bits", type=int, default=None, metavar="T",
-                        help="unsigned threshold mantissa width, 2..17: LIF/adLIF vth fits T bits "
-                             "(the layer's scale is capped so it does), EGU/EGRU thresholds become "
-                             "a T-bit mantissa times a power of two"
-                             + own % "each unit's own width, 17 bits for vth")
-    parser.add_argument("--state-bits", type=int, default=None, metavar="W",
-                        help="state width, 12..24: every neuron's states saturate at "
-                             "±(2^(W-1)-1), the LIF current wraps at 2^(W-1); below 24 no Loihi 2 "
-                             "setting, a what-if that the reference and Lava (a narrowed stock "
-                             "LIF model) run alike" + own % "24")
+    for w in WIDTH_FLAGS:
+        parser.add_argument(w.flag, type=int if w.bounds else float, default=None,
+                            metavar=w.metavar, dest=w.field,
+                            help=w.what + (f", {w.span}" if w.bounds else "") + own % w.loihi2)
     parser.add_argument("--layer-bits", default=None, metavar="LAYER=B[,...]",
                         help="weight mantissa widths of single layers, overriding --weight-bits "
                              "for them, e.g. 'fusion=4,readout=6' (layers: common, ventral.0, ..., "
@@ -70,12 +51,11 @@ def widths_from_args(args: argparse.Namespace, base=None):
     from eevact.quantize.widths import Widths, parse_layer_bits
 
     fields = (base or Widths()).to_dict()
-    for flag, key in WIDTH_FLAGS:
-        value = getattr(args, key)
-        if value is None:
-            continue
-        fields["layer_weight_bits" if key == "layer_bits" else key] = (
-            parse_layer_bits(value, flag) if key == "layer_bits" else value)
+    for w in WIDTH_FLAGS:
+        if getattr(args, w.field) is not None:
+            fields[w.field] = getattr(args, w.field)
+    if args.layer_bits is not None:
+        fields["layer_weight_bits"] = parse_layer_bits(args.layer_bits, "--layer-bits")
     return Widths.of(**fields)
 
 
@@ -98,7 +78,9 @@ def _command(args: argparse.Namespace) -> str:
                         ("--mean-threshold", args.mean_threshold), ("--report-json", args.report_json)):
         if value is not None:
             argv += [flag, str(value)]
-    for flag, key in WIDTH_FLAGS:
+    flags = [(w.flag, w.field) for w in WIDTH_FLAGS]
+    flags.insert(4, ("--layer-bits", "layer_bits"))  # the order provenance has always had
+    for flag, key in flags:
         if getattr(args, key) is not None:
             argv += [flag, str(getattr(args, key))]
     return shlex.join(argv)

@@ -12,6 +12,7 @@ import argparse
 import math
 from pathlib import Path
 
+from eevact import width_flags as WF
 from eevact.errors import InputError
 from eevact.paths import check_output_dir, dataset_inputs
 from eevact.sim.evaluate_cli import READOUT_CHOICES, add_device_argument
@@ -24,12 +25,11 @@ DEFAULT_DECAY_BITS = "12,10,8,6"
 DEFAULT_THRESHOLD_BITS = "12,10,8,6"
 DEFAULT_STATE_BITS = "20,16"
 DEFAULT_LAYER_BITS = "4"
-#: The ranges of eevact.quantize.widths, spelled out so that the parser imports no numpy or
-#: torch (tests/test_report.py checks that they agree).
-WEIGHT_BITS_RANGE = (2, 8)
-DECAY_BITS_RANGE = (2, 12)
-THRESHOLD_BITS_RANGE = (2, 17)
-STATE_BITS_RANGE = (12, 24)
+#: The ranges of eevact.quantize.widths (eevact.width_flags: one table for every command).
+WEIGHT_BITS_RANGE = WF.WEIGHT_BITS.bounds
+DECAY_BITS_RANGE = WF.DECAY_BITS.bounds
+THRESHOLD_BITS_RANGE = WF.THRESHOLD_BITS.bounds
+STATE_BITS_RANGE = WF.STATE_BITS.bounds
 OBSERVE_CHOICES = ("baseline", "all", "none")
 #: eevact.sim.noise_floor.DEFAULT_NOISE_SEEDS, spelled out for the same reason.
 DEFAULT_NOISE_SEEDS = 2
@@ -77,27 +77,19 @@ def register(subparsers) -> None:
                         "grid points wait in DIR/.report-partial until the report is complete)")
     p.add_argument("--format", default="folder", metavar="F", help=FORMAT_HELP)
     p.add_argument("--weight-bits", default=DEFAULT_WEIGHT_BITS, metavar="B[,B...]",
-                   help=f"comma-separated weight mantissa widths in bits, each "
-                        f"{WEIGHT_BITS_RANGE[0]}..{WEIGHT_BITS_RANGE[1]} (default "
-                        f"{DEFAULT_WEIGHT_BITS}; 8 is what export-lava writes by default)")
+                   help=f"weight sweep: {WF.WEIGHT_BITS.what}, each B {WF.WEIGHT_BITS.span} "
+                        f"(default {DEFAULT_WEIGHT_BITS}; 8 is what export-lava writes by default)")
     p.add_argument("--percentiles", default=DEFAULT_PERCENTILES, metavar="P[,P...]",
-                   help=f"comma-separated weight percentiles in (0, 100]: the P-th percentile "
-                        f"|weight| of a layer maps to the largest mantissa, larger ones are "
-                        f"clipped (default {DEFAULT_PERCENTILES}; 100 clips nothing)")
-    p.add_argument("--decay-bits", default=DEFAULT_DECAY_BITS, metavar="D[,D...]",
-                   help=f"decay sweep: each 12-bit decay (LIF/adLIF dv, adLIF dw, readout dv) "
-                        f"rounded to its D leading bits, each D {DECAY_BITS_RANGE[0]}.."
-                        f"{DECAY_BITS_RANGE[1]} (default {DEFAULT_DECAY_BITS}; 'none' skips it)")
-    p.add_argument("--threshold-bits", default=DEFAULT_THRESHOLD_BITS, metavar="T[,T...]",
-                   help=f"threshold sweep: LIF/adLIF vth in T unsigned bits (the scale capped "
-                        f"so it fits), EGU/EGRU thresholds as T-bit mantissas with a shared "
-                        f"exponent, each T {THRESHOLD_BITS_RANGE[0]}..{THRESHOLD_BITS_RANGE[1]} "
-                        f"(default {DEFAULT_THRESHOLD_BITS}; 'none' skips it)")
-    p.add_argument("--state-bits", default=DEFAULT_STATE_BITS, metavar="W[,W...]",
-                   help=f"state sweep: every neuron's states saturate at ±(2^(W-1)-1) (the LIF "
-                        f"current wraps there), each W {STATE_BITS_RANGE[0]}..{STATE_BITS_RANGE[1]}; "
-                        f"24 is Loihi 2's (the baseline), narrower ones are what-ifs; these rows "
-                        f"are always observed (default {DEFAULT_STATE_BITS}; 'none' skips it)")
+                   help=f"with each weight width: {WF.WEIGHT_PERCENTILE.what} (default "
+                        f"{DEFAULT_PERCENTILES}; 100 clips nothing)")
+    for w, default, extra in (
+            (WF.DECAY_BITS, DEFAULT_DECAY_BITS, ""),
+            (WF.THRESHOLD_BITS, DEFAULT_THRESHOLD_BITS, ""),
+            (WF.STATE_BITS, DEFAULT_STATE_BITS, "; 24 is Loihi 2's (the baseline), these rows "
+                                                "are always observed")):
+        p.add_argument(w.flag, default=default, metavar=f"{w.metavar}[,{w.metavar}...]",
+                       help=f"{w.field.split('_')[0]} sweep: {w.what}, each {w.metavar} "
+                            f"{w.span}{extra} (default {default}; 'none' skips it)")
     p.add_argument("--layer-bits", default=DEFAULT_LAYER_BITS, metavar="B",
                    help=f"per-layer sensitivity: each layer alone at B-bit weights, the rest "
                         f"at 8 (for an exported .h5: each synapse node, the rest as exported; "
