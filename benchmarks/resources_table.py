@@ -4,7 +4,7 @@ For every variant of :data:`bench.VARIANTS` at two sizes, the integer network is
 ``export-lava`` does, written as an artifact and read back (what ``eevact resources``
 reads), its resources estimated (:func:`eevact.deploy.resources.estimate`, the limits of
 ``docs/resources.md``) and its SynOps per step measured by the integer reference's observed
-run on synthetic recordings (:func:`eevact.deploy.resources.measured_synops`):
+run on synthetic recordings (:func:`eevact.sim.evaluate_cli.measured_synops`):
 
 * ``tiny`` (32×32 input): the trained model committed in ``docs/results/integer-tiny/models``
   for the variant (its run with the default loss); the single-stream variants have none
@@ -87,7 +87,8 @@ def network(variant: str, size: str, data: Path):
 
 def measure(variant: str, size: str, data: Path, what: str, tmp: Path) -> dict:
     from eevact.deploy.artifact import read_artifact, write_artifact
-    from eevact.deploy.resources import estimate, format_table, measured_synops
+    from eevact.deploy.resources import estimate, format_table
+    from eevact.sim.evaluate_cli import measured_synops
 
     t0 = time.perf_counter()
     made, how = network(variant, size, data)

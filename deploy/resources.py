@@ -53,9 +53,10 @@ cannot place the layer without splitting a neuron's inputs, which it does not mo
 the most of ``ceil(cores / cores per chip)``, ``ceil(neurons / neurons per chip)`` and
 ``ceil(stored synapses / synapses per chip)``.
 
-SynOps per step (:func:`measured_synops`): the integer reference's observed run
-(:class:`eevact.sim.observe.Observer`, through :func:`eevact.sim.evaluate_cli.score_network`)
-over recordings of a dataset counts, per synapse node, the non-zero inputs times their
+SynOps per step (measured in ``sim/``, :func:`eevact.sim.evaluate_cli.measured_synops`, and
+passed in as a :class:`SynOpsMeasure`: this module runs nothing): the integer reference's
+observed run (:class:`eevact.sim.observe.Observer`, through
+:func:`eevact.sim.evaluate_cli.score_network`) over recordings of a dataset counts, per synapse node, the non-zero inputs times their
 fan-out over every valid step; divided by the valid steps, per layer and in total.
 """
 from __future__ import annotations
@@ -452,7 +453,8 @@ def _allocate(name: str, n: int, words: int, synapses, n_outputs: int,
 def estimate(net: IntNetwork, limits: CoreLimits = LOIHI2,
              synops: SynOpsMeasure | None = None) -> ResourceReport:
     """Resources of ``net`` under ``limits`` (module docstring); ``synops``, a measured run
-    (:func:`measured_synops`), adds SynOps per step. Pure: reads the network, runs nothing."""
+    (:func:`eevact.sim.evaluate_cli.measured_synops`), adds SynOps per step. Pure: reads the
+    network, runs nothing."""
     shapes = net.output_shapes()
     order = net.topological_order()
     driving: dict[str, list[str]] = {}
@@ -491,36 +493,6 @@ def estimate(net: IntNetwork, limits: CoreLimits = LOIHI2,
     return ResourceReport(limits=limits, input_shape=tuple(shapes[net.input_name]),
                           layers=tuple(layers), chips_by=chips_by, synops=synops,
                           problems=tuple(p for layer in layers for p in layer.problems))
-
-
-# --- a measured run ----------------------------------------------------------------------------
-
-def measured_synops(net: IntNetwork, data_dir, *, samples: int | None = None,
-                    data_format: str = "folder", batch_size: int = 8, device: str = "cpu",
-                    progress: bool = False) -> SynOpsMeasure:
-    """SynOps per synapse node of the integer reference on the first ``samples`` recordings
-    (all when None) of ``data_dir``'s test split, every recording from its start: the observed
-    run of :func:`eevact.sim.evaluate_cli.score_network`. InputError for a dataset that does
-    not fit the network or a ``samples`` below 1."""
-    from pathlib import Path
-
-    from torch.utils.data import Subset
-
-    from eevact.sim.evaluate_cli import open_test_split, score_network
-
-    dataset = open_test_split(net, Path(data_dir), data_format)
-    if samples is not None:
-        if samples < 1:
-            raise InputError(f"--samples must be at least 1, got {samples}")
-        dataset = Subset(dataset, range(min(int(samples), len(dataset))))
-    observed = score_network(net, dataset, batch_size, progress=progress, observe=True,
-                             device=device)["observed"]
-    # the input's events are counted over (valid steps × pixels): its steps give the valid steps
-    pixels = int(np.prod(net.nodes[net.input_name].shape))
-    steps = observed[net.input_name]["steps"] // pixels
-    counts = {name: int(c["synops"]) for name, c in observed.items() if "synops" in c}
-    return SynOpsMeasure(recordings=len(dataset), steps=int(steps), synops=counts,
-                         data=str(data_dir))
 
 
 # --- rendering --------------------------------------------------------------------------------

@@ -29,7 +29,7 @@ COMMAND_MODULES = (
     "eevact.deploy.cli",
     "eevact.deploy.nir_cli",
     "eevact.deploy.netx_cli",
-    "eevact.deploy.resources_cli",
+    "eevact.sim.resources_cli",
     "eevact.sim.cli",
     "eevact.sim.evaluate_cli",
     "eevact.sim.report_cli",

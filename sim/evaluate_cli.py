@@ -214,6 +214,34 @@ def score_network(net, dataset, batch_size: int = 8, *, readout: str = "mean", p
     return report
 
 
+def measured_synops(net, data_dir, *, samples: int | None = None, data_format: str = "folder",
+                    batch_size: int = 8, device: str = "cpu", progress: bool = False):
+    """SynOps per synapse node of the integer reference on the first ``samples`` recordings
+    (all when None) of ``data_dir``'s test split, every recording from its start: the observed
+    run of :func:`score_network`, as the
+    :class:`~eevact.deploy.resources.SynOpsMeasure` that ``eevact resources --data`` adds to
+    its estimate. InputError for a dataset that does not fit the network or a ``samples``
+    below 1."""
+    import numpy as np
+    from torch.utils.data import Subset
+
+    from eevact.deploy.resources import SynOpsMeasure
+
+    dataset = open_test_split(net, Path(data_dir), data_format)
+    if samples is not None:
+        if samples < 1:
+            raise InputError(f"--samples must be at least 1, got {samples}")
+        dataset = Subset(dataset, range(min(int(samples), len(dataset))))
+    observed = score_network(net, dataset, batch_size, progress=progress, observe=True,
+                             device=device)["observed"]
+    # the input's events are counted over (valid steps × pixels): its steps give the valid steps
+    pixels = int(np.prod(net.nodes[net.input_name].shape))
+    steps = observed[net.input_name]["steps"] // pixels
+    counts = {name: int(c["synops"]) for name, c in observed.items() if "synops" in c}
+    return SynOpsMeasure(recordings=len(dataset), steps=int(steps), synops=counts,
+                         data=str(data_dir))
+
+
 def run_fixed_evaluation(model: Path, data_dir: Path, out_dir: Path, batch_size: int = 8,
                          progress: bool = True, data_format: str = "folder", readout: str = "mean",
                          float_model: Path | None = None, device: str = "cpu",

@@ -9,7 +9,8 @@ import pytest
 
 from eevact.cli import main
 from eevact.deploy.artifact import write_artifact
-from eevact.deploy.resources import LOIHI2, Limit, estimate, measured_synops
+from eevact.deploy.resources import LOIHI2, Limit, estimate
+from eevact.sim.evaluate_cli import measured_synops
 from eevact.quantize.ir import EGRU, Conv, Dense, Flatten, Input, IntNetwork, LIF, LIReadout
 
 ENCODING = {"sensor_size": [8, 8], "crop_size": [8, 8], "downsample": 1, "bin_us": 2000,

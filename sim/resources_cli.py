@@ -2,7 +2,8 @@
 
 The parser only (no numpy or torch at import, so that ``eevact --help`` stays fast); the
 counting and the allocation are :func:`eevact.deploy.resources.estimate`, the measured
-SynOps :func:`eevact.deploy.resources.measured_synops`.
+SynOps :func:`eevact.sim.evaluate_cli.measured_synops` (a run of the reference: the command
+lives in ``sim/`` because of it, the estimate itself in ``deploy/``).
 """
 from __future__ import annotations
 
@@ -63,7 +64,8 @@ def resources(args: argparse.Namespace) -> int:
 
     from eevact.atomic import write_text
     from eevact.deploy.artifact import read_artifact
-    from eevact.deploy.resources import estimate, format_table, measured_synops
+    from eevact.deploy.resources import estimate, format_table
+    from eevact.sim.evaluate_cli import measured_synops
 
     net = read_artifact(args.artifact)
     synops = None
