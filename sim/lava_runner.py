@@ -384,26 +384,27 @@ def _take(graph: LavaGraph, probes, n: int) -> dict[str, torch.Tensor]:
 
 # --- probes ----------------------------------------------------------------------------
 
+def trace_target(proc, var: str, name: str):
+    """The Lava Var or OutPort of ``proc`` that holds the trace variable ``var`` of the IR
+    node ``name``: the Var of that name, else the OutPort ``<var>_out``, the naming every
+    process eevact runs follows (Lava's own LIF: ``u``, ``v``, ``s_out``; Dense and Conv:
+    ``a_out``; RingBuffer: ``s_out``; the sigma-delta neurons: ``sigma``, ``act``, ...,
+    ``s_out``)."""
+    target = getattr(proc, var, None)
+    if not isinstance(target, Var):
+        target = getattr(proc, f"{var}_out", None)
+    if target is None:
+        raise LavaRunError(f"node {name!r}: its Lava process {type(proc).__name__} has "
+                           f"neither a Var {var!r} nor an OutPort {var}_out")
+    return target
+
+
 def _targets(graph: LavaGraph, name: str) -> dict[str, list]:
     """The Lava Vars/OutPorts holding each trace variable of ``name`` (its node type's
-    ``TRACE``): on every process that implements the node, the Var of that name or else the
-    OutPort ``<var>_out``, the naming every process of this graph follows (Lava's own LIF:
-    ``u``, ``v``, ``s_out``; Dense and Conv: ``a_out``; RingBuffer: ``s_out``)."""
+    ``TRACE``) on every process that implements the node (:func:`trace_target`)."""
     node, procs = graph.net.nodes[name], graph.processes.get(name, [])
-    found = {}
-    for var in trace_vars(type(node)):
-        targets = []
-        for proc in procs:
-            target = getattr(proc, var, None)
-            if not isinstance(target, Var):
-                target = getattr(proc, f"{var}_out", None)
-            if target is None:
-                raise LavaRunError(f"node {name!r}: its Lava process {type(proc).__name__} has "
-                                   f"neither a Var {var!r} nor an OutPort {var}_out")
-            targets.append(target)
-        if targets:
-            found[var] = targets
-    return found
+    return {var: [trace_target(proc, var, name) for proc in procs]
+            for var in trace_vars(type(node)) if procs}
 
 
 class Probe:

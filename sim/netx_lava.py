@@ -36,17 +36,8 @@ import eevact.deploy  # noqa: F401  (Python 3.11 shim before lava)
 from eevact.errors import InputError
 from eevact.quantize.ir import Input, IntNetwork
 from eevact.sim.lava_runner import (LavaRunError, Probe, lava_root_handlers_removed,
-                                    simulator_cfg, supervised, wait_for_run)
+                                    simulator_cfg, supervised, trace_target, wait_for_run)
 from eevact.sim.reference import trace_vars
-
-
-def _probed(block, node_type: type) -> list[tuple[str, object]]:
-    """``(trace variable, Lava Var or OutPort)`` of a netx block's neuron, for every
-    variable the IR node type records (its ``TRACE``: a LIF's ``u``, ``v``, ``s``, a
-    SigmaDelta's ``sigma``, ``act``, ``residue``, ``error``, ``s``): ``s`` is the neuron's
-    ``s_out``, every other one its Var of that name."""
-    return [(var, block.neuron.s_out if var == "s" else getattr(block.neuron, var))
-            for var in trace_vars(node_type)]
 
 
 @dataclass
@@ -166,8 +157,9 @@ def run_netx(path: str | os.PathLike, net: IntNetwork, frames=None, layers: list
         probes: dict[tuple[str, str], list[Probe]] = {}
         with supervised(network, probes) as (signals, finished):
             for name, block in zip(layers, blocks):
-                for var, port in _probed(block, type(net.nodes[name])):
-                    probes[(name, var)] = [Probe(port, before_post_mgmt=bool(reset_processes))]
+                for var in trace_vars(type(net.nodes[name])):  # its neuron's Vars and s_out
+                    probes[(name, var)] = [Probe(trace_target(block.neuron, var, name),
+                                                 before_post_mgmt=bool(reset_processes))]
             network.create_runtime(run_cfg=simulator_cfg())
             t_run = time.perf_counter()
             network.run(condition=RunSteps(num_steps=steps, blocking=False))

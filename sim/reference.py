@@ -1048,13 +1048,11 @@ def _input_bias(program: _Program, input_bias, batch: int) -> tuple[str, torch.T
         raise InputError(f"input bias for {values.shape[0]} recordings, frames hold {batch}")
     node = program.net.nodes[name]
     shape = tuple(int(d) for d in node.shape)
-    mant = torch.from_numpy(values)
-    if mant.dim() == 1:
-        mant = mant.reshape((batch,) + (1,) * len(shape))
-    elif mant.dim() == 2 and len(shape) == 3 and mant.shape[1] == shape[0]:
-        mant = mant.reshape(batch, shape[0], 1, 1)
-    bias = torch.broadcast_to(mant << int(node.bias_exp), (batch, *shape)).contiguous()
-    return name, bias
+    # each recording's bias broadcast as a node's own bias_mant is (_per_neuron)
+    bias = torch.stack([torch.broadcast_to(_per_neuron(m << int(node.bias_exp), shape,
+                                                       "input bias"), shape)
+                        for m in torch.from_numpy(values)])
+    return name, bias.contiguous()
 
 
 def _biased(program: _Program, name: str, bias: torch.Tensor, b0: int, b: int) -> _Program:

@@ -206,10 +206,11 @@ def verify_artifact(net, dataset, samples: int, steps: int, progress: bool = Tru
     order = net.topological_order()
     bias = None
     if input_bias:
-        from eevact.deploy.netx_import import recordings_as_input_bias, with_input_bias
+        from eevact.deploy.netx_import import (input_neurons, recordings_as_input_bias,
+                                               with_input_bias)
 
+        input_neurons(net)  # the network has an input layer to drive, before any run
         frames, bias = recordings_as_input_bias(frames)
-        with_input_bias(net, bias[0])  # the network has an input layer to drive
 
     t0 = time.perf_counter()
     ref = run_reference(net, torch.from_numpy(frames), record=True, progress=False,
