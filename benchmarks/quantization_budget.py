@@ -115,7 +115,10 @@ class Unit:
 
 def units(model, net) -> list[Unit]:
     """Every unit of ``model`` in graph order, paired with the nodes of ``net``."""
-    suffix = {PLIF: "lif", ADLIF: "adlif", EGU: "egu", EGRU: "egru", LI: "li"}
+    from eevact.quantize.convert import NEURON_QUANTIZERS
+
+    suffix = {EGU: "egu", EGRU: "egru", LI: "li",
+              **{module: q.suffix for module, q in NEURON_QUANTIZERS.items()}}
     blocks = [("common", model.common)]
     blocks += [(f"{s}.{i}", b) for s in ("ventral", "dorsal") for i, b in enumerate(getattr(model, s))]
     blocks += [("fusion", model.fusion), ("readout", model.readout)]
@@ -343,6 +346,9 @@ def twin(model, net, report, groups) -> nn.Module:
         raise ValueError(f"unknown integer groups {sorted(unknown)}")
     out = copy.deepcopy(model)
     for u in units(out, net):
+        if type(u.unit) not in UNITS:
+            raise ValueError(f"layer {u.name}: unit {type(u.unit).__name__} has no float twin "
+                             f"here (add how its integers enter it to UNITS)")
         UNITS[type(u.unit)][1](u, net, report, frozenset(groups))
     return out
 

@@ -34,23 +34,50 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from eevact.errors import InputError
+from eevact.train.neurons import ADLIF, PLIF
 
 #: The spike and reset rule of our PLIF, which NIR's LIF states as ``v > v_threshold``.
 SPIKE_RULE = "spike where v >= v_threshold (NIR's LIF says v > v_threshold), then v = v_reset = 0"
-#: Why each refused unit cannot be written, as the refusal and the docs say it.
+#: Why each refused fusion unit cannot be written, as the refusal and the docs say it.
 NO_PRIMITIVE = {
-    "adlif": "adLIF's adaptation state w (w = beta*w + (1-beta)*(a*v + b*s), subtracted from "
-             "the input) has no NIR primitive",
     "egu": "EGU has no NIR primitive (sigmoid update gate multiplying the state, graded events "
            "c*H(c - theta), reset by subtracting the last event)",
     "egru": "EGRU has no NIR primitive (sigmoid update and reset gates, tanh candidate, "
             "recurrent weights on its own graded events, reset by subtracting the threshold)",
 }
+
+
+@dataclass(frozen=True)
+class NirMapping:
+    """How a float unit's layer is written: its NIR node ``<layer>.<suffix>`` is
+    ``node(unit, shape, dt)``; or, with ``node`` None, ``refusal`` says why NIR cannot hold
+    it (the one-line error names the layers and this reason)."""
+    suffix: str = ""
+    node: Callable | None = None
+    refusal: str = ""
+
+
+#: The NIR mapping or refusal of each float unit module (:mod:`eevact.train.units`).
+NIR_UNITS: dict[type, NirMapping] = {}
+
+
+def maps_to_nir(module: type, mapping: NirMapping) -> None:
+    """Registers ``mapping`` for the float unit ``module``."""
+    NIR_UNITS[module] = mapping
+
+
+def _mapping(model) -> NirMapping:
+    """The NIR mapping of the model's spiking unit; a unit with none is refused by name."""
+    unit = model.common.neuron
+    return NIR_UNITS.get(type(unit), NirMapping(
+        refusal=f"{type(unit).__name__} declares no NIR mapping (eevact.deploy.nir_export.maps_to_nir)"))
 
 
 def unsupported_parts(model) -> list[str]:
@@ -59,11 +86,12 @@ def unsupported_parts(model) -> list[str]:
     dense fusion."""
     config = model.config
     parts = []
-    if config.neuron != "plif":
+    mapping = _mapping(model)
+    if mapping.node is None:
         names = [name for name, _ in _conv_layers(model)]
         if config.fusion_unit == "dense":
             names.append("fusion")
-        parts.append(f"{', '.join(names)}: {NO_PRIMITIVE[config.neuron]}")
+        parts.append(f"{', '.join(names)}: {mapping.refusal}")
     if config.fusion_unit != "dense":
         parts.append(f"fusion: {NO_PRIMITIVE[config.fusion_unit]}")
     return parts
@@ -96,15 +124,21 @@ def decay(alpha, dt: float) -> np.ndarray:
     return dt / (1.0 - alpha)
 
 
-def lif_node(alpha: float, theta: float, shape: tuple[int, ...], dt: float):
+def lif_node(unit, shape: tuple[int, ...], dt: float):
     """A PLIF layer of ``shape`` as ``nir.LIF``: ``τ = dt/(1 − α)``, ``r = 1``, ``v_leak = 0``,
     ``v_threshold = θ``, ``v_reset = 0`` (NIR wants one value per neuron)."""
     import nir
 
+    alpha, theta = float(unit.alpha.detach()), float(unit.theta)
     full = np.ones(shape, dtype=np.float64)
     return nir.LIF(tau=_f32(full * decay(alpha, dt)), r=_f32(full), v_leak=_f32(0 * full),
                    v_threshold=_f32(full * theta), v_reset=_f32(0 * full),
-                   metadata={"alpha": float(alpha), "spike_rule": SPIKE_RULE})
+                   metadata={"alpha": alpha, "spike_rule": SPIKE_RULE})
+
+
+maps_to_nir(PLIF, NirMapping(suffix="lif", node=lif_node))
+maps_to_nir(ADLIF, NirMapping(refusal="adLIF's adaptation state w (w = beta*w + (1-beta)*(a*v + b*s), "
+                                      "subtracted from the input) has no NIR primitive"))
 
 
 def graph_metadata(checkpoint: dict, encoding, source: str | None) -> dict:
@@ -151,6 +185,8 @@ def export_graph(model, checkpoint: dict, source: str | None = None):
         raise InputError(f"{where}: encoding: {exc}") from exc
     dt = encoding.bin_us * 1e-6
     config = model.config
+    mapping = _mapping(model)
+    fused = f"fusion.{mapping.suffix}"
     frame = (config.in_channels, *config.input_size)
     nodes = {"input": nir.Input(input_type={"input": np.array(frame)})}
     edges = []
@@ -168,10 +204,9 @@ def export_graph(model, checkpoint: dict, source: str | None = None):
                           dilation=tuple(conv.dilation), groups=conv.groups, bias=_f32(bias))
         add(f"{name}.conv", node, source_name)
         out_shape = tuple(int(n) for n in node.output_type["output"])
-        neuron = layer.neuron
-        add(f"{name}.lif", lif_node(float(neuron.alpha.detach()), float(neuron.theta), out_shape, dt),
-            f"{name}.conv")
-        return f"{name}.lif", out_shape
+        node_name = f"{name}.{mapping.suffix}"
+        add(node_name, mapping.node(layer.neuron, out_shape, dt), f"{name}.conv")
+        return node_name, out_shape
 
     head, shape = conv_pair("common", model.common, "input", frame)
     fusion = model.fusion
@@ -192,13 +227,12 @@ def export_graph(model, checkpoint: dict, source: str | None = None):
         add(f"fusion.{stream}", nir.Affine(weight=_f32(weight[:, column:column + width]),
                                            bias=_f32(bias if column == 0 else 0 * bias)),
             f"{stream}.flatten")
-        edges.append((f"fusion.{stream}", "fusion.lif"))
+        edges.append((f"fusion.{stream}", fused))
         column += width
-    nodes["fusion.lif"] = lif_node(float(fusion.neuron.alpha.detach()), float(fusion.neuron.theta),
-                                   (config.fusion,), dt)
+    nodes[fused] = mapping.node(fusion.neuron, (config.fusion,), dt)
     readout = model.readout
     add("readout.linear", nir.Affine(weight=_f32(readout.linear.weight.detach()),
-                                     bias=_f32(readout.linear.bias.detach())), "fusion.lif")
+                                     bias=_f32(readout.linear.bias.detach())), fused)
     n = config.n_classes
     add("readout.li", nir.LI(tau=_f32(decay(readout.li.alpha.detach().double().numpy(), dt)),
                              r=_f32(np.ones(n)), v_leak=_f32(np.zeros(n))), "readout.linear")

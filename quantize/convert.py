@@ -66,6 +66,7 @@ import hashlib
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -81,6 +82,7 @@ from eevact.eventdata.events import Encoding
 from eevact.train.network import ConvPLIF, DensePLIF, Readout, SequenceDropout, load_checkpoint
 from eevact.train.gated import EGRU as GatedEGRU, EGU as GatedEGU
 from eevact.train.neurons import ADLIF, LI, PLIF
+from eevact.train.units import FLOAT_UNITS
 from eevact.quantize import gated
 from eevact.quantize.startup import cancel_startup
 from eevact.quantize.widths import (WEIGHT_BITS_MIN, Widths, check_bits, checkpoint_widths,
@@ -484,16 +486,42 @@ def _check_children(module: nn.Module, name: str, allowed: dict[str, type]) -> N
             raise InputError(f"layer {name} lacks its {child_name} ({expected.__name__})")
 
 
-#: The neuron modules a ConvSpiking / DenseSpiking may hold, under their child names.
-NEURON_MODULES = {"plif": PLIF, "adlif": ADLIF}
+@dataclass(frozen=True)
+class NeuronQuantizer:
+    """How a float unit's layer becomes IR nodes: its neuron node is ``<layer>.<suffix>``,
+    and ``quantize(unit, layer, weight, bias, *, synapse, shape, max_input,
+    weight_percentile, weight_bits, decay_bits, vth_max, state_limit) -> _Quantized`` gives
+    the synapse's integer weights, the node and the layer's report from the unit module and
+    the layer's folded float ``weight (out, ...)`` and ``bias (out,)`` (``vth_max``,
+    ``state_limit``: the widths' bounds, :class:`_Builder`)."""
+    suffix: str
+    quantize: Callable
+
+
+#: The quantizer of each float unit module (:mod:`eevact.train.units`): a unit without one
+#: has no integer mapping, and ``quantize_model`` names it.
+NEURON_QUANTIZERS: dict[type[nn.Module], NeuronQuantizer] = {}
+
+
+def quantizes(module: type[nn.Module], suffix: str):
+    """Decorator: registers the function as the :class:`NeuronQuantizer` of ``module``."""
+    def register(quantize: Callable) -> Callable:
+        NEURON_QUANTIZERS[module] = NeuronQuantizer(suffix, quantize)
+        return quantize
+    return register
+
+
+def quantizable_neurons() -> tuple[str, ...]:
+    """The float units (``NetworkConfig.neuron`` values) that have a quantizer."""
+    return tuple(name for name, unit in FLOAT_UNITS.items() if unit.module in NEURON_QUANTIZERS)
 
 
 def _neuron_child(block: nn.Module) -> str:
-    """The child name of a spiking layer's neuron (``"plif"`` or ``"adlif"``): its
-    ``neuron_name`` where it names a known unit, else ``"plif"`` (so a missing or foreign
-    neuron is reported under ``.plif``, as before adLIF layers mapped)."""
+    """The child name of a spiking layer's neuron: its ``neuron_name`` where that names a
+    unit with a quantizer, else ``"plif"`` (so a missing or foreign neuron is reported under
+    ``.plif``, as before adLIF layers mapped)."""
     name = getattr(block, "neuron_name", "plif")
-    return name if name in NEURON_MODULES else "plif"
+    return name if name in quantizable_neurons() else "plif"
 
 
 def _plif_params(plif: PLIF, name: str) -> tuple[float, float]:
@@ -502,6 +530,25 @@ def _plif_params(plif: PLIF, name: str) -> tuple[float, float]:
         raise InputError(f"layer {name}: per-neuron decay or threshold has no stock-LIF mapping "
                          f"(Lava's LIF has scalar dv and vth)")
     return float(alpha), float(theta)
+
+
+@quantizes(PLIF, suffix="lif")
+def _plif_layer(unit: PLIF, layer: str, weight, bias, *, state_limit: int, **common) -> _Quantized:
+    """A PLIF layer on Lava's stock LIF (``state_limit`` is Lava's own 24 bits there)."""
+    alpha, theta = _plif_params(unit, f"{layer}.plif")
+    return quantize_plif_layer(weight, bias, alpha, theta, neuron=f"{layer}.lif", **common)
+
+
+@quantizes(ADLIF, suffix="adlif")
+def _adlif_layer(unit: ADLIF, layer: str, weight, bias, **common) -> _Quantized:
+    """An adLIF layer on our ADLIF Process, from its clamped per-channel parameters."""
+    alpha, beta, a, b = (p.detach().double().numpy().reshape(-1) for p in unit.clamped(3))
+    theta = unit.theta.detach().double()
+    if theta.numel() != 1:
+        raise InputError(f"layer {layer}.adlif: per-neuron threshold has no integer "
+                         f"mapping (the adLIF vth is one scalar per layer)")
+    return quantize_adlif_layer(weight, bias, alpha, beta, a, b, float(theta), unit.order,
+                                neuron=f"{layer}.adlif", **common)
 
 
 def _conv_geometry(conv: nn.Conv2d, name: str, in_shape: tuple[int, int, int]):
@@ -557,7 +604,7 @@ class _Builder:
     def conv_layer(self, block: nn.Module, name: str, source: str, in_shape, max_input: int):
         neuron_child = _neuron_child(block)
         _check_children(block, name, {"conv": nn.Conv2d, "bn": nn.BatchNorm2d,
-                                      neuron_child: NEURON_MODULES[neuron_child],
+                                      neuron_child: FLOAT_UNITS[neuron_child].module,
                                       "dropout": SequenceDropout})
         stride, padding, out_shape = _conv_geometry(block.conv, f"{name}.conv", in_shape)
         try:
@@ -574,7 +621,7 @@ class _Builder:
 
     def dense_layer(self, block: nn.Module, name: str, source: str, in_features: int):
         neuron_child = _neuron_child(block)
-        _check_children(block, name, {"linear": nn.Linear, neuron_child: NEURON_MODULES[neuron_child],
+        _check_children(block, name, {"linear": nn.Linear, neuron_child: FLOAT_UNITS[neuron_child].module,
                                       "dropout": SequenceDropout})
         linear = block.linear
         if linear.in_features != in_features:
@@ -591,26 +638,17 @@ class _Builder:
 
     def _neuron(self, block, neuron_child: str, name: str, weight, bias, synapse: str,
                 shape, max_input: int) -> tuple[_Quantized, str]:
-        """The layer's synapse weights and neuron node: a stock LIF (``<name>.lif``) for a
-        PLIF, an ADLIF node (``<name>.adlif``) for an adLIF."""
-        common = dict(synapse=synapse, shape=tuple(shape), max_input=max_input,
-                      weight_percentile=self.weight_percentile,
-                      weight_bits=self.widths.weight_bits_of(name),
-                      decay_bits=self.widths.decay_bits, vth_max=self.vth_max)
-        if neuron_child == "adlif":
-            common["state_limit"] = self.state_limit
-            unit = block.adlif
-            alpha, beta, a, b = (p.detach().double().numpy().reshape(-1) for p in unit.clamped(3))
-            theta = unit.theta.detach().double()
-            if theta.numel() != 1:
-                raise InputError(f"layer {name}.adlif: per-neuron threshold has no integer "
-                                 f"mapping (the adLIF vth is one scalar per layer)")
-            q = quantize_adlif_layer(weight, bias, alpha, beta, a, b, float(theta), unit.order,
-                                     neuron=f"{name}.adlif", **common)
-            return q, f"{name}.adlif"
-        alpha, theta = _plif_params(block.plif, f"{name}.plif")
-        return quantize_plif_layer(weight, bias, alpha, theta, neuron=f"{name}.lif", **common), \
-            f"{name}.lif"
+        """The layer's synapse weights and neuron node ``<name>.<suffix>``, by the unit's
+        :class:`NeuronQuantizer` (a stock LIF ``<name>.lif`` for a PLIF, an ADLIF node
+        ``<name>.adlif`` for an adLIF)."""
+        unit = getattr(block, neuron_child)
+        quantizer = NEURON_QUANTIZERS[type(unit)]
+        q = quantizer.quantize(unit, name, weight, bias, synapse=synapse, shape=tuple(shape),
+                               max_input=max_input, weight_percentile=self.weight_percentile,
+                               weight_bits=self.widths.weight_bits_of(name),
+                               decay_bits=self.widths.decay_bits, vth_max=self.vth_max,
+                               state_limit=self.state_limit)
+        return q, f"{name}.{quantizer.suffix}"
 
     def gated_layer(self, module: nn.Module, unit: str, source: str, in_features: int):
         """The EGU / EGRU fusion layer (:mod:`eevact.quantize.gated`): ``fusion.dense`` and the
@@ -728,11 +766,11 @@ def _plain(value):
     return value
 
 
-#: The network variants the integer pipeline maps: PLIF (stock LIF) or adLIF (our ADLIF
-#: Process) neurons, a dense spiking fusion layer or a gated one (EGU, EGRU: our own
-#: Processes, ``eevact.quantize.gated``), both streams or either one alone: every variant
-#: the training side builds.
-QUANTIZABLE_NEURONS = ("plif", "adlif")
+#: The network variants the integer pipeline maps: every float unit with a quantizer
+#: (:func:`quantizable_neurons`: PLIF on the stock LIF, adLIF on our ADLIF Process), a dense
+#: spiking fusion layer or a gated one (EGU, EGRU: our own Processes,
+#: ``eevact.quantize.gated``), both streams or either one alone: every variant the training
+#: side builds.
 QUANTIZABLE_STREAMS = (("ventral", "dorsal"), ("ventral",), ("dorsal",))
 QUANTIZABLE_FUSION = ("dense", "egu", "egru")
 
@@ -740,11 +778,12 @@ QUANTIZABLE_FUSION = ("dense", "egu", "egru")
 def _check_variant(config) -> None:
     """InputError naming the variant unless it is one :func:`quantize_model` covers."""
     neuron, fusion_unit, streams = config.neuron, config.fusion_unit, tuple(config.streams)
-    if neuron not in QUANTIZABLE_NEURONS or fusion_unit not in QUANTIZABLE_FUSION \
+    neurons = quantizable_neurons()
+    if neuron not in neurons or fusion_unit not in QUANTIZABLE_FUSION \
             or streams not in QUANTIZABLE_STREAMS:
         raise InputError(f"network variant neuron={neuron}, fusion_unit={fusion_unit}, "
                          f"streams={'+'.join(streams)} has no integer mapping (quantize covers "
-                         f"neuron={' or '.join(QUANTIZABLE_NEURONS)}, "
+                         f"neuron={' or '.join(neurons)}, "
                          f"fusion_unit={' or '.join(QUANTIZABLE_FUSION)}, streams ventral+dorsal, "
                          f"ventral or dorsal)")
 

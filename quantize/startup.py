@@ -46,12 +46,14 @@ unit) keeps its start 0 and is counted.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
 
 from eevact.quantize.ir import (ADLIF, DECAY_SHIFT, EGRU, EGU, GATE_ONE, KA_SHIFT, VTH_SHIFT,
-                                IntNetwork, LIF, LIReadout, state_limit)
+                                Delta, IntNetwork, LIF, LIReadout, Sigma, SigmaDelta, state_limit)
 from eevact.sim.rules import adlif as adlif_rule, egru as egru_rule, egu as egu_rule
 
 UNITY = 1 << DECAY_SHIFT
@@ -275,57 +277,114 @@ def _channel_form(values: torch.Tensor, shape: tuple[int, ...]) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class StartUp:
+    """How :func:`cancel_startup` starts a neuron node type: ``start(net, name, node, steps)``
+    sets the node's initial states in place, for ``steps`` steps of start-up, and returns
+    ``(looked_at, kept_zero)``, counted as ``"<key>_<per>"`` and ``"<key>_kept_zero"``;
+    with ``per`` None it returns nothing and ``"<key>"`` is True once it ran (the readout)."""
+    key: str
+    per: str | None
+    start: Callable
+
+
+#: The start-up of each neuron node type, in the order the counts are written.
+START_UPS: dict[type, StartUp] = {}
+#: Neuron node types with no start-up, and why (tests/test_node_types.py holds every type to
+#: one of the two).
+NO_START_UP: dict[type, str] = {}
+
+
+def starts_up(node_type: type, key: str, per: str | None):
+    """Decorator: registers the function as the :class:`StartUp` of ``node_type``."""
+    def register(start: Callable) -> Callable:
+        START_UPS[node_type] = StartUp(key, per, start)
+        return start
+    return register
+
+
+@starts_up(LIF, "lif", "channels")
+def _lif_start(net: IntNetwork, name: str, node: LIF, steps: int) -> tuple[int, int]:
+    """A PLIF layer's ``v_init`` per channel (``du = 4095``: ``u`` is this step's input
+    only); a LIF with a current state has no start-up cancellation (none is looked at)."""
+    if node.du != UNITY - 1:
+        return 0, 0
+    keep = UNITY - int(node.dv)
+    bias = (np.asarray(node.bias_mant, dtype=np.int64) << int(node.bias_exp)).reshape(-1)
+    threshold = int(node.vth) << VTH_SHIFT
+    v_init = np.zeros(bias.shape, dtype=np.int64)
+    kept_zero = 0
+    for i, b in enumerate(bias.tolist()):
+        start, path = start_state(int(b), keep, steps)
+        if all(v <= threshold and abs(v) <= state_limit(node) for v in [start, *path]):
+            v_init[i] = start
+        else:
+            kept_zero += 1
+    node.v_init = v_init if np.asarray(node.bias_mant).ndim else v_init.reshape(())
+    return int(bias.size), kept_zero
+
+
+@starts_up(ADLIF, "adlif", "channels")
+def _adlif_start(net: IntNetwork, name: str, node: ADLIF, steps: int) -> tuple[int, int]:
+    v_init, w_init, ok = adlif_start(node, steps)
+    shape = tuple(int(d) for d in node.shape)
+    node.v_init, node.w_init = _channel_form(v_init, shape), _channel_form(w_init, shape)
+    return int(ok.numel()), int((~ok).sum())
+
+
+@starts_up(EGU, "egu", "units")
+def _egu_start(net: IntNetwork, name: str, node: EGU, steps: int) -> tuple[int, int]:
+    c_init, ok = gated_start(node, steps)
+    node.c_init = c_init.numpy().astype(np.int64)
+    return int(ok.numel()), int((~ok).sum())
+
+
+@starts_up(EGRU, "egru", "units")
+def _egru_start(net: IntNetwork, name: str, node: EGRU, steps: int) -> tuple[int, int]:
+    _, ok = egru_start(net, name, steps)
+    return int(ok.numel()), int((~ok).sum())
+
+
+@starts_up(LIReadout, "readout", None)
+def _readout_start(net: IntNetwork, name: str, node: LIReadout, steps: int) -> None:
+    """``v_init`` per class, and the running sum's ``S_init`` and the mean trigger's
+    ``M_init`` at minus what the start-up adds."""
+    keep = UNITY - np.asarray(node.dv, dtype=np.int64).reshape(-1)
+    bias = np.asarray(node.bias, dtype=np.int64).reshape(-1)
+    v_init = np.zeros(bias.shape, dtype=np.int64)
+    s_init = np.zeros(bias.shape, dtype=np.int64)
+    for c in range(bias.size):
+        start, path = start_state(int(bias[c]), int(keep[c]), steps)
+        if all(abs(v) <= state_limit(node) for v in [start, *path]):
+            v_init[c], s_init[c] = start, -sum(path)
+    node.v_init, node.S_init = v_init, s_init
+    node.M_init = -int(node.vth_mean) * steps
+
+
+for _sdn in (Delta, SigmaDelta, Sigma):
+    NO_START_UP[_sdn] = ("only import-netx builds sigma-delta layers, and a network trained "
+                         "elsewhere keeps the start-up it was trained with")
+
+
 def cancel_startup(net: IntNetwork) -> dict:
-    """Sets the initial states of every ``LIF``, ``ADLIF``, ``EGU`` and ``EGRU`` node and of
-    the readout (in place) so that the start-up cancels; returns the counts
-    ``{"<unit>_channels" (LIF, ADLIF) or "<unit>_units" (EGU, EGRU): n, "<unit>_kept_zero": n,
-    "readout": bool}``: the channels or units looked at, and those left at 0 because their
-    start would spike, saturate or not land."""
+    """Sets the initial states of every neuron node with a :class:`StartUp` (``LIF``,
+    ``ADLIF``, ``EGU``, ``EGRU``) and of the readout (in place) so that the start-up cancels;
+    returns the counts ``{"<unit>_channels" (LIF, ADLIF) or "<unit>_units" (EGU, EGRU): n,
+    "<unit>_kept_zero": n, "readout": bool}``: the channels or units looked at, and those
+    left at 0 because their start would spike, saturate or not land."""
     latency = net.latency()
-    stats = {"lif_channels": 0, "lif_kept_zero": 0, "adlif_channels": 0, "adlif_kept_zero": 0,
-             "egu_units": 0, "egu_kept_zero": 0, "egru_units": 0, "egru_kept_zero": 0,
-             "readout": False}
+    stats: dict = {}
+    for up in START_UPS.values():
+        stats.update({up.key: False} if up.per is None else
+                     {f"{up.key}_{up.per}": 0, f"{up.key}_kept_zero": 0})
     for name, node in net.nodes.items():
-        if isinstance(node, ADLIF):
-            v_init, w_init, ok = adlif_start(node, latency[name])
-            shape = tuple(int(d) for d in node.shape)
-            node.v_init, node.w_init = _channel_form(v_init, shape), _channel_form(w_init, shape)
-            stats["adlif_channels"] += int(ok.numel())
-            stats["adlif_kept_zero"] += int((~ok).sum())
-        elif isinstance(node, EGU):
-            c_init, ok = gated_start(node, latency[name])
-            node.c_init = c_init.numpy().astype(np.int64)
-            stats["egu_units"] += int(ok.numel())
-            stats["egu_kept_zero"] += int((~ok).sum())
-        elif isinstance(node, EGRU):
-            _, ok = egru_start(net, name, latency[name])
-            stats["egru_units"] += int(ok.numel())
-            stats["egru_kept_zero"] += int((~ok).sum())
-        elif isinstance(node, LIF) and node.du == UNITY - 1:  # PLIF: u is this step's input only
-            steps = latency[name]
-            keep = UNITY - int(node.dv)
-            bias = (np.asarray(node.bias_mant, dtype=np.int64) << int(node.bias_exp)).reshape(-1)
-            threshold = int(node.vth) << VTH_SHIFT
-            v_init = np.zeros(bias.shape, dtype=np.int64)
-            for i, b in enumerate(bias.tolist()):
-                start, path = start_state(int(b), keep, steps)
-                if all(v <= threshold and abs(v) <= state_limit(node) for v in [start, *path]):
-                    v_init[i] = start
-                else:
-                    stats["lif_kept_zero"] += 1
-            stats["lif_channels"] += int(bias.size)
-            node.v_init = v_init if np.asarray(node.bias_mant).ndim else v_init.reshape(())
-        elif isinstance(node, LIReadout):
-            steps = latency[name]
-            keep = UNITY - np.asarray(node.dv, dtype=np.int64).reshape(-1)
-            bias = np.asarray(node.bias, dtype=np.int64).reshape(-1)
-            v_init = np.zeros(bias.shape, dtype=np.int64)
-            s_init = np.zeros(bias.shape, dtype=np.int64)
-            for c in range(bias.size):
-                start, path = start_state(int(bias[c]), int(keep[c]), steps)
-                if all(abs(v) <= state_limit(node) for v in [start, *path]):
-                    v_init[c], s_init[c] = start, -sum(path)
-            node.v_init, node.S_init = v_init, s_init
-            node.M_init = -int(node.vth_mean) * steps
-            stats["readout"] = True
+        up = START_UPS.get(type(node))
+        if up is None:
+            continue
+        counts = up.start(net, name, node, latency[name])
+        if up.per is None:
+            stats[up.key] = True
+        else:
+            stats[f"{up.key}_{up.per}"] += counts[0]
+            stats[f"{up.key}_kept_zero"] += counts[1]
     return stats

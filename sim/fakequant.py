@@ -42,15 +42,18 @@ norm is folded with its running statistics (they do not change while fine-tuning
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from eevact.quantize.convert import NEURON_QUANTIZERS
 from eevact.quantize.ir import ACT_SHIFT, DECAY_SHIFT
 from eevact.quantize.widths import Widths
+from eevact.sim.rules.adlif import ADLIFConstants, ADLIFState, membrane_before_clip
 from eevact.train.gated import EGRU as FloatEGRU, EGU as FloatEGU, EventStep, events
-from eevact.train.neurons import ADLIFSequence, PLIFSequence
+from eevact.train.neurons import ADLIF, ADLIFSequence, PLIF, PLIFSequence
 
 DECAY_ONE = 1 << DECAY_SHIFT
 
@@ -100,6 +103,43 @@ class _IntegerADLIF(torch.autograd.Function):
     def backward(ctx, grad_spikes):
         grads = ADLIFSequence.backward(ctx, grad_spikes)
         return (*grads[:5], None, None, None, None, None)
+
+
+#: The fake-quantized forward of each float unit module (:mod:`eevact.train.units`):
+#: ``forward(unit, x, node, recorded, a, scale) -> s``, the integer run's spikes ``s`` of the
+#: IR ``node`` with the float unit's backward at the integer states (``x``: the float
+#: synapse's output, the unit's input; ``recorded``: the node's trace; ``a``: its synaptic
+#: input, int64; ``scale``: the layer's state scale).
+FAKE_QUANT_UNITS: dict[type[nn.Module], Callable] = {}
+
+
+def fake_quantizes(module: type[nn.Module]):
+    """Decorator: registers the function as the fake-quant forward of ``module``."""
+    def register(forward: Callable) -> Callable:
+        FAKE_QUANT_UNITS[module] = forward
+        return forward
+    return register
+
+
+@fake_quantizes(PLIF)
+def _plif(unit: PLIF, x, node, recorded, a, scale):
+    states = recorded["v"].to(x.dtype) / scale
+    return _IntegerPLIF.apply(x, unit.alpha, unit.theta.to(x.dtype), recorded["s"], states)
+
+
+@fake_quantizes(ADLIF)
+def _adlif(unit: ADLIF, x, node, recorded, a, scale):
+    """The adLIF backward needs ``v̂`` before its reset, which the trace lacks: recomputed
+    from the previous step's states with the reference's own rule."""
+    before = ADLIFState.initial(node, x.shape[1])
+    v_prev = torch.cat([before.v.unsqueeze(0), recorded["v"][:-1]])
+    w_prev = torch.cat([before.w.unsqueeze(0), recorded["w"][:-1]])
+    consts = ADLIFConstants.of(node)
+    v_pre = membrane_before_clip(a, v_prev, w_prev, consts).clamp_(-consts.limit, consts.limit)
+    alpha, beta, ka, kb = unit.clamped(x.dim())
+    return _IntegerADLIF.apply(x, alpha, beta, ka, kb, unit.theta.to(x.dtype), recorded["s"],
+                               v_pre.to(x.dtype) / scale, recorded["w"].to(x.dtype) / scale,
+                               unit.order == "sparch")
 
 
 class FakeQuantNet(nn.Module):
@@ -178,7 +218,7 @@ class FakeQuantNet(nn.Module):
 
     # --- spiking layers --------------------------------------------------------------------
     def _neuron_name(self, block, layer: str) -> str:
-        return f"{layer}.{'adlif' if block.neuron_name == 'adlif' else 'lif'}"
+        return f"{layer}.{NEURON_QUANTIZERS[type(block.neuron)].suffix}"
 
     @staticmethod
     def _drive_and_bias(node) -> tuple[torch.Tensor, torch.Tensor]:
@@ -216,29 +256,13 @@ class FakeQuantNet(nn.Module):
         """The layer's integer spikes with the float unit's backward (``x``: its input)."""
         name = self._neuron_name(block, layer)
         rec, scale = trace[name], net.scales[name]
+        a = trace[net.predecessors(name)[0]]["a"].to(torch.int64)
         if self.record_surrogates:
             drive, raw_bias = self._drive_and_bias(net.nodes[name])
             per_channel = (-1,) + (1,) * (x.dim() - 3)  # (C, 1, 1) of a conv layer's (C, H, W)
-            a = trace[net.predecessors(name)[0]]["a"].double()
-            self._keep(f"{name}.x", x, (a * (1 << ACT_SHIFT) + raw_bias.reshape(per_channel))
+            self._keep(f"{name}.x", x, (a.double() * (1 << ACT_SHIFT) + raw_bias.reshape(per_channel))
                        / (scale * drive.reshape(per_channel)))
-        if block.neuron_name != "adlif":
-            states = rec["v"].to(x.dtype) / scale
-            return _IntegerPLIF.apply(x, block.plif.alpha, block.plif.theta.to(x.dtype), rec["s"], states)
-        from eevact.sim.rules.adlif import ADLIFConstants, ADLIFState, membrane_before_clip
-
-        node = net.nodes[name]
-        before = ADLIFState.initial(node, x.shape[1])
-        v_prev = torch.cat([before.v.unsqueeze(0), rec["v"][:-1]])
-        w_prev = torch.cat([before.w.unsqueeze(0), rec["w"][:-1]])
-        a = trace[net.predecessors(name)[0]]["a"].to(torch.int64)
-        consts = ADLIFConstants.of(node)
-        v_pre = membrane_before_clip(a, v_prev, w_prev, consts).clamp_(-consts.limit, consts.limit)
-        unit = block.adlif
-        alpha, beta, ka, kb = unit.clamped(x.dim())
-        return _IntegerADLIF.apply(x, alpha, beta, ka, kb, unit.theta.to(x.dtype), rec["s"],
-                                   v_pre.to(x.dtype) / scale, rec["w"].to(x.dtype) / scale,
-                                   unit.order == "sparch")
+        return FAKE_QUANT_UNITS[type(block.neuron)](block.neuron, x, net.nodes[name], rec, a, scale)
 
     # --- gated fusion and readout: float steps snapped to the integer values -----------------
     @staticmethod

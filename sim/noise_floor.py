@@ -62,6 +62,7 @@ import numpy as np
 import torch
 
 from eevact.errors import InputError
+from eevact.train.units import unit_of
 
 #: The floor curve every model report carries: one ε for every layer.
 CURVE_EPSILONS = (1e-4, 1e-3, 4e-3)
@@ -127,10 +128,7 @@ def quantized_weights(model: torch.nn.Module, net, qreport) -> dict[str, list[tu
             w, _ = fold_batchnorm(block.conv, block.bn)
         else:
             w = _array(block.linear.weight)
-        if getattr(block, "neuron_name", "plif") == "adlif":
-            alpha = _array(block.adlif.clamped(3)[0])
-        else:
-            alpha = _array(block.plif.alpha)
+        alpha = _array(unit_of(block.neuron).decay(block.neuron))
         out[layer] = [(w * _decay_rows(alpha, w), w_int * unit / r.scale)]
     return out
 

@@ -17,6 +17,7 @@ import pytest
 from eevact.deploy.graph import maps_to_lava
 from eevact.quantize.ir import (NODE_TYPES, SYNAPSES, Concat, Flatten, Input, NodeBase,
                                 parameter_fields, param, signed)
+from eevact.quantize.startup import NO_START_UP, START_UPS
 from eevact.sim.reference import NEURON_RULES, NeuronRule
 
 WIRING = (Input, Flatten, Concat)
@@ -34,6 +35,9 @@ def missing(node_type: type) -> list[str]:
         out.append("a reference rule (register_rule)")
     elif rule.observe is None and not rule.unobserved:
         out.append("an observer (NeuronRule.observe) or the reason it has none (unobserved)")
+    if node_type not in START_UPS and not NO_START_UP.get(node_type):
+        out.append("a start-up cancellation (quantize/startup.py starts_up) or why it has "
+                   "none (NO_START_UP)")
     words = node_type.STATE_WORDS
     if not (isinstance(words, tuple) and len(words) == 2 and int(words[0]) > 0 and words[1]):
         out.append("STATE_WORDS (words per unit, what they are)")
@@ -86,10 +90,12 @@ def test_the_check_names_each_missing_piece():
     assert missing(_Toy) == [
         "a Lava mapping (deploy/graph.py _Builder.STOCK or deploy/processes.py)",
         "a reference rule (register_rule)",
+        "a start-up cancellation (quantize/startup.py starts_up) or why it has none (NO_START_UP)",
         "STATE_WORDS (words per unit, what they are)",
         "what the report narrows (DECAY_FIELDS, THRESHOLD_FIELD) or why not (NOT_NARROWED)"]
     _Toy.STATE_WORDS, _Toy.THRESHOLD_FIELD = (1, "v"), "vth"
     NEURON_RULES[_Toy] = NeuronRule(prepare=None, zeros=None, run=None)
+    NO_START_UP[_Toy] = "a toy"
     try:
         assert missing(_Toy) == [
             "a Lava mapping (deploy/graph.py _Builder.STOCK or deploy/processes.py)",
@@ -98,7 +104,7 @@ def test_the_check_names_each_missing_piece():
         assert "THRESHOLD_FIELD names 'shape', which is no threshold field" in missing(_Toy)
         assert "DECAY_FIELDS names 'vth', which is no decay field" in missing(_Toy)
     finally:
-        del NEURON_RULES[_Toy]
+        del NEURON_RULES[_Toy], NO_START_UP[_Toy]
 
 
 def test_firing_level_is_the_rules_threshold_in_state_units():

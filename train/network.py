@@ -35,15 +35,16 @@ from torch import nn
 from eevact.atomic import atomic_path
 from eevact.errors import InputError
 from eevact.train.gated import EGRU, EGU
-from eevact.train.neurons import ADLIF, ADLIF_ORDERS, LI, PLIF, SequenceDropout
+from eevact.train.neurons import ADLIF_ORDERS, LI, SequenceDropout
+from eevact.train.units import FLOAT_UNITS, unit_names
 
 #: The ``format`` field of a model checkpoint.
 CHECKPOINT_FORMAT = "eevact-model/1"
 #: Stride of every ventral layer; dorsal strides cycle DORSAL_STRIDES.
 VENTRAL_STRIDE = 2
 DORSAL_STRIDES = (2, 1)
-#: Spiking units of the conv and dense layers, and fusion-layer units.
-NEURONS = ("plif", "adlif")
+#: Fusion-layer units (the spiking units of the conv and dense layers are
+#: :data:`~eevact.train.units.FLOAT_UNITS`).
 FUSION_UNITS = ("dense", "egu", "egru")
 #: Allowed ``streams``: both (the two-stream net) or one (single-stream baselines).
 STREAMS = (("ventral", "dorsal"), ("ventral",), ("dorsal",))
@@ -116,8 +117,9 @@ class NetworkConfig:
         if self.streams not in STREAMS:
             raise InputError(f"network config: streams must be one of "
                              f"{', '.join(str(list(s)) for s in STREAMS)}, got {self.streams!r}")
-        if self.neuron not in NEURONS:
-            raise InputError(f"network config: neuron must be one of {', '.join(NEURONS)}, got {self.neuron!r}")
+        if self.neuron not in FLOAT_UNITS:
+            raise InputError(f"network config: neuron must be one of {', '.join(unit_names())}, "
+                             f"got {self.neuron!r}")
         if self.adlif_order not in ADLIF_ORDERS:
             raise InputError(f"network config: adlif_order must be one of {', '.join(ADLIF_ORDERS)}, "
                              f"got {self.adlif_order!r}")
@@ -280,34 +282,33 @@ def network_config(preset: str, overrides: dict | None = None) -> NetworkConfig:
     return config.replace(**changes) if changes else config
 
 
-def make_neuron(neuron: str, channels: int, alpha_init: float, theta: float,
-                adlif_order: str = "paper") -> nn.Module:
-    """A PLIF layer (one decay) or an adLIF layer (per-channel parameters over ``channels``,
-    adaptation update order ``adlif_order``, :data:`~eevact.train.neurons.ADLIF_ORDERS`)."""
-    if neuron == "plif":
-        return PLIF(alpha_init, theta)
-    if neuron == "adlif":
-        return ADLIF(channels, theta, adlif_order)
-    raise InputError(f"unknown neuron {neuron!r} (choose from {', '.join(NEURONS)})")
+def make_neuron(config: NetworkConfig, channels: int) -> nn.Module:
+    """A layer of ``channels`` units of ``config.neuron`` (its :class:`~eevact.train.units.FloatUnit`
+    declaration builds it from the config: one decay for PLIF, one parameter set per channel
+    for adLIF)."""
+    if config.neuron not in FLOAT_UNITS:
+        raise InputError(f"unknown neuron {config.neuron!r} (choose from {', '.join(unit_names())})")
+    return FLOAT_UNITS[config.neuron].build(channels, config)
 
 
 class ConvSpiking(nn.Module):
     """``s[t] = N(BN(Conv(s_in[t])))``, then dropout; ``(T, B, C, H, W)`` → ``(T, B, C', H', W')``.
 
-    The neuron ``N`` is at ``.plif`` (:class:`PLIF`) or ``.adlif`` (:class:`ADLIF`, one set of
-    parameters per output channel), per ``neuron``.
+    The neuron ``N``, ``config.neuron`` over the output channels, is the child named after
+    its unit (``.plif``: :class:`~eevact.train.neurons.PLIF`; ``.adlif``:
+    :class:`~eevact.train.neurons.ADLIF`, one set of parameters per
+    output channel), which keeps the checkpoints' state-dict keys; :attr:`neuron` reaches it.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int,
-                 alpha_init: float, theta: float, dropout: float, neuron: str = "plif",
-                 adlif_order: str = "paper"):
+                 config: NetworkConfig):
         super().__init__()
         self.conv = nn.Conv2d(in_channels, out_channels, kernel, stride=stride,
                               padding=kernel // 2, bias=False)
         self.bn = nn.BatchNorm2d(out_channels)
-        self.neuron_name = neuron
-        setattr(self, neuron, make_neuron(neuron, out_channels, alpha_init, theta, adlif_order))
-        self.dropout = SequenceDropout(dropout)
+        self.neuron_name = config.neuron
+        setattr(self, config.neuron, make_neuron(config, out_channels))
+        self.dropout = SequenceDropout(config.dropout)
 
     @property
     def neuron(self) -> nn.Module:
@@ -325,16 +326,16 @@ class ConvSpiking(nn.Module):
 class DenseSpiking(nn.Module):
     """``s[t] = N(Linear(s_in[t]))``, then dropout; ``(T, B, n_in)`` → ``(T, B, n_out)``.
 
-    The neuron ``N`` is at ``.plif`` or ``.adlif`` (per-neuron parameters), per ``neuron``.
+    The neuron ``N`` (``config.neuron``, per-neuron parameters for adLIF) is the child named
+    after its unit, as in :class:`ConvSpiking`.
     """
 
-    def __init__(self, in_features: int, out_features: int, alpha_init: float, theta: float,
-                 dropout: float, neuron: str = "plif", adlif_order: str = "paper"):
+    def __init__(self, in_features: int, out_features: int, config: NetworkConfig):
         super().__init__()
         self.linear = nn.Linear(in_features, out_features)
-        self.neuron_name = neuron
-        setattr(self, neuron, make_neuron(neuron, out_features, alpha_init, theta, adlif_order))
-        self.dropout = SequenceDropout(dropout)
+        self.neuron_name = config.neuron
+        setattr(self, config.neuron, make_neuron(config, out_features))
+        self.dropout = SequenceDropout(config.dropout)
 
     @property
     def neuron(self) -> nn.Module:
@@ -387,8 +388,7 @@ class TwoStreamNet(nn.Module):
         c = config
 
         def conv_layer(cin, cout, stride):
-            return ConvSpiking(cin, cout, c.kernel, stride, c.alpha_init, c.theta, c.dropout, c.neuron,
-                               c.adlif_order)
+            return ConvSpiking(cin, cout, c.kernel, stride, c)
 
         def stream(name, widths, strides):
             if name not in c.streams:
@@ -405,8 +405,7 @@ class TwoStreamNet(nn.Module):
         elif c.fusion_unit == "egru":
             self.fusion = EGRU(n_in, c.fusion, c.event_theta, c.dropout)
         else:
-            self.fusion = DenseSpiking(n_in, c.fusion, c.alpha_init, c.theta, c.dropout, c.neuron,
-                                       c.adlif_order)
+            self.fusion = DenseSpiking(n_in, c.fusion, c)
         self.readout = Readout(c.fusion, c.n_classes, c.readout_alpha_init)
 
     def forward(self, x: torch.Tensor, record: bool | Callable[[str, torch.Tensor], None] = False):

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from eevact.errors import InputError
+from eevact.train.units import FloatUnit, register_unit
 
 #: Width parameter of the arctan surrogate (SpikingJelly's ``ATan`` default, used by PLIF).
 SURROGATE_ALPHA = 2.0
@@ -391,3 +392,16 @@ class ADLIF(nn.Module):
             raise InputError(f"adLIF layer of {self.channels} channels got input of shape {tuple(x.shape)}")
         alpha, beta, a, b = self.clamped(x.dim())
         return ADLIFSequence.apply(x, alpha, beta, a, b, self.theta, self.order)
+
+
+# ---------------------------------------------------------------------------------------
+# The declarations the generic code reads (eevact.train.units): one per unit.
+
+register_unit(FloatUnit(
+    name="plif", module=PLIF, step=plif_step,
+    build=lambda channels, config: PLIF(config.alpha_init, config.theta),
+    decay=lambda unit: unit.alpha))
+register_unit(FloatUnit(
+    name="adlif", module=ADLIF, step=adlif_step,
+    build=lambda channels, config: ADLIF(channels, config.theta, config.adlif_order),
+    decay=lambda unit: unit.clamped(3)[0]))

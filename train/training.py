@@ -85,7 +85,7 @@ def _fusion_threshold(model: TwoStreamNet) -> float:
     """Firing threshold of the fusion layer's units: the spiking neuron's ``theta`` (dense
     unit; the mean for per-channel thresholds), the gated units' mean threshold, else the
     config's ``theta``."""
-    for holder in (*(getattr(model.fusion, n, None) for n in ("plif", "adlif", "neuron")), model.fusion):
+    for holder in (getattr(model.fusion, "neuron", None), model.fusion):
         theta = getattr(holder, "theta", None)
         if isinstance(theta, torch.Tensor):
             return float(theta.detach().float().mean())
