@@ -7,6 +7,8 @@ observer's saturation counts or ``unobserved``) and its Lava mapping (a stock pr
 one of these would be silently skipped (a report's "–" without a reason, a threshold left at
 full width) or fail from the CLI; :func:`missing` lists what a type lacks, and this file
 holds every registered type to it. A toy type missing each piece shows the check fails.
+The float units (``eevact.train.units``) are held to theirs by :func:`float_missing`: a
+quantizer, a fake-quant forward and a NIR mapping or refusal.
 """
 from dataclasses import dataclass
 from typing import ClassVar
@@ -119,3 +121,48 @@ def test_firing_level_is_the_rules_threshold_in_state_units():
     assert egu.firing_level() == 700
     assert LIReadout(n_classes=1, dv=np.array([0]), bias=np.array([0]), vth_early=0,
                      vth_mean=0).firing_level() is None
+
+
+def float_missing(unit) -> list[str]:
+    """What a float unit (:class:`eevact.train.units.FloatUnit`) lacks of the stages' tables."""
+    from eevact.deploy.nir_export import NIR_UNITS
+    from eevact.quantize.convert import NEURON_QUANTIZERS
+    from eevact.sim.fakequant import FAKE_QUANT_UNITS
+
+    out = []
+    if unit.module not in NEURON_QUANTIZERS:
+        out.append("a quantizer (quantize/convert.py quantizes)")
+    if unit.module not in FAKE_QUANT_UNITS:
+        out.append("a fake-quant forward (sim/fakequant.py fake_quantizes)")
+    if unit.module not in NIR_UNITS:
+        out.append("a NIR mapping or refusal (deploy/nir_export.py maps_to_nir)")
+    return out
+
+
+def test_every_float_unit_declares_its_stages():
+    from eevact.train.units import FLOAT_UNITS
+
+    assert {"plif", "adlif"} <= set(FLOAT_UNITS)
+    for name, unit in FLOAT_UNITS.items():
+        assert float_missing(unit) == [], name
+
+
+def test_a_float_unit_declared_twice_or_without_its_stages_is_named():
+    import torch
+
+    from eevact.train.neurons import PLIF
+    from eevact.train.units import FLOAT_UNITS, FloatUnit, register_unit, unit_of
+
+    class Bare(torch.nn.Module):
+        pass
+
+    bare = FloatUnit(name="bare", module=Bare, step=None, build=None, decay=None)
+    assert float_missing(bare) == ["a quantizer (quantize/convert.py quantizes)",
+                                   "a fake-quant forward (sim/fakequant.py fake_quantizes)",
+                                   "a NIR mapping or refusal (deploy/nir_export.py maps_to_nir)"]
+    with pytest.raises(ValueError, match="declared twice"):
+        register_unit(FloatUnit(name="plif2", module=PLIF, step=None, build=None, decay=None))
+    with pytest.raises(ValueError, match="declared twice"):
+        register_unit(FloatUnit(name="plif", module=Bare, step=None, build=None, decay=None))
+    assert "plif2" not in FLOAT_UNITS and unit_of(Bare()) is None
+    assert unit_of(PLIF()) is FLOAT_UNITS["plif"]
