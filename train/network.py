@@ -291,14 +291,26 @@ def make_neuron(config: NetworkConfig, channels: int) -> nn.Module:
     return FLOAT_UNITS[config.neuron].build(channels, config)
 
 
-class ConvSpiking(nn.Module):
-    """``s[t] = N(BN(Conv(s_in[t])))``, then dropout; ``(T, B, C, H, W)`` → ``(T, B, C', H', W')``.
+class _SpikingLayer(nn.Module):
+    """A synapse, then the neuron ``N`` (``config.neuron``), then dropout. ``N`` is the child
+    named after its unit (``.plif``: :class:`~eevact.train.neurons.PLIF`; ``.adlif``:
+    :class:`~eevact.train.neurons.ADLIF`, one set of parameters per output channel or
+    neuron), which keeps the checkpoints' state-dict keys; :attr:`neuron` reaches it."""
 
-    The neuron ``N``, ``config.neuron`` over the output channels, is the child named after
-    its unit (``.plif``: :class:`~eevact.train.neurons.PLIF`; ``.adlif``:
-    :class:`~eevact.train.neurons.ADLIF`, one set of parameters per
-    output channel), which keeps the checkpoints' state-dict keys; :attr:`neuron` reaches it.
-    """
+    def _add_neuron(self, config: NetworkConfig, channels: int) -> None:
+        """After the synapse's children, so the state dict keeps its order."""
+        self.neuron_name = config.neuron
+        setattr(self, config.neuron, make_neuron(config, channels))
+        self.dropout = SequenceDropout(config.dropout)
+
+    @property
+    def neuron(self) -> nn.Module:
+        return getattr(self, self.neuron_name)
+
+
+class ConvSpiking(_SpikingLayer):
+    """``s[t] = N(BN(Conv(s_in[t])))``, then dropout; ``(T, B, C, H, W)`` → ``(T, B, C', H', W')``,
+    ``N`` over the output channels."""
 
     def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int,
                  config: NetworkConfig):
@@ -306,13 +318,7 @@ class ConvSpiking(nn.Module):
         self.conv = nn.Conv2d(in_channels, out_channels, kernel, stride=stride,
                               padding=kernel // 2, bias=False)
         self.bn = nn.BatchNorm2d(out_channels)
-        self.neuron_name = config.neuron
-        setattr(self, config.neuron, make_neuron(config, out_channels))
-        self.dropout = SequenceDropout(config.dropout)
-
-    @property
-    def neuron(self) -> nn.Module:
-        return getattr(self, self.neuron_name)
+        self._add_neuron(config, out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         t, b = x.shape[:2]
@@ -323,23 +329,13 @@ class ConvSpiking(nn.Module):
         return self.dropout(self.neuron(current))
 
 
-class DenseSpiking(nn.Module):
-    """``s[t] = N(Linear(s_in[t]))``, then dropout; ``(T, B, n_in)`` → ``(T, B, n_out)``.
-
-    The neuron ``N`` (``config.neuron``, per-neuron parameters for adLIF) is the child named
-    after its unit, as in :class:`ConvSpiking`.
-    """
+class DenseSpiking(_SpikingLayer):
+    """``s[t] = N(Linear(s_in[t]))``, then dropout; ``(T, B, n_in)`` → ``(T, B, n_out)``."""
 
     def __init__(self, in_features: int, out_features: int, config: NetworkConfig):
         super().__init__()
         self.linear = nn.Linear(in_features, out_features)
-        self.neuron_name = config.neuron
-        setattr(self, config.neuron, make_neuron(config, out_features))
-        self.dropout = SequenceDropout(config.dropout)
-
-    @property
-    def neuron(self) -> nn.Module:
-        return getattr(self, self.neuron_name)
+        self._add_neuron(config, out_features)
 
     @property
     def threshold(self) -> torch.Tensor:
