@@ -10,7 +10,7 @@ from setuptools import setup
 
 STAGES = {"eevact": "eevact", "eevact.eventdata": "eventdata", "eevact.early": "early",
           "eevact.train": "train", "eevact.quantize": "quantize", "eevact.deploy": "deploy",
-          "eevact.sim": "sim"}
+          "eevact.sim": "sim", "eevact.trigger": "trigger"}
 
 
 def packages() -> list[str]:

@@ -3,7 +3,7 @@
 For every variant of the tiny family (the trained models committed in
 ``docs/results/integer-tiny/models``) and for the ``paper`` preset (untrained, made active
 as in ``benchmarks/bench.py``; 100×100 frames), ``eevact stream``'s loop
-(:func:`eevact.sim.stream.stream_events`, the reference backend, 50-step windows) runs
+(:func:`eevact.trigger.stream.stream_events`, the reference backend, 50-step windows) runs
 over a synthetic stream of 1 minute and of 10 minutes (300,000 steps at 2 ms bins), each
 in a fresh process so that its peak resident memory (``VmHWM``, ``bench.peak_rss_mib``) is
 its own (the streams are written beforehand by the parent). Flat memory means the two peaks agree; real time at 2 ms bins is 500 steps/s. The trigger's levels
@@ -52,9 +52,9 @@ def _trigger_artifact(model: Path, out: Path) -> Path:
     from eevact.eventdata.events import Encoding
     from eevact.eventdata.streams import render_stream
     from eevact.quantize.convert import quantize_checkpoint
-    from eevact.sim.calibrate import apply_trigger
+    from eevact.trigger.calibrate import apply_trigger
     from eevact.sim.reference import ReferenceStream
-    from eevact.sim.stream import frame_windows
+    from eevact.trigger.stream import frame_windows
 
     net, _ = quantize_checkpoint(model)
     enc = Encoding.from_dict(net.encoding)
@@ -84,7 +84,7 @@ def _phase(artifact: Path, events: Path) -> dict:
     torch.set_num_threads(2)
     from eevact.deploy.artifact import read_artifact
     from eevact.eventdata.camera import open_event_file
-    from eevact.sim.stream import stream_events
+    from eevact.trigger.stream import stream_events
 
     net = read_artifact(artifact)
     samples: list[tuple[float, float]] = []   # (seconds since the start, resident MiB)

@@ -34,7 +34,7 @@ COMMAND_MODULES = (
     "eevact.sim.evaluate_cli",
     "eevact.sim.report_cli",
     "eevact.sim.finetune_cli",
-    "eevact.sim.stream_cli",
+    "eevact.trigger.stream_cli",
 )
 
 

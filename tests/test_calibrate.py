@@ -14,7 +14,7 @@ import pytest
 from eevact.cli import export_lava_main, main
 from eevact.deploy.artifact import read_artifact, write_artifact
 from eevact.quantize.ir import LIReadout
-from eevact.sim.calibrate import TriggerRule, apply_trigger, calibrate
+from eevact.trigger.calibrate import TriggerRule, apply_trigger, calibrate
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_stream import hand_net, write_hand_streams  # noqa: E402
@@ -133,7 +133,7 @@ def test_a_leaky_biased_readout_with_its_start_up_worked_out_by_hand():
     for a pipeline latency L = 3; the levels given (vth_early 30: compared with 30 << 6 =
     1920; vth_mean 1400; W = 1: M_rest = 1400), rest after 4 quiet steps, Top-1."""
     from eevact.quantize.startup import start_state
-    from eevact.sim.calibrate import replay, with_levels
+    from eevact.trigger.calibrate import replay, with_levels
 
     # keep = 4096 − dv: 2048 (v halves each step) for classes 0, 1, 1024 (v/4) for class 2.
     # The start that lands on v = 0 at step L − 1 = 2 under v' = decay(v) + bias:
@@ -202,7 +202,7 @@ def test_a_leaky_biased_readout_with_its_start_up_worked_out_by_hand():
 def test_the_rest_floor_is_the_highest_settled_idle_membrane_of_the_training_streams(tmp_path):
     """The hand trigger of tests/test_stream.py (``v_c = 512·n_c``: n_c pixels of class c)."""
     from eevact.eventdata.streams import Segment
-    from eevact.sim.calibrate import rest_floor_from_streams
+    from eevact.trigger.calibrate import rest_floor_from_streams
 
     # train stream (700 steps of 2 ms): idle [0, 1200) ms, action [1200, 1400) ms. The settled
     # idle steps are ceil(250 ms / 2 ms) = 125 .. 599 (475 steps): class 1 at 512 at step 502
@@ -324,7 +324,7 @@ def test_calibrate_trigger_idle_takes_the_rest_floor_from_the_streams(active_tin
     worked by hand above), recorded and printed as such, and the early level the command
     chooses lies above it."""
     from eevact.eventdata.streams import generate_streams
-    from eevact.sim.calibrate import rest_floor_from_streams
+    from eevact.trigger.calibrate import rest_floor_from_streams
 
     _, data, model_path, _, _ = active_tiny_model
     plain = tmp_path / "net.h5"

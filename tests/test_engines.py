@@ -11,7 +11,7 @@ from eevact.eventdata.events import Encoding
 from eevact.eventdata.streams import render_stream
 from eevact.quantize.convert import quantize_checkpoint
 from eevact.sim.reference import ReferenceStream, run_reference
-from eevact.sim.stream import frame_windows
+from eevact.trigger.stream import frame_windows
 
 MODELS = Path(__file__).parents[1] / "docs/results/integer-tiny/models"
 VARIANTS = {"plif": "e8d0f976", "plif+egu": "8df6dc83", "plif+egru": "ac179ecf",

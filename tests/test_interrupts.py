@@ -55,7 +55,7 @@ def inputs(tmp_path_factory):
     from eevact.eventdata.streams import generate_streams
     from eevact.eventdata.synth import generate
     from eevact.quantize.convert import quantize_checkpoint
-    from eevact.sim.calibrate import apply_trigger
+    from eevact.trigger.calibrate import apply_trigger
 
     root = tmp_path_factory.mktemp("interrupts")
     data = generate(root / "data", seed=3, n_subjects=2, test_subjects=1, repeats=1,

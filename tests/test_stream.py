@@ -19,9 +19,9 @@ from eevact.eventdata.camera import open_event_file
 from eevact.eventdata.events import Encoding, encode
 from eevact.eventdata.streams import render_stream, segments_path, write_segments
 from eevact.quantize.convert import quantize_checkpoint
-from eevact.sim.calibrate import apply_trigger
+from eevact.trigger.calibrate import apply_trigger
 from eevact.sim.reference import ReferenceStream
-from eevact.sim.stream import (READOUT_FILE, SUMMARY_FILE, TRIGGERS_FILE, WindowStats,
+from eevact.trigger.stream import (READOUT_FILE, SUMMARY_FILE, TRIGGERS_FILE, WindowStats,
                                frame_windows, stream_events, trigger_events)
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from eevact.eventdata.streams import Segment
-from eevact.sim.stream_metrics import match_stream, summarize, summary_markdown
+from eevact.trigger.stream_metrics import match_stream, summarize, summary_markdown
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_stream import (TEST_BURSTS, TEST_STEPS, TRAIN_BURSTS, TRAIN_STEPS, hand_net,  # noqa: E402

@@ -1,6 +1,6 @@
 """``eevact calibrate-trigger``, ``eevact stream`` and ``eevact evaluate-streams``: the
-readout as a trigger on untrimmed event streams (:mod:`eevact.sim.calibrate`,
-:mod:`eevact.sim.stream`, :mod:`eevact.sim.stream_metrics`)."""
+readout as a trigger on untrimmed event streams (:mod:`eevact.trigger.calibrate`,
+:mod:`eevact.trigger.stream`, :mod:`eevact.trigger.stream_metrics`)."""
 from __future__ import annotations
 
 import argparse
@@ -78,7 +78,7 @@ def _register_calibrate(sub) -> None:
 
 def calibrate_command(args) -> int:
     from eevact.deploy.artifact import read_report, write_artifact
-    from eevact.sim.calibrate import (TriggerRule, apply_trigger, calibrate, collect_readout_input,
+    from eevact.trigger.calibrate import (TriggerRule, apply_trigger, calibrate, collect_readout_input,
                                       readout_context, rest_floor_from_streams, rest_floor_zero_input,
                                       write_calibration_plot)
     from eevact.eventdata.streams import META_FILE as STREAMS_INDEX
@@ -162,7 +162,7 @@ def _segments_for(events: Path, given: Path | None, n_classes: int):
 def stream_command(args) -> int:
     from eevact.eventdata.camera import open_event_file
     from eevact.eventdata.events import Encoding
-    from eevact.sim.stream import OUTPUT_FILES, SUMMARY_FILE, stream_events
+    from eevact.trigger.stream import OUTPUT_FILES, SUMMARY_FILE, stream_events
 
     if args.window_steps < 1:
         raise InputError(f"--window-steps must be positive, got {args.window_steps}")
@@ -220,8 +220,8 @@ def evaluate_streams_command(args) -> int:
     from eevact.atomic import write_text
     from eevact.eventdata.camera import open_event_file
     from eevact.eventdata.streams import META_FILE as STREAMS_INDEX, read_segments, read_streams
-    from eevact.sim.stream import stream_events
-    from eevact.sim.stream_metrics import (match_stream, plot_latency, summarize,
+    from eevact.trigger.stream import stream_events
+    from eevact.trigger.stream_metrics import (match_stream, plot_latency, summarize,
                                            summary_markdown)
 
     if args.grace_s < 0:

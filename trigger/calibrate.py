@@ -301,7 +301,7 @@ def rest_floor_from_streams(net, root, split: str = "train", progress: bool = Tr
     from eevact.eventdata.events import Encoding
     from eevact.eventdata.streams import read_segments, read_streams
     from eevact.sim.reference import ReferenceStream
-    from eevact.sim.stream import WINDOW_STEPS, frame_windows
+    from eevact.trigger.stream import WINDOW_STEPS, frame_windows
 
     meta, entries = read_streams(root)
     if list(meta.get("class_names", [])) != list(net.class_names):
