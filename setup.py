@@ -10,7 +10,8 @@ from setuptools import setup
 
 STAGES = {"eevact": "eevact", "eevact.eventdata": "eventdata", "eevact.early": "early",
           "eevact.train": "train", "eevact.quantize": "quantize", "eevact.deploy": "deploy",
-          "eevact.sim": "sim", "eevact.trigger": "trigger"}
+          "eevact.sim": "sim", "eevact.trigger": "trigger",
+          "eevact.analysis": "analysis"}
 
 
 def packages() -> list[str]:

@@ -112,7 +112,7 @@ def main(argv=None) -> int:
 
     from eevact.atomic import write_text
     from eevact.cli import main as eevact
-    from eevact.sim.report import run_report
+    from eevact.analysis.report import run_report
 
     model = model_of(args.variant)
     model_report = json.loads((ROOT / "docs/results/finetune-tiny" / args.variant / "report"

@@ -43,8 +43,8 @@ def model_of(variant: str) -> Path:
 
 def run_variant(variant: str, data: Path, out: Path, epochs: int | None) -> dict:
     from eevact.quantize.widths import Widths
-    from eevact.sim.finetune import finetune
-    from eevact.sim.report import run_report
+    from eevact.analysis.finetune import finetune
+    from eevact.analysis.report import run_report
 
     model = model_of(variant)
     seconds = {}
@@ -174,7 +174,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     results = [run_variant(v, args.data, args.out, args.epochs) for v in args.variants.split(",")]
     if args.render:  # the documents again from each report.json (after a change of wording)
-        from eevact.sim.report_render import write_outputs
+        from eevact.analysis.report_render import write_outputs
         for v in args.variants.split(","):
             report_dir = args.out / v / "report"
             write_outputs(json.loads((report_dir / "report.json").read_text()), report_dir)

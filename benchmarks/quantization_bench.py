@@ -2,7 +2,7 @@
 the cost of a fine-tuning step against a plain training step. Written to
 ``<out>/quantization.json``.
 
-* ``report``: :func:`eevact.sim.report.run_report` with the default grid (7 weight widths ×
+* ``report``: :func:`eevact.analysis.report.run_report` with the default grid (7 weight widths ×
   2 percentiles, 3 decay and 4 threshold widths, 2 state widths, 11 layers: 34 points, the
   baseline and the two state rows observed) on the committed tiny PLIF model and the
   synthetic benchmark's test split (72 recordings), one process. Target: under 5 minutes on
@@ -10,7 +10,7 @@ the cost of a fine-tuning step against a plain training step. Written to
 * ``finetune_step``: seconds per step of the training loop's work (forward, CEM loss,
   backward) on one batch of 8 training crops of 1000 ms (500 steps), for the float model
   (``TwoStreamNet``, training mode) and for its fake-quantized view at 8-bit weights
-  (:class:`eevact.sim.fakequant.FakeQuantNet`: quantize, the recorded bit-exact reference,
+  (:class:`eevact.analysis.fakequant.FakeQuantNet`: quantize, the recorded bit-exact reference,
   the float units' backward), per variant; the median of 5 steps after a warm-up. Target:
   ``ratio`` ≤ 2.
 
@@ -43,7 +43,7 @@ def model_of(variant: str) -> Path:
 def time_report(data: Path, out: Path) -> dict:
     import shutil
 
-    from eevact.sim.report import run_report
+    from eevact.analysis.report import run_report
 
     target = out / "report-bench"
     shutil.rmtree(target, ignore_errors=True)
@@ -64,7 +64,7 @@ def time_steps(data: Path, variant: str, steps: int = 5) -> dict:
     from eevact.eventdata.events import Encoding
     from eevact.eventdata.formats import open_dataset
     from eevact.quantize.widths import Widths
-    from eevact.sim.fakequant import FakeQuantNet
+    from eevact.analysis.fakequant import FakeQuantNet
     from eevact.train.losses import cem_loss
     from eevact.train.network import load_checkpoint
 

@@ -32,8 +32,8 @@ COMMAND_MODULES = (
     "eevact.sim.resources_cli",
     "eevact.sim.cli",
     "eevact.sim.evaluate_cli",
-    "eevact.sim.report_cli",
-    "eevact.sim.finetune_cli",
+    "eevact.analysis.report_cli",
+    "eevact.analysis.finetune_cli",
     "eevact.trigger.stream_cli",
 )
 

@@ -9,7 +9,7 @@ running sums ``S`` (same argmax as the mean membrane), its last-membrane scores 
 membrane ``v``; both lag the float model by the pipeline's
 latency (one step per synapse layer), as they would on the chip. :func:`score_network` is
 the one loop that scores an integer network on a dataset; ``eevact report``
-(:mod:`eevact.sim.report`) calls it for every point of its quantization grid.
+(:mod:`eevact.analysis.report`) calls it for every point of its quantization grid.
 """
 from __future__ import annotations
 

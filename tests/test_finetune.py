@@ -1,4 +1,4 @@
-"""Quantization-aware fine-tuning (``eevact.sim.fakequant``, ``eevact finetune``): on every
+"""Quantization-aware fine-tuning (``eevact.analysis.fakequant``, ``eevact finetune``): on every
 variant the float values the straight-through gradient is taken of stay within a measured
 bound of the integer network's, and the forward pass returns the integer readout; the
 gradient is the float model's where the two networks agree; a fine-tuned ``model.pt``
@@ -22,8 +22,8 @@ from eevact.eventdata.dataset import EventDataset, collate_padded
 from eevact.eventdata.events import Encoding
 from eevact.quantize.ir import ADLIF, EGRU, EGU, LIF, LIReadout, SYNAPSES
 from eevact.quantize.widths import Widths
-from eevact.sim.fakequant import FakeQuantNet
-from eevact.sim.finetune import finetune
+from eevact.analysis.fakequant import FakeQuantNet
+from eevact.analysis.finetune import finetune
 from eevact.sim.reference import run_reference
 from eevact.train.losses import cem_loss
 from eevact.train.network import load_checkpoint

@@ -286,7 +286,7 @@ def check_report_folder(out: Path) -> None:
 @pytest.mark.parametrize("jobs", [1, 2], ids=["one process", "two processes"])
 def test_interrupted_report_keeps_its_finished_points_only(inputs, tmp_path, signum, jobs):
     """In one process, or over ``--jobs 2`` (a spawn ProcessPoolExecutor). Before
-    sim/report.py's workers ignored SIGINT and SIGTERM and its main process cancelled the
+    analysis/report.py's workers ignored SIGINT and SIGTERM and its main process cancelled the
     points not started and killed them on any exception, SIGTERM killed the workers first
     and multiprocessing's resource tracker printed a "leaked semaphore objects" warning
     after "eevact: interrupted" (the two-process case failed), and on Ctrl-C the workers

@@ -348,7 +348,7 @@ def test_interrupted_artifact_report_resumes_with_its_reference(netx_stream, tmp
     """An artifact report interrupted after its reference row (the artifact) and one more
     resumes with the kept rows and reference scores: only the points not yet done run, and
     the rows (agreement included) equal an uninterrupted report's and a two-process one's."""
-    from eevact.sim import report as report_module
+    from eevact.analysis import report as report_module
 
     _, data, artifact = netx_stream
     grid = report_module.Grid(weight_bits=(8, 4), percentiles=(100.0,), decay_bits=(6,),

@@ -144,7 +144,7 @@ def test_a_unit_without_saturations_says_why_and_the_report_prints_it():
     sys.path.insert(0, str(Path(__file__).parent))
     from test_netx_sdnn import HAND_X, _hand_net
 
-    from eevact.sim.report_render import _observed_table, _unobserved_text
+    from eevact.analysis.report_render import _observed_table, _unobserved_text
     from eevact.sim.rules.sdnn import UNOBSERVED
 
     net = _hand_net()

@@ -20,7 +20,8 @@ def test_wheel_contains_every_subpackage_and_the_class_list(tmp_path):
     names = set(zipfile.ZipFile(wheel).namelist())
     folders = {"eevact": "eevact", "eventdata": "eevact/eventdata", "early": "eevact/early",
                "train": "eevact/train", "quantize": "eevact/quantize", "deploy": "eevact/deploy",
-               "sim": "eevact/sim", "trigger": "eevact/trigger"}
+               "sim": "eevact/sim", "trigger": "eevact/trigger",
+               "analysis": "eevact/analysis"}
     expected = set()
     for folder, package_path in folders.items():
         for source in (ROOT / folder).rglob("*.py"):

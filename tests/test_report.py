@@ -22,7 +22,7 @@ from eevact.quantize.convert import (WEIGHT_BITS_MIN, check_weight_bits, quantiz
                                      quantize_plif_layer, quantize_readout, quantize_weights,
                                      weight_range, weight_scale)
 from eevact.quantize.ir import LIF, SYNAPSES, WEIGHT_BITS
-from eevact.sim.report_render import OUTPUTS
+from eevact.analysis.report_render import OUTPUTS
 from eevact.eventdata.dataset import read_meta
 from eevact.eventdata.events import Encoding
 from eevact.train.network import TwoStreamNet, preset_config, save_checkpoint
@@ -75,7 +75,7 @@ def test_cli_constants_agree_with_the_quantizer():
     from eevact.quantize import widths
     from eevact.quantize import ir
     from eevact.quantize.ir import DECAY_BITS, VTH_BITS
-    from eevact.sim import report, report_cli
+    from eevact.analysis import report, report_cli
     assert report_cli.WEIGHT_BITS_RANGE == (WEIGHT_BITS_MIN, WEIGHT_BITS) == (2, 8)
     assert report_cli.DECAY_BITS_RANGE == (widths.DECAY_BITS_MIN, DECAY_BITS)
     assert report_cli.THRESHOLD_BITS_RANGE == (widths.THRESHOLD_BITS_MIN, VTH_BITS)
@@ -345,7 +345,7 @@ def _rows(report):
 
 
 def test_interrupted_report_resumes_and_jobs_give_identical_rows(setup, tmp_path, monkeypatch):
-    from eevact.sim import report as report_module
+    from eevact.analysis import report as report_module
 
     root, data, model_path, full = setup
     grid = report_module.Grid(weight_bits=(8, 4), percentiles=(100.0, 99.0), decay_bits=(6,),
@@ -488,7 +488,7 @@ def test_narrowest_on_rows_built_by_hand(setup):
     the first one more than a point away ends it, so a narrower width that passes again after
     a failing one is not chosen; ``None`` when the widest fails; several rows of one width
     count by their best; a drop of exactly 1 point passes."""
-    from eevact.sim.report import narrowest
+    from eevact.analysis.report import narrowest
 
     n = 200  # Top-1 as k/n of 200 recordings: a recording is 0.5 points
     ref = 100 / n
@@ -571,8 +571,8 @@ def test_fresh_and_a_changed_model_or_dataset_recompute_the_kept_points(setup, t
     ``--fresh``, after the model.pt's bytes changed (the same network saved with other
     metadata) or after the dataset changed (a train recording rewritten), every point is
     recomputed (the numbers the setup report computed) and one line on stderr says why."""
-    from eevact.sim import report_render
-    from eevact.sim.report import PARTIAL_DIR
+    from eevact.analysis import report_render
+    from eevact.analysis.report import PARTIAL_DIR
 
     _, data, model_path, full = setup
     truth = {r["label"]: r["top1_at_reference"] for r in full["rows"][:2]}
@@ -639,7 +639,7 @@ def test_data_fingerprint_follows_the_files_but_not_the_reports_partial_folder(t
     """A file added, grown or renamed below the dataset changes the fingerprint; the same
     files copied with their times elsewhere, or files written into the report's own partial
     folder inside the dataset (``--out`` there), do not."""
-    from eevact.sim.report import PARTIAL_DIR, data_fingerprint
+    from eevact.analysis.report import PARTIAL_DIR, data_fingerprint
 
     data = tmp_path / "data"
     (data / "recordings").mkdir(parents=True)
@@ -742,7 +742,7 @@ def test_dequantized_weights_give_the_quantizers_own_weight_errors(widths):
     from pathlib import Path
 
     from eevact.quantize.widths import Widths
-    from eevact.sim.noise_floor import quantized_weights
+    from eevact.analysis.noise_floor import quantized_weights
     from eevact.train.network import load_checkpoint
 
     models = sorted(Path(__file__).parents[1].glob("docs/results/integer-tiny/models/*/model.pt"))
@@ -764,7 +764,7 @@ def test_dequantized_weights_give_the_quantizers_own_weight_errors(widths):
 
 
 def _seed(seed: int, row: str, k: int, layer: str) -> int:
-    """docs (eevact/sim/noise_floor.py): SHA-256 of "{seed}/{row}/{k}/{layer}", its first 8
+    """docs (eevact/analysis/noise_floor.py): SHA-256 of "{seed}/{row}/{k}/{layer}", its first 8
     bytes big-endian, the top bit cleared."""
     import hashlib
     digest = hashlib.sha256(f"{seed}/{row}/{k}/{layer}".encode()).digest()
@@ -833,7 +833,7 @@ def test_noise_floor_recounted_by_a_direct_loop(setup, active_tiny_model):
 def test_noise_floor_at_zero_is_one_and_deterministic(setup, active_tiny_model):
     """At ε = 0 every copy is the float model bit for bit and the floor is exactly 1; the
     same sizes, row and seed give the same floor twice; another row's noise differs."""
-    from eevact.sim import noise_floor
+    from eevact.analysis import noise_floor
 
     _, data, model_path, _ = setup
     _, _, _, model, _ = active_tiny_model
@@ -880,7 +880,7 @@ def test_noise_seeds_0_leaves_the_floor_out(setup, tmp_path):
     md = (out / "report.md").read_text()
     assert "noise floor |" not in md and "switched off (`--noise-seeds 0`)" in md
     # a report.json from before the floor existed, rendered again, says so instead
-    from eevact.sim.report_render import render_markdown
+    from eevact.analysis.report_render import render_markdown
     del report["noise_floor"]
     for row in report["rows"]:
         del row["noise_floor"], row["weight_epsilon"]

@@ -207,7 +207,7 @@ class Start:
     """Fine-tuning instead of training from scratch: begin from the trained ``checkpoint``
     (its network, encoding, classes and weights; no calibration) and train the module that
     ``wrap(net)`` returns, whose parameters must be the network's own (a fake-quantized
-    view of it, :class:`eevact.sim.fakequant.FakeQuantNet`). ``settings``: what ``wrap``
+    view of it, :class:`eevact.analysis.fakequant.FakeQuantNet`). ``settings``: what ``wrap``
     depends on, recorded in ``train_state.pt`` (a resume must match them); ``metadata``:
     added to the written ``model.pt``'s metadata."""
     checkpoint: Path

@@ -2,7 +2,7 @@
 
 Only the parser and the flag parsing live here (no torch, numpy or matplotlib import, so
 that ``eevact --help`` and ``eevact report --help`` stay fast); the work is
-:func:`eevact.sim.report.run_report`. Every flag value is checked inside the command, so a
+:func:`eevact.analysis.report.run_report`. Every flag value is checked inside the command, so a
 bad value is an :class:`~eevact.errors.InputError`: one line on stderr and exit code 2
 (argparse's own errors print the usage too).
 """
@@ -31,7 +31,7 @@ DECAY_BITS_RANGE = WF.DECAY_BITS.bounds
 THRESHOLD_BITS_RANGE = WF.THRESHOLD_BITS.bounds
 STATE_BITS_RANGE = WF.STATE_BITS.bounds
 OBSERVE_CHOICES = ("baseline", "all", "none")
-#: eevact.sim.noise_floor.DEFAULT_NOISE_SEEDS, spelled out for the same reason.
+#: eevact.analysis.noise_floor.DEFAULT_NOISE_SEEDS, spelled out for the same reason.
 DEFAULT_NOISE_SEEDS = 2
 
 DESCRIPTION = (
@@ -119,7 +119,7 @@ def register(subparsers) -> None:
                         f"off. An exported .h5 has no float model and no floor")
     p.add_argument("--seed", default="0", metavar="S",
                    help="the report's seed (default 0), from which the noise floors' noise is "
-                        "drawn (per row, seed and layer: docs in eevact/sim/noise_floor.py); "
+                        "drawn (per row, seed and layer: docs in eevact/analysis/noise_floor.py); "
                         "the same seed gives the same report")
     p.add_argument("--readout", default="mean", metavar="{" + ",".join(READOUT_CHOICES) + "}",
                    help="mean: the running mean of the readout membrane (default); last: its "
@@ -191,7 +191,7 @@ def floor_note(result: dict) -> str:
 
 
 def report(args: argparse.Namespace) -> int:
-    from eevact.sim.report_render import OUTPUTS
+    from eevact.analysis.report_render import OUTPUTS
 
     check_output_dir(args.out, "--out", files=OUTPUTS,
                      inputs=[("MODEL", args.model), *dataset_inputs("--data", args.data)])
@@ -211,8 +211,8 @@ def report(args: argparse.Namespace) -> int:
     layer_bits = parse_bits(args.layer_bits, "--layer-bits", WEIGHT_BITS_RANGE)
     if len(layer_bits) > 1:
         raise InputError(f"--layer-bits takes one width, got {args.layer_bits!r}")
-    from eevact.sim.report import Grid, run_report
-    from eevact.sim.report_render import REPORT_HTML
+    from eevact.analysis.report import Grid, run_report
+    from eevact.analysis.report_render import REPORT_HTML
 
     grid = Grid(weight_bits=parse_weight_bits(args.weight_bits),
                 percentiles=parse_percentiles(args.percentiles),

@@ -1,5 +1,5 @@
 """The accuracy-vs-quantization report as people read it: ``report.md``, a self-contained
-``report.html`` and the PNG plots, from the ``report.json`` dict of :mod:`eevact.sim.report`.
+``report.html`` and the PNG plots, from the ``report.json`` dict of :mod:`eevact.analysis.report`.
 
 Both documents are rendered from one list of blocks (headings, paragraphs, tables, figures),
 so they say the same thing; the HTML carries its plots inline as base64 PNG and needs
@@ -81,7 +81,7 @@ def _floor_text(result: dict) -> str:
     text = (f"Noise floor: the float model's agreement with copies of itself whose weights of "
             f"each layer l are multiplied by (1 + ε_l·N(0, 1)), ε_l = RMS(W_deq − W) / RMS(W) "
             f"the relative error that row's rounding puts on layer l's weights (BN folded, "
-            f"`eevact/sim/noise_floor.py`); mean over {nf['seeds']} seeds (drawn from seed "
+            f"`eevact/analysis/noise_floor.py`); mean over {nf['seeds']} seeds (drawn from seed "
             f"{nf['seed']} and the row), the worst in brackets; no rounding, no integers. How "
             f"to read it: {FLOOR_READING}. The floor perturbs weights only, so the decays, "
             f"thresholds and states rows carry their weights' floor (the baseline's ε unless a "
@@ -102,7 +102,7 @@ def _times(result: dict) -> list[str]:
 
 
 def _is_artifact(result: dict) -> bool:
-    """A report on an exported network (no float model; :func:`eevact.sim.report.run_report`)."""
+    """A report on an exported network (no float model; :func:`eevact.analysis.report.run_report`)."""
     return result.get("mode") == "artifact"
 
 

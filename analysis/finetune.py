@@ -1,7 +1,7 @@
 """Quantization-aware fine-tuning: train a float model through its own integer network.
 
 :func:`finetune` starts from a trained ``model.pt`` and trains it with the forward pass of
-:class:`eevact.sim.fakequant.FakeQuantNet` at the given widths: every batch is quantized by
+:class:`eevact.analysis.fakequant.FakeQuantNet` at the given widths: every batch is quantized by
 ``export-lava``'s own quantizer and run by the bit-exact integer reference (weights,
 decays, thresholds, gates and the pipeline's delays all as on the chip), and the gradient is
 the float units' (straight-through). The loop is :func:`eevact.train.training.train_model`'s
@@ -42,7 +42,7 @@ def finetune(model: str | Path, data_dir: str | Path, out_dir: str | Path, width
     ``log`` gets the one line ``nothing to resume in OUT (no train_state.pt): fine-tuning
     MODEL from its start`` and the fine-tuning starts from ``model``, as without ``resume``."""
     from eevact.quantize.convert import sha256_of
-    from eevact.sim.fakequant import FakeQuantNet
+    from eevact.analysis.fakequant import FakeQuantNet
     from eevact.train.network import load_checkpoint
     from eevact.train.training import STATE_FILE, TRAIN_PRESETS, Start, train_model
 

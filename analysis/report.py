@@ -31,10 +31,10 @@ baseline is the artifact itself, the reference that ``agreement`` (at the same s
 Each integer row quantized from the float model also carries ``weight_epsilon``, per layer
 the relative RMS error ``ε_l`` its rounding put on the weights, and ``noise_floor``: the
 float model's agreement with copies of itself whose weights carry random noise of exactly
-that size (:mod:`eevact.sim.noise_floor`, ``noise_seeds`` seeds from ``seed`` and the row's
+that size (:mod:`eevact.analysis.noise_floor`, ``noise_seeds`` seeds from ``seed`` and the row's
 label; mean and minimum), so that a row's disagreement is read against what any
 perturbation of its size causes; the report's ``noise_floor`` adds the floor at one ε for
-every layer (:data:`~eevact.sim.noise_floor.CURVE_EPSILONS`). ``noise_seeds = 0``, an
+every layer (:data:`~eevact.analysis.noise_floor.CURVE_EPSILONS`). ``noise_seeds = 0``, an
 artifact report (no float model) and the fine-tuned rows (their weights moved by training,
 not rounding) have none.
 
@@ -54,7 +54,7 @@ Results do not depend on ``jobs``, on resuming, or on ``batch_size``: every numb
 integer computation or a float model evaluated in the same order (the noise floor's copies
 run at the float row's batch size, so that a copy equal to the model gives its scores bit
 for bit). The outputs
-(:mod:`eevact.sim.report_render`) are written only when every row is computed, each
+(:mod:`eevact.analysis.report_render`) are written only when every row is computed, each
 atomically, ``report.json`` last.
 """
 from __future__ import annotations
@@ -338,9 +338,9 @@ def _evaluate_point(widths_dict: dict, sweeps: list[str], observe: bool,
 
 def _floor_point(row: str, epsilon: dict, seeds: int, seed: int) -> dict:
     """The noise floor of one row (or of one ε of the curve): the float model's agreement
-    with its copies under weight noise of sizes ``epsilon`` (:func:`eevact.sim.noise_floor.floor`),
+    with its copies under weight noise of sizes ``epsilon`` (:func:`eevact.analysis.noise_floor.floor`),
     on the float row's recordings, batch size and readout."""
-    from eevact.sim import noise_floor
+    from eevact.analysis import noise_floor
 
     c = _CONTEXT
     if c["float_model"] is None:
@@ -451,7 +451,7 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
                fresh: bool = False, progress: bool = True, finetuned=(), device: str = "cpu",
                noise_seeds: int | None = None, seed: int = 0) -> dict:
     """The whole report (module docstring): evaluates, then writes
-    :data:`eevact.sim.report_render.OUTPUTS` into ``out_dir``; returns the ``report.json`` dict.
+    :data:`eevact.analysis.report_render.OUTPUTS` into ``out_dir``; returns the ``report.json`` dict.
 
     Rows: the float model first, then :func:`grid_points`. For an exported ``.h5`` (the
     artifact mode: an ``export-lava`` or ``import-netx`` network without its float model) the
@@ -464,9 +464,9 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     this one; each adds the report model at the fine-tuned widths (sweep ``before``, if the
     grid lacks that point), the fine-tuned model there (``after``) and the fine-tuned float
     model (``after-float``): the before/after comparison. ``noise_seeds``: seeds of each
-    row's noise floor (default :data:`~eevact.sim.noise_floor.DEFAULT_NOISE_SEEDS`, 0: no
+    row's noise floor (default :data:`~eevact.analysis.noise_floor.DEFAULT_NOISE_SEEDS`, 0: no
     floor; ignored for an artifact, which has no float model); ``seed``: the report's seed,
-    from which every floor's noise is drawn (:func:`eevact.sim.noise_floor.noise_seed`).
+    from which every floor's noise is drawn (:func:`eevact.analysis.noise_floor.noise_seed`).
     """
     import torch
     from tqdm import tqdm
@@ -475,8 +475,8 @@ def run_report(model: str | Path, data_dir: str | Path, out_dir: str | Path, *,
     from eevact.early.evaluate import TABLE_TIMES_S
     from eevact.quantize.convert import quantize_checkpoint, sha256_of
     from eevact.sim.evaluate_cli import READOUT_CHOICES, open_test_split
-    from eevact.sim.report_render import OUTPUTS, write_outputs
-    from eevact.sim import noise_floor
+    from eevact.analysis.report_render import OUTPUTS, write_outputs
+    from eevact.analysis import noise_floor
     from eevact.train.float_eval import evaluate_checkpoint
     from eevact.train.network import load_checkpoint
 

@@ -1,5 +1,5 @@
 """``eevact finetune``: the command line of quantization-aware fine-tuning
-(:mod:`eevact.sim.finetune`). ``torchrun --nproc_per_node=N -m eevact finetune ...`` runs it
+(:mod:`eevact.analysis.finetune`). ``torchrun --nproc_per_node=N -m eevact finetune ...`` runs it
 with DistributedDataParallel over N CPU processes."""
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ def register(subparsers) -> None:
 def run_finetune(args: argparse.Namespace) -> int:
     from eevact.deploy.cli import widths_from_args
     from eevact.paths import check_output_dir, dataset_inputs
-    from eevact.sim.finetune import finetune
+    from eevact.analysis.finetune import finetune
     from eevact.train.training import LOG_FILE, MODEL_FILE, STATE_FILE
 
     check_output_dir(args.out, "--out", files=(MODEL_FILE, LOG_FILE, STATE_FILE),
