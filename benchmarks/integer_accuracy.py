@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     from eevact.atomic import write_text
-    from eevact.early.study import RUNS_DIR, eval_file, load_study, plan_runs, run_finished
+    from eevact.train.study import RUNS_DIR, eval_file, load_study, plan_runs, run_finished
     from eevact.eventdata.formats import open_dataset
     from eevact.sim.evaluate_cli import run_fixed_evaluation
 

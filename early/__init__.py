@@ -1,1 +1,1 @@
-"""eevact.early: the early-recognition framework (Top-K over observation time, the Table I layout, SynOps, plots, the study runner)."""
+"""eevact.early: the early-recognition framework (Top-K over observation time, the Table I layout, SynOps, plots)."""

@@ -25,7 +25,7 @@ from eevact.errors import InputError
 COMMAND_MODULES = (
     "eevact.eventdata.cli",
     "eevact.train.cli",
-    "eevact.early.study_cli",
+    "eevact.train.study_cli",
     "eevact.deploy.cli",
     "eevact.deploy.nir_cli",
     "eevact.deploy.netx_cli",

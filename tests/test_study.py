@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from eevact.errors import InputError
-from eevact.early.study import format_number, load_study
+from eevact.train.study import format_number, load_study
 
 REPO = Path(__file__).resolve().parents[1]
 #: Table I's parameter counts (M) of the ten rows at `paper` size.
@@ -249,7 +249,7 @@ def test_failed_run_is_one_line_and_the_study_goes_on(tmp_path, mini_data, capsy
 
 def test_changing_a_row_changes_only_its_run_key(tmp_path, mini_data):
     from eevact.eventdata.formats import open_dataset
-    from eevact.early.study import plan_runs
+    from eevact.train.study import plan_runs
 
     source = open_dataset(mini_data)
     keys = [run.key for run in plan_runs(load_study(write_study(tmp_path / "a", MINI_STUDY)), source, "folder")]
