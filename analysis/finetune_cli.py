@@ -46,7 +46,8 @@ def register(subparsers) -> None:
 
 def run_finetune(args: argparse.Namespace) -> int:
     from eevact.deploy.cli import widths_from_args
-    from eevact.paths import check_output_dir, dataset_inputs
+    from eevact.paths import check_output_dir
+    from eevact.eventdata.formats import dataset_inputs
     from eevact.analysis.finetune import finetune
     from eevact.train.training import LOG_FILE, MODEL_FILE, STATE_FILE
 

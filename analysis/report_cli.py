@@ -14,7 +14,7 @@ from pathlib import Path
 
 from eevact import width_flags as WF
 from eevact.errors import InputError
-from eevact.paths import check_output_dir, dataset_inputs
+from eevact.paths import check_output_dir
 from eevact.sim.evaluate_cli import READOUT_CHOICES, add_device_argument
 from eevact.eventdata.cli import FORMAT_CHOICES, FORMAT_HELP
 
@@ -192,6 +192,7 @@ def floor_note(result: dict) -> str:
 
 def report(args: argparse.Namespace) -> int:
     from eevact.analysis.report_render import OUTPUTS
+    from eevact.eventdata.formats import dataset_inputs
 
     check_output_dir(args.out, "--out", files=OUTPUTS,
                      inputs=[("MODEL", args.model), *dataset_inputs("--data", args.data)])

@@ -88,7 +88,8 @@ def import_netx(args: argparse.Namespace) -> int:
     from eevact.deploy.netx_import import read_netx
     from eevact.errors import InputError
     from eevact.quantize.ir import Dense
-    from eevact.paths import check_output_file, dataset_inputs
+    from eevact.paths import check_output_file
+    from eevact.eventdata.formats import dataset_inputs
 
     check_output_file(args.out, "--out", inputs=[("NET", args.net), *dataset_inputs("--data", args.data)])
     if args.max_count is not None and args.max_count < 1:

@@ -11,7 +11,7 @@ args.model)``), so that an output that would replace one of them is refused the 
 an output file that is an input file (the same path, or the same file through a link), or
 that lies inside an input folder (a folder input is read whole: nothing may be written in
 it). For a dataset or stream folder, of which a command reads only its index files, name
-those files (:func:`dataset_inputs`) rather than the folder.
+those files (:func:`eevact.eventdata.formats.dataset_inputs`) rather than the folder.
 """
 from __future__ import annotations
 
@@ -62,13 +62,6 @@ def _check_not_an_input(path: Path, flag: str | None, inputs: Inputs, shown: Pat
         elif _same_file(path, source):
             raise InputError(f"{_prefix(flag, shown or path)} would replace the input {name} {source}: "
                              "write the output elsewhere")
-
-
-def dataset_inputs(name: str, root: str | os.PathLike | None) -> list[tuple[str, Path]]:
-    """The index files of the dataset folder ``root`` as ``inputs`` named ``name``: what a
-    command reads before any recording (the recordings' names come from the index)."""
-    from eevact.eventdata.formats import INDEX_FILE, META_FILE
-    return [] if root is None else [(name, Path(root) / f) for f in (INDEX_FILE, META_FILE)]
 
 
 def check_output_file(path: str | os.PathLike, flag: str | None = None, inputs: Inputs = ()) -> Path:

@@ -40,6 +40,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 import re
 from dataclasses import dataclass, field
 from importlib import resources
@@ -83,6 +84,13 @@ class Record:
 
 
 # --- the folder format ------------------------------------------------------------------------
+
+def dataset_inputs(name: str, root: str | os.PathLike | None) -> list[tuple[str, Path]]:
+    """The index files of the dataset folder ``root`` as a command's ``inputs`` named ``name``
+    (:mod:`eevact.paths`): what a command reads before any recording (the recordings' names
+    come from the index)."""
+    return [] if root is None else [(name, Path(root) / f) for f in (INDEX_FILE, META_FILE)]
+
 
 def read_meta(root) -> dict:
     """``dataset.json`` of a dataset folder, checked: ``sensor_size``, ``class_names``,

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 
 from eevact.errors import InputError
-from eevact.paths import check_output_file, dataset_inputs
+from eevact.paths import check_output_file
 from eevact.eventdata.cli import add_format_argument
 
 SPLITS = ("test", "train", "all")
@@ -148,6 +148,7 @@ def _mismatch_line(report: dict, where: str) -> str:
 
 
 def _verify(args) -> int:
+    from eevact.eventdata.formats import dataset_inputs
     check_output_file(args.json, "--json", inputs=[("FILE", args.file), *dataset_inputs("--data", args.data)])
     samples = _positive(args.samples, "--samples")
     steps = _positive(args.steps, "--steps")
@@ -210,6 +211,7 @@ def summarize_readout(readout: dict, length: int, label: int, net) -> dict:
 
 
 def _simulate(args) -> int:
+    from eevact.eventdata.formats import dataset_inputs
     check_output_file(args.out, "--out", inputs=[("FILE", args.file), *dataset_inputs("--data", args.data)])
     count = None if args.samples is None else _positive(args.samples, "--samples")
     steps = None if args.steps is None else _positive(args.steps, "--steps")

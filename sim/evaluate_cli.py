@@ -17,7 +17,7 @@ import argparse
 from pathlib import Path
 
 from eevact.errors import InputError
-from eevact.paths import check_output_dir, dataset_inputs
+from eevact.paths import check_output_dir
 from eevact.eventdata.cli import add_format_argument
 from eevact.sim.cli import INPUT_BIAS_HELP
 
@@ -66,6 +66,7 @@ def add_device_argument(p) -> None:
 
 def evaluate(args: argparse.Namespace) -> int:
     from eevact.early.evaluate import EVAL_JSON, EVAL_PNG
+    from eevact.eventdata.formats import dataset_inputs
 
     check_output_dir(args.out, "--out", files=(EVAL_JSON, EVAL_PNG),
                      inputs=[("MODEL", args.model), *dataset_inputs("--data", args.data)])

@@ -48,7 +48,8 @@ def register(subparsers) -> None:
 
 def resources(args: argparse.Namespace) -> int:
     from eevact.errors import InputError
-    from eevact.paths import check_output_file, dataset_inputs
+    from eevact.paths import check_output_file
+    from eevact.eventdata.formats import dataset_inputs
 
     if args.json is not None:
         check_output_file(args.json, "--json",

@@ -72,7 +72,8 @@ def _bin_us(ms: float) -> int:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from eevact.paths import check_output_dir, dataset_inputs
+    from eevact.paths import check_output_dir
+    from eevact.eventdata.formats import dataset_inputs
     from eevact.train.training import LOG_FILE, MODEL_FILE, STATE_FILE, load_train_config, train_model
 
     check_output_dir(args.out, "--out", files=(MODEL_FILE, LOG_FILE, STATE_FILE),

@@ -47,7 +47,8 @@ def run_study_command(args: argparse.Namespace) -> int:
     from eevact.errors import InputError
     from eevact.eventdata.events import positive_int
     from eevact.train.study import TABLE_MD, dry_run, load_study, run_study
-    from eevact.paths import check_output_dir, check_output_file, dataset_inputs
+    from eevact.paths import check_output_dir, check_output_file
+    from eevact.eventdata.formats import dataset_inputs
 
     inputs = [("--config", args.config), *dataset_inputs("--data", args.data)]
     if args.json is not None:

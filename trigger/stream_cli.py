@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 
 from eevact.errors import InputError
-from eevact.paths import check_output_dir, check_output_file, dataset_inputs, recorded_path
+from eevact.paths import check_output_dir, check_output_file, recorded_path
 from eevact.sim.evaluate_cli import add_device_argument
 
 CAMERA_FORMAT_CHOICES = ("npy", "aedat4", "evt2", "evt3", "dat", "csv")  # eventdata.camera's
@@ -81,6 +81,7 @@ def calibrate_command(args) -> int:
     from eevact.trigger.calibrate import (TriggerRule, apply_trigger, calibrate, collect_readout_input,
                                       readout_context, rest_floor_from_streams, rest_floor_zero_input,
                                       write_calibration_plot)
+    from eevact.eventdata.formats import dataset_inputs
     from eevact.eventdata.streams import META_FILE as STREAMS_INDEX
     from eevact.sim.evaluate_cli import open_test_split
 
