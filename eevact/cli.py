@@ -4,22 +4,17 @@ Every stage module ``cli.py`` exposes ``register(subparsers)`` which adds its co
 with ``set_defaults(func=...)``; ``func(args) -> int`` is the exit code. Heavy imports
 (torch, lava) happen inside the command functions so that ``--help`` stays fast.
 
-Exit codes: 0 success, 2 bad input (:class:`~eevact.errors.InputError`: one line
-``eevact: error: ...``), 130 on Ctrl-C (SIGINT) and 143 on SIGTERM (128 + the signal
-number, as a shell reports a process killed by it); both interruptions print the one line
-``eevact: interrupted`` and no traceback.
+Exit codes: 0 success, 2 bad input, 130 on Ctrl-C and 143 on SIGTERM (:func:`eevact.command.run`,
+which ``python -m eevact.train`` shares).
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
-import signal
 import sys
-import threading
 
 from eevact import __version__
-from eevact.errors import InputError
+from eevact.command import run
 
 #: Modules whose ``register(subparsers)`` adds commands, in the order ``--help`` lists them.
 COMMAND_MODULES = (
@@ -50,46 +45,6 @@ def build_parser() -> argparse.ArgumentParser:
     for module in COMMAND_MODULES:
         importlib.import_module(module).register(sub)
     return parser
-
-
-#: Exit codes of an interrupted command: 128 + the signal's number.
-EXIT_SIGINT = 128 + signal.SIGINT
-EXIT_SIGTERM = 128 + signal.SIGTERM
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt, so that the same
-    cleanup runs (``finally`` blocks, Lava's shutdown in :mod:`eevact.sim.lava_runner`)."""
-
-
-def _raise_terminated(signum, frame):
-    raise Terminated()
-
-
-@contextlib.contextmanager
-def _sigterm_raises():
-    """While a command runs, SIGTERM raises :class:`Terminated`; the old handler after."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def run(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
-    args = parser.parse_args(argv)
-    try:
-        with _sigterm_raises():
-            return int(args.func(args) or 0)
-    except InputError as exc:
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as exc:
-        print(f"{parser.prog}: interrupted", file=sys.stderr)
-        return EXIT_SIGTERM if isinstance(exc, Terminated) else EXIT_SIGINT
 
 
 def main(argv: list[str] | None = None) -> int:

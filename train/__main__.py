@@ -3,7 +3,7 @@
 :mod:`eevact.train.training`). Exit status 2 for bad input, as the ``eevact`` command."""
 import sys
 
-from eevact.cli import run
+from eevact.command import run
 from eevact.train.cli import build_parser
 
 if __name__ == "__main__":
