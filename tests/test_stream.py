@@ -22,7 +22,7 @@ from eevact.quantize.convert import quantize_checkpoint
 from eevact.trigger.calibrate import apply_trigger
 from eevact.sim.reference import ReferenceStream
 from eevact.trigger.stream import (READOUT_FILE, SUMMARY_FILE, TRIGGERS_FILE, WindowStats,
-                               frame_windows, stream_events, trigger_events)
+                                   frame_windows, stream_events, trigger_events)
 
 sys.path.insert(0, str(Path(__file__).parent))
 # one error line, exit 2, nothing written (every command's check of its input)

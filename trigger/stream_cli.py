@@ -79,8 +79,8 @@ def _register_calibrate(sub) -> None:
 def calibrate_command(args) -> int:
     from eevact.deploy.artifact import read_report, write_artifact
     from eevact.trigger.calibrate import (TriggerRule, apply_trigger, calibrate, collect_readout_input,
-                                      readout_context, rest_floor_from_streams, rest_floor_zero_input,
-                                      write_calibration_plot)
+                                          readout_context, rest_floor_from_streams, rest_floor_zero_input,
+                                          write_calibration_plot)
     from eevact.eventdata.formats import dataset_inputs
     from eevact.eventdata.streams import META_FILE as STREAMS_INDEX
     from eevact.sim.evaluate_cli import open_test_split
@@ -223,7 +223,7 @@ def evaluate_streams_command(args) -> int:
     from eevact.eventdata.streams import META_FILE as STREAMS_INDEX, read_segments, read_streams
     from eevact.trigger.stream import stream_events
     from eevact.trigger.stream_metrics import (match_stream, plot_latency, summarize,
-                                           summary_markdown)
+                                               summary_markdown)
 
     if args.grace_s < 0:
         raise InputError(f"--grace-s must be non-negative, got {args.grace_s}")
