@@ -55,7 +55,7 @@ def inputs(tmp_path_factory):
     from eevact.eventdata.streams import generate_streams
     from eevact.eventdata.synth import generate
     from eevact.quantize.convert import quantize_checkpoint
-    from eevact.sim.calibrate import apply_trigger
+    from eevact.trigger.calibrate import apply_trigger
 
     root = tmp_path_factory.mktemp("interrupts")
     data = generate(root / "data", seed=3, n_subjects=2, test_subjects=1, repeats=1,
@@ -286,7 +286,7 @@ def check_report_folder(out: Path) -> None:
 @pytest.mark.parametrize("jobs", [1, 2], ids=["one process", "two processes"])
 def test_interrupted_report_keeps_its_finished_points_only(inputs, tmp_path, signum, jobs):
     """In one process, or over ``--jobs 2`` (a spawn ProcessPoolExecutor). Before
-    sim/report.py's workers ignored SIGINT and SIGTERM and its main process cancelled the
+    analysis/report.py's workers ignored SIGINT and SIGTERM and its main process cancelled the
     points not started and killed them on any exception, SIGTERM killed the workers first
     and multiprocessing's resource tracker printed a "leaked semaphore objects" warning
     after "eevact: interrupted" (the two-process case failed), and on Ctrl-C the workers
