@@ -18,29 +18,15 @@ DESCRIPTION = (
 
 def register(subparsers) -> None:
     from eevact.deploy.cli import add_width_arguments
-    from eevact.eventdata.cli import FORMAT_HELP
+    from eevact.train.cli import add_run_arguments
 
     p = subparsers.add_parser("finetune", help="quantization-aware fine-tuning of a model.pt",
                               description=DESCRIPTION)
     p.add_argument("model", metavar="MODEL", help="trained float checkpoint (model.pt)")
-    p.add_argument("--data", required=True, metavar="DIR", help="dataset folder (its train split)")
-    p.add_argument("--out", required=True, metavar="RUN",
-                   help="output folder for model.pt, train_log.json, train_state.pt")
-    p.add_argument("--format", default="folder", metavar="F", help=FORMAT_HELP)
+    add_run_arguments(p, {"--epochs": (None, "4"), "--batch-size": (None, "the model's training preset"),
+                          "--lr": (None, "1e-3"), "--crop-ms": (None, "the model's training preset"),
+                          "--loss": ("cem", "cem"), "--workers": (0, "0")})
     add_width_arguments(p)
-    p.add_argument("--epochs", type=int, default=None, help="epochs (default 4)")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
-    p.add_argument("--batch-size", type=int, default=None,
-                   help="batch size per process (default: the model's training preset)")
-    p.add_argument("--crop-ms", type=float, default=None,
-                   help="training crop length in ms (default: the model's training preset)")
-    p.add_argument("--loss", default="cem", metavar="{cem,tet,comb}", help="loss (default cem)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
-    p.add_argument("--threads", type=int, default=2, help="CPU threads per process (default 2)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue from RUN/train_state.pt after its last finished epoch")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or messages")
     p.set_defaults(func=run_finetune)
 
 

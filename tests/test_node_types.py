@@ -127,13 +127,13 @@ def float_missing(unit) -> list[str]:
     """What a float unit (:class:`eevact.train.units.FloatUnit`) lacks of the stages' tables."""
     from eevact.deploy.nir_export import NIR_UNITS
     from eevact.quantize.convert import NEURON_QUANTIZERS
-    from eevact.sim.fakequant import FAKE_QUANT_UNITS
+    from eevact.analysis.fakequant import FAKE_QUANT_UNITS
 
     out = []
     if unit.module not in NEURON_QUANTIZERS:
         out.append("a quantizer (quantize/convert.py quantizes)")
     if unit.module not in FAKE_QUANT_UNITS:
-        out.append("a fake-quant forward (sim/fakequant.py fake_quantizes)")
+        out.append("a fake-quant forward (analysis/fakequant.py fake_quantizes)")
     if unit.module not in NIR_UNITS:
         out.append("a NIR mapping or refusal (deploy/nir_export.py maps_to_nir)")
     return out
@@ -158,7 +158,7 @@ def test_a_float_unit_declared_twice_or_without_its_stages_is_named():
 
     bare = FloatUnit(name="bare", module=Bare, step=None, build=None, decay=None)
     assert float_missing(bare) == ["a quantizer (quantize/convert.py quantizes)",
-                                   "a fake-quant forward (sim/fakequant.py fake_quantizes)",
+                                   "a fake-quant forward (analysis/fakequant.py fake_quantizes)",
                                    "a NIR mapping or refusal (deploy/nir_export.py maps_to_nir)"]
     with pytest.raises(ValueError, match="declared twice"):
         register_unit(FloatUnit(name="plif2", module=PLIF, step=None, build=None, decay=None))

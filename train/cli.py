@@ -16,37 +16,55 @@ DESCRIPTION = ("Train a float two-stream SNN with the CEM, TET or Comb loss on a
                "its share of the data with DistributedDataParallel.")
 
 
+#: The flags of a training run, which ``train`` and ``finetune`` share (one run loop,
+#: :func:`eevact.train.training.train_model`): ``(flag, argparse keywords, help)``, with
+#: ``{}`` in a help where each command says its own default (:func:`add_run_arguments`).
+RUN_FLAGS = (
+    ("--data", dict(required=True, metavar="DIR"), "dataset folder (its train split)"),
+    ("--out", dict(required=True, metavar="RUN"),
+     "output folder for model.pt, train_log.json, train_state.pt"),
+    ("--seed", dict(type=int, default=0), "random seed (default 0)"),
+    ("--epochs", dict(type=int), "number of epochs (default: {})"),
+    ("--batch-size", dict(type=int), "batch size per process (default: {}); global = this x processes"),
+    ("--lr", dict(type=float), "Adam learning rate (default: {})"),
+    ("--crop-ms", dict(type=float), "training crop length in ms (default: {})"),
+    ("--loss", dict(metavar="{cem,tet,comb}"),
+     "cem: CE of the mean membrane; tet: mean CE of every n-th step; comb: their sum (default: {})"),
+    ("--workers", dict(type=int), "DataLoader worker processes (default: {}; results do not depend on it)"),
+    ("--threads", dict(type=int, default=2), "CPU threads for torch per process (default 2)"),
+    ("--resume", dict(action="store_true"),
+     "continue from RUN/train_state.pt after its last finished epoch"),
+    ("--quiet", dict(action="store_true"), "no progress bar or messages"),
+)
+
+
+def add_run_arguments(p: argparse.ArgumentParser, defaults: dict[str, tuple]) -> None:
+    """:data:`RUN_FLAGS` and ``--format``, added to ``p``; ``defaults`` maps each flag whose
+    help has a ``{}`` to ``(value, what --help says of it)``."""
+    from eevact.eventdata.cli import add_format_argument
+
+    for flag, keywords, text in RUN_FLAGS:
+        if "{}" in text:
+            value, said = defaults[flag]
+            keywords, text = {**keywords, "default": value}, text.format(said)
+        p.add_argument(flag, **keywords, help=text)
+        if flag == "--out":
+            add_format_argument(p)
+
+
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """The flags of ``eevact train``, added to ``p`` with ``func=run_train``."""
-    p.add_argument("--data", required=True, metavar="DIR", help="dataset folder")
-    p.add_argument("--format", default="folder",
-                   help="how DIR is laid out: folder (index.csv, dataset.json; the default), "
-                        "thu-eact-50 or thu-eact-50-chl (docs/data-formats.md)")
-    p.add_argument("--out", required=True, metavar="RUN",
-                   help="output folder for model.pt, train_log.json, train_state.pt")
+    add_run_arguments(p, {"--epochs": (None, "from preset"), "--batch-size": (None, "from preset"),
+                          "--lr": (None, "from preset"), "--crop-ms": (None, "1000"),
+                          "--loss": (None, "cem"), "--workers": (None, "0")})
     p.add_argument("--preset", default=None, help="network and training preset: tiny or paper (default: tiny)")
     p.add_argument("--config", default=None, metavar="TOML",
                    help="TOML file with name, preset, [network], [train], [eval], [encoding]")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--epochs", type=int, default=None, help="number of epochs (default: from preset)")
-    p.add_argument("--batch-size", type=int, default=None,
-                   help="batch size per process (default: from preset); global = this x processes")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: from preset)")
-    p.add_argument("--crop-ms", type=float, default=None, help="training crop length in ms (default 1000)")
-    p.add_argument("--loss", default=None, metavar="{cem,tet,comb}",
-                   help="cem: CE of the mean membrane; tet: mean CE of every n-th step; comb: their sum "
-                        "(default cem)")
     p.add_argument("--tet-every", type=int, default=None, metavar="N",
                    help="TET samples steps N-1, 2N-1, ... (default 10 = 20 ms at 2 ms bins)")
     p.add_argument("--bin-ms", type=float, default=None,
                    help="time bin in ms (overrides the dataset's encoding bin_us)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="DataLoader worker processes (default 0; results do not depend on it)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue from RUN/train_state.pt after its last finished epoch")
     p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda or cuda:N")
-    p.add_argument("--threads", type=int, default=2, help="CPU threads for torch per process (default 2)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or messages")
     p.set_defaults(func=run_train)
 
 

@@ -17,7 +17,7 @@ instead of testing the unit's name:
 The stages above ``train`` declare their part of a unit against ``module``, each in a table
 of its own, the way Lava's ProcessModels implement a Process per backend: the quantizer to IR
 nodes (:func:`eevact.quantize.convert.quantizes`), the fake-quant forward
-(:func:`eevact.sim.fakequant.fake_quantizes`) and the NIR mapping or refusal
+(:func:`eevact.analysis.fakequant.fake_quantizes`) and the NIR mapping or refusal
 (:func:`eevact.deploy.nir_export.maps_to_nir`). docs/design.md, "Adding a unit", lists
 them all.
 """

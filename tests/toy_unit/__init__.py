@@ -19,7 +19,7 @@ from eevact.deploy.processes import OWN_PROCESSES
 from eevact.quantize.convert import NEURON_QUANTIZERS, quantizes
 from eevact.quantize.ir import NODE_TYPES, register_node_type
 from eevact.quantize.startup import NO_START_UP
-from eevact.sim.fakequant import FAKE_QUANT_UNITS, fake_quantizes
+from eevact.analysis.fakequant import FAKE_QUANT_UNITS, fake_quantizes
 from eevact.sim.reference import NEURON_RULES, register_rule
 from eevact.train.units import FLOAT_UNITS, FloatUnit, register_unit
 

@@ -3,7 +3,7 @@ import numpy as np
 import torch
 
 from eevact.quantize.convert import _plif_params, quantize_plif_layer
-from eevact.sim.fakequant import snap
+from eevact.analysis.fakequant import snap
 
 from toy_unit import node
 from toy_unit.float_unit import sublif_step
