@@ -15,7 +15,7 @@ from pathlib import Path
 from eevact import width_flags as WF
 from eevact.errors import InputError
 from eevact.paths import check_output_dir
-from eevact.sim.evaluate_cli import READOUT_CHOICES, add_device_argument
+from eevact.sim.evaluate_cli import READOUT_CHOICES, READOUT_HELP, add_device_argument
 from eevact.eventdata.cli import FORMAT_CHOICES, FORMAT_HELP
 
 #: The grid ``eevact report`` sweeps when no flag says otherwise.
@@ -122,8 +122,7 @@ def register(subparsers) -> None:
                         "drawn (per row, seed and layer: docs in eevact/analysis/noise_floor.py); "
                         "the same seed gives the same report")
     p.add_argument("--readout", default="mean", metavar="{" + ",".join(READOUT_CHOICES) + "}",
-                   help="mean: the running mean of the readout membrane (default); last: its "
-                        "value at each step")
+                   help=READOUT_HELP)
     p.add_argument("--batch-size", type=int, default=16, metavar="N",
                    help="recordings evaluated together (default 16); does not change any number")
     p.set_defaults(func=report)

@@ -46,14 +46,17 @@ def register(subparsers) -> None:
     p.add_argument("--float-model", type=Path, metavar="MODEL_PT",
                    help="--backend fixed with an .h5: the float model.pt it came from, to report "
                         "the agreement of their predictions (with a model.pt it is that model)")
-    p.add_argument("--readout", choices=READOUT_CHOICES, default="mean",
-                   help="mean: the running mean of the readout membrane (the paper's Avg. Mem., "
-                        "default); last: its value at each step (Last Mem.)")
+    p.add_argument("--readout", choices=READOUT_CHOICES, default="mean", help=READOUT_HELP)
     p.add_argument("--input-bias", action="store_true",
                    help="--backend fixed: " + INPUT_BIAS_HELP)
     add_device_argument(p)
     add_format_argument(p)
     p.set_defaults(func=evaluate)
+
+
+#: ``--readout`` as every command that scores a network says it.
+READOUT_HELP = ("mean: the running mean of the readout membrane (the paper's Avg. Mem., "
+                "default); last: its value at each step (Last Mem.)")
 
 
 def add_device_argument(p) -> None:
