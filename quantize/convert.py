@@ -524,7 +524,9 @@ def _neuron_child(block: nn.Module) -> str:
     return name if name in quantizable_neurons() else "plif"
 
 
-def _plif_params(plif: PLIF, name: str) -> tuple[float, float]:
+def plif_params(plif: PLIF, name: str) -> tuple[float, float]:
+    """``(α, θ)`` of a one-decay unit (PLIF, or a unit built like it), float64; InputError for
+    a per-neuron decay or threshold, which Lava's stock LIF cannot hold."""
     alpha, theta = plif.alpha.detach().double(), plif.theta.detach().double()
     if alpha.numel() != 1 or theta.numel() != 1:
         raise InputError(f"layer {name}: per-neuron decay or threshold has no stock-LIF mapping "
@@ -535,7 +537,7 @@ def _plif_params(plif: PLIF, name: str) -> tuple[float, float]:
 @quantizes(PLIF, suffix="lif")
 def _plif_layer(unit: PLIF, layer: str, weight, bias, *, state_limit: int, **common) -> _Quantized:
     """A PLIF layer on Lava's stock LIF (``state_limit`` is Lava's own 24 bits there)."""
-    alpha, theta = _plif_params(unit, f"{layer}.plif")
+    alpha, theta = plif_params(unit, f"{layer}.plif")
     return quantize_plif_layer(weight, bias, alpha, theta, neuron=f"{layer}.lif", **common)
 
 

@@ -2,7 +2,7 @@
 import numpy as np
 import torch
 
-from eevact.quantize.convert import _plif_params, quantize_plif_layer
+from eevact.quantize.convert import plif_params, quantize_plif_layer
 from eevact.analysis.fakequant import snap
 
 from toy_unit import node
@@ -11,7 +11,7 @@ from toy_unit.float_unit import sublif_step
 
 def quantize_layer(unit, layer, weight, bias, *, state_limit, **common):
     """PLIF's scales and decay (the same ``v̂``), into a SubLIF node with a 24-bit bias."""
-    alpha, theta = _plif_params(unit, f"{layer}.sublif")
+    alpha, theta = plif_params(unit, f"{layer}.sublif")
     q = quantize_plif_layer(weight, bias, alpha, theta, neuron=f"{layer}.sublif", **common)
     lif = q.lif
     b = np.asarray(lif.bias_mant, dtype=np.int64) << int(lif.bias_exp)
