@@ -53,5 +53,15 @@ def run(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
+        _close_progress_bars()
         print(f"{parser.prog}: interrupted", file=sys.stderr)
         return EXIT_SIGTERM if isinstance(exc, Terminated) else EXIT_SIGINT
+
+
+def _close_progress_bars() -> None:
+    """Closes the tqdm bars an interrupt left open (one raised before a bar's ``with`` block
+    took it over): each ends its line, so ``interrupted`` gets a line of its own."""
+    tqdm = sys.modules.get("tqdm")
+    if tqdm is not None:
+        for bar in list(getattr(tqdm.tqdm, "_instances", ())):
+            bar.close()

@@ -333,3 +333,24 @@ def test_interrupted_evaluate_streams_leaves_whole_stream_outputs_and_no_summary
         assert len(npz["t_us"]) == len(npz["v"]) == -(-long["steps"] // 10)  # every 10th step
 
 
+
+
+def test_an_interrupt_before_a_bar_is_closed_still_gets_its_own_line(capsys):
+    """The race the finetune test above met once in a full run: the signal arrived after a
+    tqdm bar was drawn but before its ``with`` block could close it, so ``eevact:
+    interrupted`` was written after the bar on the same line. The open bar is closed first."""
+    import argparse
+
+    from tqdm import tqdm
+
+    from eevact.command import run
+
+    def interrupted_while_a_bar_is_open(args):
+        bar = tqdm(total=3, desc="epoch 2/9")  # drawn; the traceback keeps it (and it open)
+        raise KeyboardInterrupt(bar)
+
+    parser = argparse.ArgumentParser(prog="eevact")
+    parser.set_defaults(func=interrupted_while_a_bar_is_open)
+    assert run(parser, []) == 130
+    err = capsys.readouterr().err
+    assert "epoch 2/9" in err and err.endswith("\neevact: interrupted\n"), repr(err)
