@@ -245,7 +245,9 @@ def _env_int(name: str, default: int) -> int:
         raise InputError(f"environment variable {name}={value!r} is not an integer") from None
 
 
-def _launch() -> _Dist:
+def torchrun_launch() -> _Dist:
+    """This process's rank, world size and local rank, from torchrun's environment
+    (``WORLD_SIZE``, ``RANK``, ``LOCAL_RANK``); rank 0 of 1 outside a torchrun job."""
     world = _env_int("WORLD_SIZE", 1)
     if world <= 1:
         return _Dist()
@@ -268,7 +270,7 @@ def _device(name: str, launch: _Dist) -> torch.device:
 
 
 @contextlib.contextmanager
-def _torch_settings(threads: int, device: torch.device):
+def torch_settings(threads: int, device: torch.device):
     """Deterministic ``threads``-thread torch with a private copy of the RNG (CPU, and the
     CUDA device in use) inside; the caller's threads, determinism flag and RNG state after."""
     old_threads = torch.get_num_threads()
@@ -416,7 +418,7 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
     loss_fn = make_loss(loss, tet_every)
     tet_every = None if loss == "cem" else (DEFAULT_TET_EVERY if tet_every is None else
                                             positive_int("tet_every", tet_every))
-    launch = _launch()
+    launch = torchrun_launch()
     dev = _device(device, launch)
     say = (log or (lambda msg: None)) if launch.main else (lambda msg: None)
 
@@ -469,7 +471,7 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
         # cuBLAS is deterministic only with a fixed workspace (must precede its first use).
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
 
-    with _torch_settings(threads, dev), _process_group(launch, dev):
+    with torch_settings(threads, dev), _process_group(launch, dev):
         torch.manual_seed(seed)
         net = (TwoStreamNet(config) if start_net is None else start_net).to(dev)
         dataset = EventDataset(source, "train", enc, crop_us=int(round(crop_ms * 1000)),
