@@ -19,15 +19,24 @@ unfinished training resumes (``train_model(resume=True)``), and a changed row ge
 key, so only changed rows are redone. After every run the study writes ``OUT/study.json``
 (state), ``OUT/table.md``, ``OUT/table.json`` and the figures ``OUT/fig-*.png``, all
 atomically, so an interrupted study leaves complete files for its finished rows.
+
+Who executes the runs is the caller's choice (:func:`run_study`'s ``execute``): this
+process, one after another (:func:`in_process`), or torchrun jobs, several at once
+(:mod:`eevact.train.study_jobs`), each job being ``eevact study --row KEY``, which is
+:func:`execute_run` of one run (:func:`select_run`) under torchrun. A job array's tasks do
+one run each the same way, and ``run_study(max_runs=0)`` collects their table. Whichever
+it is, this module's process alone writes the study-level files, so they do not depend on
+how the runs were executed.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 from eevact.atomic import write_text
 from eevact.paths import recorded_path
@@ -322,14 +331,31 @@ def run_finished(run_dir: Path, readouts) -> bool:
     return (run_dir / MODEL_FILE).is_file() and all((run_dir / eval_file(r)).is_file() for r in readouts)
 
 
+def finished_reports(run_dir: Path, readouts) -> dict[str, dict]:
+    """The ``{readout: report}`` of a finished run, read from its ``eval-<readout>.json``."""
+    return {r: _load_json(run_dir / eval_file(r)) for r in readouts}
+
+
 def execute_run(run: Run, run_dir: Path, data_dir: Path, data_format: str, *, device: str = "cpu",
                 threads: int = 2, eval_batch_size: int = 8, progress: bool = True,
-                log: Callable[[str], None] | None = None) -> dict[str, dict]:
-    """Trains (or resumes) one run and evaluates its missing readouts; ``{readout: report}``."""
-    from eevact.train.float_eval import evaluate_checkpoint
-    from eevact.train.training import MODEL_FILE, train_model
+                log: Callable[[str], None] | None = None) -> dict[str, dict] | None:
+    """Trains (or resumes) one run and evaluates its missing readouts; ``{readout: report}``.
 
-    write_text(run_dir / SPEC_FILE, json.dumps(run.spec, indent=2, sort_keys=True) + "\n")
+    The same call serves a run trained in this process and one trained over the processes
+    of a torchrun job (:mod:`eevact.train.study_jobs`): every rank trains
+    (:func:`~eevact.train.training.train_model` is the DistributedDataParallel loop under
+    torchrun), rank 0 alone writes ``spec.json`` and evaluates, the other ranks return None.
+    The evaluation runs with ``threads`` torch threads, as the training does, so that its
+    floats do not depend on the thread count of whatever process runs it.
+    """
+    import torch
+
+    from eevact.train.float_eval import evaluate_checkpoint
+    from eevact.train.training import MODEL_FILE, torch_settings, torchrun_launch, train_model
+
+    main = torchrun_launch().main
+    if main:
+        write_text(run_dir / SPEC_FILE, json.dumps(run.spec, indent=2, sort_keys=True) + "\n")
     model = run_dir / MODEL_FILE
     if not model.is_file():
         spec = run.spec
@@ -339,13 +365,39 @@ def execute_run(run: Run, run_dir: Path, data_dir: Path, data_format: str, *, de
                     network={k: v for k, v in row.network.items() if k not in DIM_KEYS},
                     encoding=dict(row.encoding) or None, data_format=data_format, device=device,
                     threads=threads, resume=True, log=log, progress=progress, **train)
+    if not main:
+        return None
     missing = [r for r in run.readouts if not (run_dir / eval_file(r)).is_file()]
     if missing:
-        reports = evaluate_checkpoint(model, data_dir, readouts=missing, batch_size=eval_batch_size,
-                                      progress=progress, data_format=data_format, device=device)
+        # the CPU's thread count; evaluation draws no random numbers, so no CUDA RNG to fork
+        with torch_settings(threads, torch.device("cpu")):
+            reports = evaluate_checkpoint(model, data_dir, readouts=missing, batch_size=eval_batch_size,
+                                          progress=progress, data_format=data_format, device=device)
         for readout, report in reports.items():
             write_text(run_dir / eval_file(readout), json.dumps(report, indent=2) + "\n")
-    return {r: _load_json(run_dir / eval_file(r)) for r in run.readouts}
+    return finished_reports(run_dir, run.readouts)
+
+
+def study_runs(study: Study, data_dir: str | Path, data_format: str = "folder") -> list[Run]:
+    """:func:`plan_runs` on the dataset at ``data_dir``: the study's runs, in the order
+    ``eevact study --list`` prints them (a job array's task ``i`` is run ``i``)."""
+    from eevact.eventdata.formats import open_dataset
+    return plan_runs(study, open_dataset(data_dir, data_format), data_format)
+
+
+def select_run(runs: list[Run], *, row: str | None = None, index: int | None = None) -> Run:
+    """The run one call of a job array does: the run of the row named ``row`` (a row's
+    name or a run key), or run number ``index`` (0-based, in :func:`study_runs` order)."""
+    if index is not None:
+        if not 0 <= index < len(runs):
+            raise InputError(f"run index {index} is out of range: the study has {len(runs)} run(s), "
+                             f"numbered 0 to {len(runs) - 1} (eevact study --list shows them)")
+        return runs[index]
+    for run in runs:
+        if row == run.key or any(r.name == row for r in run.rows):
+            return run
+    names = "; ".join(r.name for run in runs for r in run.rows)
+    raise InputError(f"no row or run key {row!r} in the study (rows: {names})")
 
 
 def format_number(value, decimals: int) -> str:
@@ -431,57 +483,81 @@ def write_outputs(study: Study, out: Path, runs: list[Run], reports: dict[str, d
     return written
 
 
+#: One run's outcome as an executor reports it: its ``{readout: report}``, or the one-line
+#: message of its failure.
+Outcome = dict[str, dict] | str
+
+
+def in_process(data_dir: Path, out: Path, data_format: str, *, device: str = "cpu", threads: int = 2,
+               eval_batch_size: int = 8, progress: bool = True,
+               log: Callable[[str], None] | None = None) -> Callable[[list[Run]], Iterator[tuple[Run, Outcome]]]:
+    """The executor of a study in one process: the runs one after another, here; a run that
+    raises :class:`InputError` is reported failed with its message."""
+    say = log or (lambda msg: None)
+
+    def execute(todo: list[Run]) -> Iterator[tuple[Run, Outcome]]:
+        for run in todo:
+            say(f"run {run.key}: {'; '.join(r.name for r in run.rows)}")
+            try:
+                yield run, execute_run(run, out / RUNS_DIR / run.key, data_dir, data_format, device=device,
+                                       threads=threads, eval_batch_size=eval_batch_size, progress=progress,
+                                       log=log)
+            except InputError as exc:
+                yield run, str(exc)
+    return execute
+
+
 def run_study(study: Study, data_dir: str | Path, out_dir: str | Path, *, data_format: str = "folder",
               device: str = "cpu", threads: int = 2, eval_batch_size: int = 8, max_runs: int | None = None,
-              progress: bool = True, log: Callable[[str], None] | None = None) -> dict:
+              progress: bool = True, log: Callable[[str], None] | None = None,
+              execute: Callable[[list[Run]], Iterator[tuple[Run, Outcome]]] | None = None) -> dict:
     """Runs every unfinished run of the study (at most ``max_runs`` this call), then writes
     the table and figures. Returns the state written to ``OUT/study.json``.
 
-    A run whose training or evaluation raises :class:`InputError` is recorded as failed
-    (its one-line message in the state) and the study goes on with the next run.
+    ``execute`` does the runs: given the unfinished ones, it yields ``(run, outcome)`` as
+    each ends, in any order (:data:`Outcome`); by default :func:`in_process`, one after
+    another; :func:`eevact.train.study_jobs.job_executor` runs them as torchrun jobs, several
+    at once. Whatever the order, this process alone writes ``study.json``, the table and the
+    figures (after every run, atomically), and the state lists the runs in the study's
+    order, so that the files of a study do not depend on how its runs were executed. A
+    failed run (an :class:`InputError`, a job's exit code) is recorded with its one-line
+    message and the study goes on. ``max_runs=0`` trains nothing: it collects the table
+    from the finished runs (a job array's last step).
     """
     from tqdm import tqdm
 
-    from eevact.eventdata.formats import open_dataset
-
     say = log or (lambda msg: None)
     data_dir, out = Path(data_dir), Path(out_dir)
-    source = open_dataset(data_dir, data_format)
-    runs = plan_runs(study, source, data_format)
+    runs = study_runs(study, data_dir, data_format)
     reports: dict[str, dict[str, dict]] = {}
     state = {"study": study.name, "config": recorded_path(study.path), "data": recorded_path(data_dir), "format": data_format,
-             "runs": {}}
+             "runs": {run.key: {"rows": [r.name for r in run.rows], "readouts": list(run.readouts),
+                                "status": "pending", "error": ""} for run in runs}}
 
     def save(run: Run, status: str, error: str = "") -> None:
-        state["runs"][run.key] = {"rows": [r.name for r in run.rows], "readouts": list(run.readouts),
-                                  "status": status, "error": error}
-        write_text(out / STATE_FILE, json.dumps(state, indent=2) + "\n")
+        state["runs"][run.key].update(status=status, error=error)
 
-    started = 0
-    bar = tqdm(runs, desc="study", unit="run", disable=not progress)
-    for run in bar:
-        run_dir = out / RUNS_DIR / run.key
-        names = "; ".join(r.name for r in run.rows)
-        bar.set_postfix_str(names[:60])
-        if run_finished(run_dir, run.readouts):
-            reports[run.key] = {r: _load_json(run_dir / eval_file(r)) for r in run.readouts}
+    todo = []
+    for run in runs:
+        if run_finished(out / RUNS_DIR / run.key, run.readouts):
+            reports[run.key] = finished_reports(out / RUNS_DIR / run.key, run.readouts)
             save(run, "done")
-            continue
-        if max_runs is not None and started >= max_runs:
-            save(run, "pending")
-            continue
-        started += 1
-        say(f"run {run.key}: {names}")
-        try:
-            reports[run.key] = execute_run(run, run_dir, data_dir, data_format, device=device, threads=threads,
-                                           eval_batch_size=eval_batch_size, progress=progress, log=log)
-        except InputError as exc:
-            say(f"run {run.key} ({names}) failed: {exc}")
-            save(run, "failed", str(exc))
-            continue
-        save(run, "done")
-        write_outputs(study, out, runs, reports)
+        elif max_runs is None or len(todo) < max_runs:
+            todo.append(run)
+    write_text(out / STATE_FILE, json.dumps(state, indent=2) + "\n")
+    execute = execute or in_process(data_dir, out, data_format, device=device, threads=threads,
+                                    eval_batch_size=eval_batch_size, progress=progress, log=log)
+    with contextlib.closing(execute(todo)) as outcomes:
+        for run, outcome in tqdm(outcomes, desc="study", unit="run", total=len(todo), disable=not progress):
+            names = "; ".join(r.name for r in run.rows)
+            if isinstance(outcome, str):
+                say(f"run {run.key} ({names}) failed: {outcome}")
+                save(run, "failed", outcome)
+            else:
+                say(f"run {run.key} ({names}) done")
+                reports[run.key] = outcome
+                save(run, "done")
+            write_text(out / STATE_FILE, json.dumps(state, indent=2) + "\n")
+            write_outputs(study, out, runs, reports)
     write_outputs(study, out, runs, reports)
-    if not runs:
-        write_text(out / STATE_FILE, json.dumps(state, indent=2) + "\n")
     return state
