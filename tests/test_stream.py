@@ -166,6 +166,66 @@ def test_stream_command_and_its_bad_input(trigger_net, tmp_path, capsys):
     assert "not a trigger" in capsys.readouterr().err
 
 
+def _naive_ap(scores, positive) -> float:
+    """All-point interpolated AP the slow way, for a check: at each distinct score ``τ``
+    (highest first) the precision and recall of ``score ≥ τ``, each precision replaced by the
+    highest at that recall or above, summed over the recall steps."""
+    points = []
+    for tau in sorted(set(scores.tolist()), reverse=True):
+        kept = scores >= tau
+        points.append((positive[kept].sum() / positive.sum(), positive[kept].sum() / kept.sum()))
+    ap, last = 0.0, 0.0
+    for i, (r, _) in enumerate(points):
+        ap += (r - last) * max(p for _, p in points[i:])
+        last = r
+    return ap
+
+
+def test_evaluate_streams_online_metrics_on_the_tiny_network(trigger_net, tmp_path):
+    """``evaluate-streams`` on the tiny network's stream: the per-step mAP is that of every
+    step's membranes (``stream --trace-every 1``'s readout) against the segments, by a slow
+    AP of its own; the p-mAPs count every trigger and do not fall as the offset grows."""
+    from eevact.eventdata.streams import FORMAT
+
+    net, tmp, segments, _ = trigger_net
+    root = tmp_path / "streams"
+    (root / "streams").mkdir(parents=True)
+    np.save(root / "streams" / "s.npy", np.load(tmp / "s.npy"))
+    write_segments(root / "streams" / "s.segments.csv", segments)
+    (root / "streams.json").write_text(json.dumps(
+        {"format": FORMAT, "class_names": list(net.class_names),
+         "streams": [{"path": "streams/s.npy", "segments": "streams/s.segments.csv", "split": "test"}]}))
+    offsets = ["0.02", "0.05", "0.1", "0.2", "0.5", "1", "3"]
+    assert main(["evaluate-streams", str(tmp / "trig.h5"), "--streams", str(root),
+                 "--out", str(tmp_path / "out"), "--offsets-s", *offsets]) == 0
+    s = json.loads((tmp_path / "out" / "streams.json").read_text())
+    events = [json.loads(x) for x in (tmp_path / "out" / "s" / TRIGGERS_FILE).read_text().splitlines()]
+    pm = s["action_start_pmap"]
+    assert pm["offsets_s"] == [float(o) for o in offsets]
+    assert pm["starts"] == sum(seg.kind == "action" for seg in segments) >= 3
+    for key, kind in (("final", "final"), ("early_top1", "early")):
+        assert pm[key]["predictions"] == sum(e["kind"] == kind for e in events) > 0
+        assert all(b >= a for a, b in zip(pm[key]["map"], pm[key]["map"][1:])), pm[key]["map"]
+        assert pm[key]["map"][-1] > 0   # 3 s: some trigger is near a start of its class
+    # every step's membranes, recorded by stream itself
+    result = stream_events(net, open_event_file(tmp / "s.npy"), tmp_path / "every", trace_every=1)
+    v = np.load(tmp_path / "every" / READOUT_FILE)["v"]
+    step = s["per_step_map"]
+    assert step["steps"] == result.steps == v.shape[0] == 1600
+    begin = result.t0_us + 2000 * np.arange(v.shape[0])   # each step's bin start
+    aps = {}
+    for c, name in enumerate(net.class_names):
+        positive = np.zeros(v.shape[0], dtype=bool)
+        for seg in segments:
+            if seg.kind == "action" and seg.label == c:
+                positive |= (begin >= seg.start_us) & (begin < seg.end_us)
+        if positive.any():
+            aps[name] = round(_naive_ap(v[:, c], positive), 4)
+    assert step["ap"] == aps and len(aps) >= 3
+    assert step["map"] == pytest.approx(np.mean(list(aps.values())), abs=1e-4)
+    assert 0 < step["map"] < 1
+
+
 @pytest.mark.parametrize("key", ["c36712fc", "ee77e351"])  # adLIF + EGRU, adLIF + EGU
 def test_a_stream_fed_in_pieces_is_the_whole_run(key):
     """Every state carries across feeds: gated units, adaptation, recurrence, the readout."""

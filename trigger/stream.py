@@ -164,6 +164,7 @@ class StreamResult:
     triggers: list[dict] = field(default_factory=list)
     finished: bool = False
     stats: WindowStats = field(default_factory=WindowStats)
+    t0_us: int | None = None   #: where step 0's bin starts, in the file's clock
 
     @property
     def steps_per_s(self) -> float:
@@ -200,15 +201,17 @@ class _TraceWriter:
 def stream_events(net, event_file, out: Path, *, backend: str = "reference",
                   window_steps: int = WINDOW_STEPS, top_k: int | None = None,
                   segments=None, trace_every: int = 10, progress: bool = False,
-                  on_event=None, device: str = "cpu") -> StreamResult:
+                  on_event=None, on_readout=None, device: str = "cpu") -> StreamResult:
     """Runs ``net`` (an :class:`~eevact.quantize.ir.IntNetwork` whose readout is a trigger)
     over the events of ``event_file`` (an :class:`~eevact.eventdata.camera.EventFile`) and
     writes ``out/`` (module docstring). ``segments``: the stream's
     :class:`~eevact.eventdata.streams.Segment` list, for the plot. ``device``: where the
     reference computes (``backend="reference"``). ``on_event(event)``: called
-    for every trigger event as it is written. Ctrl-C stops the run cleanly: what was written
-    stays, the plot and ``stream.json`` (``"finished": false``) are written, and the
-    KeyboardInterrupt goes on to the caller."""
+    for every trigger event as it is written; ``on_readout(v, step0)``: for every window's
+    readout membranes (int64 ``(n, classes)``, every step; ``step0`` its first step), a view
+    valid only during the call (``evaluate-streams`` keeps copies for its per-step mAP).
+    Ctrl-C stops the run cleanly: what was written stays, the plot and ``stream.json``
+    (``"finished": false``) are written, and the KeyboardInterrupt goes on to the caller."""
     from tqdm import tqdm
 
     from eevact.quantize.ir import LIReadout, VTH_SHIFT
@@ -252,7 +255,11 @@ def stream_events(net, event_file, out: Path, *, backend: str = "reference",
     with open(out / TRIGGERS_FILE, "w", encoding="utf-8") as log:
         def consume(readout: dict) -> None:
             n, step0, t0 = readout["v"].shape[0], result.steps, t0_holder[0]
-            trace.add(readout["v"][:, 0].numpy(), step0, t0, bin_us)
+            result.t0_us = t0
+            v = readout["v"][:, 0].numpy()
+            trace.add(v, step0, t0, bin_us)
+            if on_readout is not None:
+                on_readout(v, step0)
             result.steps += n
             bar.update(n)
             for e in trigger_events(readout, step0, t0, bin_us, net.class_names, top_k, level):

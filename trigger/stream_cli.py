@@ -12,6 +12,8 @@ from eevact.paths import check_output_dir, check_output_file, recorded_path
 from eevact.sim.evaluate_cli import add_device_argument
 
 CAMERA_FORMAT_CHOICES = ("npy", "aedat4", "evt2", "evt3", "dat", "csv")  # eventdata.camera's
+#: stream_metrics.START_OFFSETS_S (tested equal; named here so that ``--help`` imports no numpy)
+START_OFFSETS_S = (0.1, 0.2, 0.5, 1.0)
 STREAMS_JSON, STREAMS_MD, LATENCY_PNG = "streams.json", "streams.md", "latency.png"
 #: what calibrate-trigger writes beside its --out artifact (``--out`` with this suffix)
 CALIBRATION_PNG = ".calibration.png"
@@ -201,8 +203,15 @@ def _register_evaluate(sub) -> None:
                     "through the calibrated network and scores the triggers against the "
                     "segment lists: detection rate, latency from action onset to the first early "
                     "and final trigger (distribution), false triggers per minute in idle and "
-                    "background stretches, wrong-class triggers. Writes OUT/streams.json, "
-                    "OUT/streams.md, OUT/latency.png and each stream's own output in OUT/<stream>/.")
+                    "background stretches, wrong-class triggers; and as online action "
+                    "detection is measured: the point-level AP of action starts (Shou et al. "
+                    "2018: final triggers, and early triggers' top-1 class, as predicted starts "
+                    "scored by the class's membrane, right within --offsets-s of a start of "
+                    "their class, p-mAP over the classes) and the per-step mAP (TVSeries / "
+                    "THUMOS'14 per-frame protocol: every step ranked by each class's readout "
+                    "membrane), both with the all-point interpolated AP. Writes "
+                    "OUT/streams.json, OUT/streams.md, OUT/latency.png and each stream's own "
+                    "output in OUT/<stream>/ (docs/design.md, 'The trigger').")
     p.add_argument("artifact", type=Path, help="calibrated network (.h5)")
     p.add_argument("--streams", type=Path, required=True, metavar="DIR", help="stream folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -212,21 +221,32 @@ def _register_evaluate(sub) -> None:
                    help="reference (default) or lava (bit-exact, far slower)")
     p.add_argument("--grace-s", type=float, default=0.5, metavar="S",
                    help="an action owns the triggers up to S seconds after it ends (default 0.5)")
+    p.add_argument("--offsets-s", type=float, nargs="+", default=list(START_OFFSETS_S), metavar="S",
+                   help="offsets of the point-level AP of action starts: a predicted start is "
+                        "right when |t - start| < S of a start of its class; one p-mAP per "
+                        "offset, in increasing order (default "
+                        f"{' '.join(f'{o:g}' for o in START_OFFSETS_S)})")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N streams")
     add_device_argument(p)
     p.set_defaults(func=evaluate_streams_command)
 
 
 def evaluate_streams_command(args) -> int:
+    import numpy as np
+
     from eevact.atomic import write_text
     from eevact.eventdata.camera import open_event_file
+    from eevact.eventdata.events import Encoding
     from eevact.eventdata.streams import META_FILE as STREAMS_INDEX, read_segments, read_streams
     from eevact.trigger.stream import stream_events
-    from eevact.trigger.stream_metrics import (match_stream, plot_latency, summarize,
-                                               summary_markdown)
+    from eevact.trigger.stream_metrics import (match_stream, per_step_map, plot_latency, start_pmaps,
+                                               step_labels, summarize, summary_markdown)
 
     if args.grace_s < 0:
         raise InputError(f"--grace-s must be non-negative, got {args.grace_s}")
+    if not all(0 < o < np.inf for o in args.offsets_s):   # also refuses nan
+        raise InputError(f"--offsets-s must be positive and finite, got {' '.join(map(str, args.offsets_s))}")
+    offsets = sorted(set(args.offsets_s))
     check_output_dir(args.out, "--out", files=(STREAMS_JSON, STREAMS_MD, LATENCY_PNG),
                      inputs=[("ARTIFACT", args.artifact), ("--streams", args.streams / STREAMS_INDEX)])
     net = _artifact(args.artifact)
@@ -238,17 +258,26 @@ def evaluate_streams_command(args) -> int:
         entries = entries[:max(0, args.limit)]
     if not entries:
         raise InputError(f"{args.streams} holds no {args.split} streams")
+    bin_us = Encoding.from_dict(net.encoding).bin_us
     per_stream, seconds, steps = [], 0.0, 0
+    scored, step_v, step_y = [], [], []   # (segments, triggers); every step's v and class
     for e in entries:
         name = Path(e["path"]).stem
         segments = read_segments(e["segments"], len(net.class_names))
+        windows = []
         result = stream_events(net, open_event_file(e["path"]), args.out / name,
                                backend=args.backend, segments=segments, progress=True,
-                               device=args.device)
+                               on_readout=lambda v, _: windows.append(v.copy()), device=args.device)
         per_stream.append((name, match_stream(result.triggers, segments, int(args.grace_s * 1e6))))
+        scored.append((segments, result.triggers))
+        step_v.append(np.concatenate(windows))   # a stream has events, so one window at least
+        step_y.append(step_labels(segments, result.steps, result.t0_us, bin_us))
         seconds += result.seconds
         steps += result.steps
     summary = summarize([m for _, m in per_stream])
+    summary["action_start_pmap"] = start_pmaps(scored, net.class_names, offsets)
+    summary["per_step_map"] = per_step_map(np.concatenate(step_v), np.concatenate(step_y),
+                                           net.class_names)
     summary.update({"artifact": recorded_path(args.artifact), "streams_dir": recorded_path(args.streams),
                     "split": args.split, "backend": args.backend, "grace_s": args.grace_s,
                     "steps": steps, "seconds": round(seconds, 2),
@@ -262,8 +291,10 @@ def evaluate_streams_command(args) -> int:
     plot_latency([r for _, m in per_stream for r in m["actions"]], args.out / LATENCY_PNG)
     print(f"{summary['actions']} actions in {len(per_stream)} streams: detection "
           f"{_pct(summary['detection_rate'])}, right class {_pct(summary['correct_rate'])}, "
-          f"false final triggers/min idle {summary['false_per_minute']['idle']['final']} "
-          f"-> {args.out / STREAMS_MD}")
+          f"false final triggers/min idle {summary['false_per_minute']['idle']['final']}, "
+          f"p-mAP of starts at {'/'.join(f'{o:g}' for o in offsets)} s "
+          f"{'/'.join(_pct(x) for x in summary['action_start_pmap']['final']['map'])}, "
+          f"per-step mAP {_pct(summary['per_step_map']['map'])} -> {args.out / STREAMS_MD}")
     return 0
 
 
