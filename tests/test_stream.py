@@ -223,7 +223,7 @@ def test_evaluate_streams_online_metrics_on_the_tiny_network(trigger_net, tmp_pa
             aps[name] = round(_naive_ap(v[:, c], positive), 4)
     assert step["ap"] == aps and len(aps) >= 3
     assert step["map"] == pytest.approx(np.mean(list(aps.values())), abs=1e-4)
-    assert 0 < step["map"] < 1
+    assert 0 < step["map"] < 1 and s["online_metrics_seconds"] >= 0
 
 
 @pytest.mark.parametrize("key", ["c36712fc", "ee77e351"])  # adLIF + EGRU, adLIF + EGU

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 from eevact.errors import InputError
@@ -275,9 +276,11 @@ def evaluate_streams_command(args) -> int:
         seconds += result.seconds
         steps += result.steps
     summary = summarize([m for _, m in per_stream])
+    started = time.perf_counter()
     summary["action_start_pmap"] = start_pmaps(scored, net.class_names, offsets)
     summary["per_step_map"] = per_step_map(np.concatenate(step_v), np.concatenate(step_y),
                                            net.class_names)
+    summary["online_metrics_seconds"] = round(time.perf_counter() - started, 3)
     summary.update({"artifact": recorded_path(args.artifact), "streams_dir": recorded_path(args.streams),
                     "split": args.split, "backend": args.backend, "grace_s": args.grace_s,
                     "steps": steps, "seconds": round(seconds, 2),
