@@ -12,11 +12,15 @@ Writes ``OUT/``: ``trigger.h5`` (+ ``.calibration.png``), ``streams/`` (the metr
 ``streams.md``, ``latency.png`` and each stream's triggers and plot), ``lava/`` (the Lava
 run) and ``README.md``. Streams are generated into ``data/streams`` unless given
 (``--streams``; not committed: ``make stream-results`` writes them again, seeded).
+``--rescore``: only ``evaluate-streams`` again, on the ``OUT/trigger.h5`` already there, and
+the README (the Lava check read back from ``OUT/lava/check.json``): about a minute instead of
+about 15, for when the metrics change and the trigger does not.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -38,19 +42,31 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "docs/results/stream-tiny")
     parser.add_argument("--data", type=Path, default=ROOT / "data/synth")
     parser.add_argument("--streams", type=Path, default=None)
+    parser.add_argument("--rescore", action="store_true",
+                        help="only evaluate-streams on OUT/trigger.h5 and the README (Lava check kept)")
     args = parser.parse_args(argv)
     out, data = args.out, args.data
     streams = args.streams or ROOT / "data/streams"
     out.mkdir(parents=True, exist_ok=True)
-    if not (data / "index.csv").is_file():
+    if not args.rescore and not (data / "index.csv").is_file():
         eevact("data", "synth", "--out", str(data))
     if not (streams / "streams.json").is_file():
         eevact("data", "synth", "--out", str(streams), "--streams")
     plain, trig = out / "plain.h5", out / "trigger.h5"
-    eevact("export-lava", str(MODEL), "--out", str(plain))
-    eevact("calibrate-trigger", str(plain), "--data", str(data), "--idle", str(streams), "--out", str(trig))
-    plain.unlink()
+    if not args.rescore:
+        eevact("export-lava", str(MODEL), "--out", str(plain))
+        eevact("calibrate-trigger", str(plain), "--data", str(data), "--idle", str(streams), "--out", str(trig))
+        plain.unlink()
+    before = out / "streams" / "streams.json"
+    before = json.loads(before.read_text()).get("steps_per_s") if before.is_file() else None
     eevact("evaluate-streams", str(trig), "--streams", str(streams), "--out", str(out / "streams"))
+    if args.rescore:
+        check = json.loads((out / "lava" / "check.json").read_text())
+        summary = json.loads((out / "streams" / "streams.json").read_text())
+        write_readme(out, summary, summary["trigger"], check,
+                     rescored={"load": round(os.getloadavg()[0], 1), "cores": os.cpu_count(),
+                               "steps_per_s_before": before})
+        return 0
 
     # one test stream, cut to LAVA_STREAM_S seconds, on both backends
     import numpy as np
@@ -94,13 +110,20 @@ def main(argv=None) -> int:
     return 0 if same_triggers and check["identical_readout_membranes"] else 1
 
 
-def write_readme(out: Path, s: dict, trigger: dict, check: dict) -> None:
-    def pct(x):
-        return "–" if x is None else f"{100 * x:.1f} %"
-
+def write_readme(out: Path, s: dict, trigger: dict, check: dict, rescored: dict | None = None) -> None:
+    """``rescored``: ``--rescore``'s load average and core count, and the speed the run
+    before measured (the rescored speed is noted as measured under that load)."""
+    pct = _pct
+    speed = f"{s['steps_per_s']:.0f} steps/s ({s['steps_per_s'] * 0.002:.1f}× real time at 2 ms bins)"
+    note = ""
+    if rescored:
+        speed += (f" under a 1-minute load average of {rescored['load']} on {rescored['cores']} cores "
+                  f"(the run before: {rescored['steps_per_s_before']:.0f} steps/s)")
+        note = "\n\n" + RESCORED
     fp = s["false_per_minute"]
     lat = s["latency_ms"]
     rule = trigger["rule"]
+    pm, st = s["action_start_pmap"], s["per_step_map"]
     text = f"""# The trigger on untrimmed streams (tiny PLIF + EGU)
 
 Made by `make stream-results` (`benchmarks/stream_results.py`). The trained tiny PLIF + EGU
@@ -108,7 +131,7 @@ model (`docs/results/integer-tiny/models/8df6dc83…`) exported with `export-lav
 calibrated as a trigger on the synthetic benchmark's training split (`eevact
 calibrate-trigger`, idle floor from the training-split streams of `eevact data synth
 --streams`), scored on the {s['streams']} test-split streams ({s['actions']} actions; subjects it
-never saw) with `eevact evaluate-streams`.
+never saw) with `eevact evaluate-streams`.{note}
 
 Calibration (`trigger.h5`, plot `trigger.calibration.png`): early level `vth_early =
 {trigger['vth_early']}` (compared as `<< 6`), mean level `vth_mean = {trigger['vth_mean']}`,
@@ -126,7 +149,20 @@ rest after {rule['rest_steps']} quiet steps, Top-{rule['top_k']} early set; targ
 | wrong-class final triggers | {s['wrong_class_finals']} |
 | false early / final per minute, idle | {_n(fp['idle']['early'])} / {_n(fp['idle']['final'])} |
 | false early / final per minute, background | {_n(fp['background']['early'])} / {_n(fp['background']['final'])} |
-| reference speed, batch 1 | {s['steps_per_s']:.0f} steps/s ({s['steps_per_s'] * 0.002:.1f}× real time at 2 ms bins) |
+| reference speed, batch 1 | {speed} |
+
+Measured as online action detection is measured (`evaluate-streams`; definitions in
+`docs/design.md`, "The trigger"): the point-level mAP of action starts (Shou et al., ECCV
+2018; all-point interpolated AP, mean over the {len(pm['final']['ap'])} classes with starts,
+{pm['starts']} starts) and the per-step mAP (the per-frame protocol of TVSeries / THUMOS'14;
+score: each class's readout membrane at every one of {st['steps']:,} steps).
+
+| offset | p-mAP, final triggers as starts ({pm['final']['predictions']}) | p-mAP, early triggers' top-1 class ({pm['early_top1']['predictions']}) |
+|---|---|---|
+{_pmap_rows(pm)}
+
+Per-step mAP: **{pct(st['map'])}** ({st['positive_steps']:,} steps inside actions); both
+metrics took {s['online_metrics_seconds']} s to compute. Per class: `streams/streams.md`.
 
 Per stream: `streams/streams.md`; each stream's triggers (`triggers.jsonl`) and readout plot
 (`readout.png`, segments shaded, triggers marked) in `streams/<stream>/`; latencies in
@@ -152,6 +188,20 @@ idle noise; the calibration reports (`met: false`) where no level reaches the ta
 training split.
 """
     (out / "README.md").write_text(text)
+
+
+RESCORED = """The stream metrics (`streams/`) were made again by `benchmarks/stream_results.py
+--rescore` (the same `trigger.h5`, the same seeded streams: `evaluate-streams` only); the
+calibration and the Lava check below are from the last full run."""
+
+
+def _pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.1f} %"
+
+
+def _pmap_rows(pm: dict) -> str:
+    return "\n".join(f"| {o:g} s | {_pct(a)} | {_pct(b)} |" for o, a, b in
+                     zip(pm["offsets_s"], pm["final"]["map"], pm["early_top1"]["map"]))
 
 
 def _lat(d) -> str:
