@@ -73,6 +73,21 @@ def augment_events(events: np.ndarray, sensor_size, flip: bool, zoom: float = 1.
     return out
 
 
+def augment_window(events: np.ndarray, label: int, rng: np.random.Generator, aug: Augmentation,
+                   encoding: Encoding, flip_labels: list[int] | None) -> tuple[np.ndarray, int]:
+    """One draw of ``aug`` from ``rng`` (flip, then zoom, then shift, in that order) applied
+    to a window's events; a flip maps ``label`` through ``flip_labels`` (None: unchanged;
+    a negative label, no class, is never mapped)."""
+    flip = bool(rng.random() < aug.flip_p)
+    zoom = float(rng.uniform(*aug.zoom))
+    reach = aug.max_shift * encoding.downsample
+    shift = tuple(int(v) for v in rng.integers(-reach, reach + 1, size=2))
+    events = augment_events(events, encoding.sensor_size, flip, zoom, shift)
+    if flip and flip_labels is not None and label >= 0:
+        label = flip_labels[label]
+    return events, label
+
+
 class EventDataset(torch.utils.data.Dataset):
     """Recordings of one split as ``(frames torch.uint8 (T, 2, H', W'), label)``.
 
@@ -180,21 +195,12 @@ class EventDataset(torch.utils.data.Dataset):
         lo, hi = np.searchsorted(events["t"], [t0, t0 + duration])
         window = events[lo:hi]
         if self.augment is not None:
-            window, label = self._augment(window, label, rng)
+            window, label = augment_window(window, label, rng, self.augment, self.encoding,
+                                           self.flip_labels)
         frames, _ = encode(window, self.encoding, duration_us=duration, t0_us=t0)
         if frames.dtype != np.uint8:
             frames = frames.astype(np.int32)  # torch's uint16 lacks most operations
         return torch.from_numpy(frames), label
-
-    def _augment(self, events: np.ndarray, label: int, rng: np.random.Generator):
-        aug = self.augment
-        flip = bool(rng.random() < aug.flip_p)
-        zoom = float(rng.uniform(*aug.zoom))
-        reach = aug.max_shift * self.encoding.downsample
-        shift = tuple(int(v) for v in rng.integers(-reach, reach + 1, size=2))
-        events = augment_events(events, self.encoding.sensor_size, flip, zoom, shift)
-        return events, self.flip_labels[label] if flip else label
-
 
 def collate_padded(items):
     """Batches ``(frames (T_i, 2, H', W'), label)`` items, time-major, zero frames at the end.
