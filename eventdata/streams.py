@@ -22,6 +22,7 @@ import csv
 import json
 import shutil
 import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -105,9 +106,41 @@ def read_segments(path, n_classes: int | None = None) -> list[Segment]:
 
 
 def write_segments(path, segments: list[Segment]) -> None:
+    """Writes ``segments`` as a segment file (the header, then one row each; times µs)."""
     lines = [",".join(SEGMENT_COLUMNS)]
     lines += [f"{s.start_us},{s.end_us},{s.label},{s.kind}" for s in segments]
     write_text(path, "\n".join(lines) + "\n")
+
+
+@contextmanager
+def building(out: Path):
+    """A stream folder under construction: yields a fresh temp folder beside ``out`` (with
+    ``streams/``), renamed into place as ``out`` when the block completes; on any exception
+    (Ctrl-C too) it is removed, so nothing half-written is left."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
+    (tmp / "streams").mkdir(parents=True)
+    try:
+        yield tmp
+        _publish(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def stream_entry(rel: str, segments: list[Segment], subject: str, split: str) -> dict:
+    """The ``streams.json`` entry of the stream at ``rel`` (relative to the folder):
+    ``duration_us`` is the end of its last segment (µs)."""
+    return {"path": rel, "segments": str(segments_path(rel)), "subject": subject, "split": split,
+            "duration_us": int(segments[-1].end_us), "actions": sum(s.is_action for s in segments)}
+
+
+def write_meta(root: Path, sensor_size, class_names, encoding: dict, generator: dict,
+               entries: list[dict]) -> None:
+    """``root/streams.json`` (format :data:`FORMAT`; docs/data-formats.md, "Streams")."""
+    meta = {"format": FORMAT, "sensor_size": list(sensor_size), "class_names": list(class_names),
+            "encoding": encoding, "generator": generator, "streams": entries}
+    write_text(root / META_FILE, json.dumps(meta, indent=2) + "\n")
 
 
 def _drift(sc: Scene, t):
@@ -116,7 +149,20 @@ def _drift(sc: Scene, t):
     return _disc(sc.cx + 20 * np.cos(angle), sc.cy + 20 * np.sin(angle), 5 * sc.size)
 
 
-def _gap_us(rng, gap_s: tuple[float, float]) -> int:
+def check_gap_range(gap_s) -> tuple[float, float]:
+    """``(lo, hi)`` seconds of a gap-length range, checked: ``0 < lo <= hi``."""
+    try:
+        lo, hi = (float(g) for g in gap_s)
+    except (TypeError, ValueError):
+        raise InputError(f"gap_s must be a range 0 < lo <= hi seconds, got {gap_s!r}") from None
+    if not 0 < lo <= hi:
+        raise InputError(f"gap_s must be a range 0 < lo <= hi seconds, got {gap_s!r}")
+    return lo, hi
+
+
+def draw_gap_us(rng, gap_s: tuple[float, float]) -> int:
+    """A gap length in µs, uniform in ``gap_s`` seconds, rounded to a positive multiple of
+    ``DURATION_QUANTUM_US`` (one draw from ``rng``)."""
     quanta = int(round(rng.uniform(*gap_s) * 1e6 / DURATION_QUANTUM_US))
     return max(1, quanta) * DURATION_QUANTUM_US
 
@@ -131,7 +177,7 @@ def render_stream(seed: int, subject: int, index: int, duration_us: int, sensor_
     segments: list[Segment] = []
     t, k = 0, 0
     while t < duration_us:
-        gap = min(_gap_us(rng, gap_s), duration_us - t)
+        gap = min(draw_gap_us(rng, gap_s), duration_us - t)
         kind = "background" if rng.random() < background else "idle"
         if kind == "background":
             scene, _ = subject_scene(seed, subject, STREAM_REPEAT_BASE + 10 * index + k, action_us)
@@ -196,19 +242,14 @@ def generate_streams(out_dir, *, seed: int = 0, sensor_size=(128, 128), n_subjec
                                         (2 * DURATION_QUANTUM_US,) * 2, noise_rate_hz, None,
                                         frame_size, overwrite)
     streams_per_subject = positive_int("streams per subject", streams_per_subject)
-    lo, hi = (float(g) for g in gap_s)
-    if not 0 < lo <= hi:
-        raise InputError(f"gap_s must be a range 0 < lo <= hi seconds, got {gap_s!r}")
+    lo, hi = check_gap_range(gap_s)
     if not 0 <= background <= 1:
         raise InputError(f"background must be a probability in [0, 1], got {background!r}")
     duration_us = int(round(float(duration_s) * 1e6 / DURATION_QUANTUM_US)) * DURATION_QUANTUM_US
     if duration_us < 10_000_000:
         raise InputError(f"a stream must last at least 10 s, got {duration_s!r}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
-    (tmp / "streams").mkdir(parents=True)
-    try:
-        entries = []
+    entries = []
+    with building(out) as tmp:
         bar = tqdm(total=n_subjects * streams_per_subject, desc="streams", unit="stream",
                    disable=not progress)
         for subject in range(n_subjects):
@@ -220,26 +261,16 @@ def generate_streams(out_dir, *, seed: int = 0, sensor_size=(128, 128), n_subjec
                 with atomic_path(tmp / rel) as path, open(path, "wb") as f:
                     np.save(f, events, allow_pickle=False)
                 write_segments(segments_path(tmp / rel), segments)
-                entries.append({"path": rel, "segments": str(segments_path(rel)),
-                                "subject": f"s{subject:02d}", "split": split,
-                                "duration_us": duration_us,
-                                "actions": sum(s.is_action for s in segments)})
+                entries.append(stream_entry(rel, segments, f"s{subject:02d}", split))
                 bar.update()
         bar.close()
-        meta = {"format": FORMAT, "sensor_size": list(sensor), "class_names": list(CLASS_NAMES),
-                "encoding": encoding.to_dict(),
-                "generator": {"name": "eevact.eventdata.streams", "seed": int(seed),
-                              "subjects": n_subjects, "test_subjects": test_subjects,
-                              "streams_per_subject": streams_per_subject,
-                              "duration_us": duration_us, "gap_s": [lo, hi],
-                              "background": float(background),
-                              "noise_rate_hz": float(noise_rate_hz)},
-                "streams": entries}
-        write_text(tmp / META_FILE, json.dumps(meta, indent=2) + "\n")
-        _publish(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        write_meta(tmp, sensor, CLASS_NAMES, encoding.to_dict(),
+                   {"name": "eevact.eventdata.streams", "seed": int(seed),
+                    "subjects": n_subjects, "test_subjects": test_subjects,
+                    "streams_per_subject": streams_per_subject,
+                    "duration_us": duration_us, "gap_s": [lo, hi],
+                    "background": float(background),
+                    "noise_rate_hz": float(noise_rate_hz)}, entries)
     return out
 
 

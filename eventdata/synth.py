@@ -239,7 +239,14 @@ def noise_events(scene: Scene, duration_us: int, sensor_size: tuple[int, int], r
     w, h = sensor_size
     side = min(w, h)
     mean = rate_hz * scene.noise * duration_us * 1e-6 * (w * h) / (side * side)
-    n = int(rng.poisson(mean))
+    return uniform_events(int(rng.poisson(mean)), duration_us, sensor_size, rng)
+
+
+def uniform_events(n: int, duration_us: int, sensor_size: tuple[int, int],
+                   rng: np.random.Generator) -> np.ndarray:
+    """``n`` events (unsorted) at uniformly random pixels of the ``(W, H)`` sensor, times
+    uniform in ``[0, duration_us)`` µs, polarity ON or OFF with probability ½ each."""
+    w, h = sensor_size
     out = np.empty(n, dtype=EVENT_DTYPE)
     out["x"] = rng.integers(0, w, n)
     out["y"] = rng.integers(0, h, n)
@@ -255,15 +262,28 @@ def _derive(action: Action, base: np.ndarray, duration_us: int) -> np.ndarray:
     return np.concatenate([half, reverse_time(half, duration_us)])
 
 
-def _check_args(out_dir, seed, sensor_size, n_subjects, test_subjects, repeats, duration_us,
-                noise_rate_hz, encoding, frame_size, overwrite) -> tuple[Path, tuple[int, int], Encoding]:
+def check_output_folder(out_dir, overwrite: bool) -> Path:
+    """``out_dir`` as a Path: InputError when it is a file, or a non-empty folder and not
+    ``overwrite`` (``--force``)."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise InputError(f"output folder {out} is not empty (--force replaces it)")
+    return out
+
+
+def check_seed(seed) -> int:
+    """``seed`` when it is a non-negative integer, else an InputError."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
+def _check_args(out_dir, seed, sensor_size, n_subjects, test_subjects, repeats, duration_us,
+                noise_rate_hz, encoding, frame_size, overwrite) -> tuple[Path, tuple[int, int], Encoding]:
+    out = check_output_folder(out_dir, overwrite)
+    check_seed(seed)
     sensor = size_pair("sensor_size", sensor_size)
     if min(sensor) < 16:
         raise InputError(f"sensor_size {sensor} is too small (each side must be at least 16)")
