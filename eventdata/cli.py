@@ -31,9 +31,16 @@ def add_format_argument(p) -> None:
     p.add_argument("--format", default="folder", choices=FORMAT_CHOICES, help=FORMAT_HELP)
 
 
+def _add_dataset_arguments(p) -> None:
+    """``DIR`` (the dataset's root folder) and ``--format``, as the data commands that read a
+    dataset take them."""
+    p.add_argument("dir", type=Path, metavar="DIR", help="the dataset's root folder")
+    add_format_argument(p)
+
+
 def register(subparsers) -> None:
     data = subparsers.add_parser(
-        "data", help="dataset tools (synthetic benchmark, inspect, convert)",
+        "data", help="dataset tools (synthetic benchmark, inspect, convert, splice)",
         description="Dataset tools. A dataset folder holds index.csv (path,label,subject,split), "
                     "dataset.json (sensor_size, class_names, encoding) and one .npy event "
                     "recording per row; THU E-ACT-50 and its CHL part are read as released "
@@ -43,6 +50,7 @@ def register(subparsers) -> None:
     _register_synth(sub)
     _register_inspect(sub)
     _register_convert(sub)
+    _register_splice(sub)
 
 
 # --- synth ---------------------------------------------------------------------------------------
@@ -117,8 +125,7 @@ def _register_inspect(sub) -> None:
                     f"It keeps going past problems and prints the first {MAX_PROBLEMS}. "
                     "Exit code: 0 when no problem was found, 1 when problems were found, 2 on "
                     "bad usage (unknown format, DIR not a folder).")
-    p.add_argument("dir", type=Path, metavar="DIR", help="the dataset's root folder")
-    add_format_argument(p)
+    _add_dataset_arguments(p)
     p.add_argument("--json", type=Path, metavar="OUT", help="also write the report as JSON")
     p.add_argument("--limit", type=int, metavar="N",
                    help="read only the first N recordings of each split (a quick look; lists are "
@@ -304,8 +311,7 @@ def _register_convert(sub) -> None:
                     "--force. Exit code: 0 when every recording was converted, 1 when "
                     "--skip-bad left some out, 2 on bad usage or (without --skip-bad) the first "
                     "bad recording.")
-    p.add_argument("dir", type=Path, metavar="DIR", help="the dataset's root folder")
-    add_format_argument(p)
+    _add_dataset_arguments(p)
     p.add_argument("--out", type=Path, required=True, metavar="FOLDER", help="output dataset folder")
     p.add_argument("--skip-bad", action="store_true",
                    help="leave out recordings (and list lines) that cannot be read, and say which")
@@ -409,3 +415,46 @@ def cmd_convert(args) -> int:
     if len(result["skipped"]) > MAX_PROBLEMS:
         print(f"  ... and {len(result['skipped']) - MAX_PROBLEMS} more")
     return 1 if result["skipped"] else 0
+
+
+# --- splice --------------------------------------------------------------------------------------
+
+def _register_splice(sub) -> None:
+    p = sub.add_parser(
+        "splice", help="build untrimmed training streams from a dataset's trimmed clips",
+        description="Concatenates each subject's clips (any --format), split by split, in a seeded "
+                    "random order into streams of about --stream-seconds, with an idle gap of "
+                    "--gap-s seconds before each clip filled with noise events at the subject's "
+                    "noise level as estimated from its clips. Writes a stream folder as "
+                    "'data synth --streams' does (streams.json, streams/*.npy, *.segments.csv; "
+                    "docs/data-formats.md, 'Streams'), which evaluate-streams and "
+                    "calibrate-trigger --idle read. Reads every clip twice, one at a time. "
+                    "Exit code: 0 on success, 2 on bad input.")
+    _add_dataset_arguments(p)
+    p.add_argument("--out", type=Path, required=True, metavar="STREAMS", help="output stream folder")
+    p.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="random seed: the same seed and dataset write the same bytes (default 0)")
+    p.add_argument("--stream-seconds", type=float, default=120.0, metavar="S",
+                   help="about how long each stream is, seconds (default 120)")
+    p.add_argument("--gap-s", type=float, nargs=2, default=(2.0, 8.0), metavar=("LO", "HI"),
+                   help="idle gap before each clip, uniform in [LO, HI] seconds (default 2 8)")
+    p.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=cmd_splice)
+
+
+def cmd_splice(args) -> int:
+    from eevact.eventdata.splice import splice
+    from eevact.eventdata.streams import read_streams
+
+    check_output_dir(args.out, "--out", inputs=[("DIR", args.dir)])
+    if not args.dir.is_dir():
+        raise InputError(f"dataset folder {args.dir} does not exist")
+    out = splice(args.dir, args.format, args.out, seed=args.seed, stream_seconds=args.stream_seconds,
+                 gap_s=tuple(args.gap_s), overwrite=args.force, progress=not args.no_progress)
+    _, entries = read_streams(out)
+    n_test = sum(e["split"] == "test" for e in entries)
+    print(f"wrote {len(entries)} streams ({len(entries) - n_test} train, {n_test} test) of "
+          f"{sum(e['actions'] for e in entries)} clips, "
+          f"{sum(e['duration_us'] for e in entries) / 1e6:.1f} s in all, to {out}")
+    return 0
