@@ -21,7 +21,7 @@ spread over the whole sensor, motion is not: each clip's events are counted in a
 block counts (a block the action does not reach) is corrected for its Poisson spread
 (normal approximation, ``c_q = λ + z_q √λ`` solved for ``λ``) and scaled to the sensor and
 the clip's duration; a subject's rate is the median over its clips, so clips whose motion
-covers the whole frame do not count. On the synthetic benchmark it is 2–9 % above the
+covers the whole frame do not count. On the synthetic benchmark it is 2–11 % above the
 true noise rate (motion leaking into the quiet blocks). The gap noise is spatially
 uniform over the sensor with random polarity (hot pixels are not reproduced). The rates
 are recorded in ``streams.json`` (``generator.noise.rate_hz[split][subject]``).

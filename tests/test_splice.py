@@ -85,9 +85,11 @@ def test_gap_noise_has_the_estimated_rate_and_the_estimate_the_sensor_noise(spli
     for subject in ("s00", "s01", "s02"):
         split = "test" if subject == "s02" else "train"
         rate = rates[split][subject]
-        # The estimate against the synthetic truth: the documented bias is +2..9 % (motion
-        # leaking into the quietest blocks); the median of 12 clips' estimates, each with a
-        # Poisson error of ~4 % (≈ 500 events in the 10 % quantile's blocks), stays in ±10 %.
+        # The estimate against the synthetic truth: the documented bias is +2..11 % (motion
+        # leaking into the quietest blocks). Each clip's estimate rests on blocks of 60–130
+        # noise events (Poisson error 9–13 %); the median of 12 clips cuts that to ~4 %, so
+        # (0.95, 1.2) is the bias ± about 2 σ. The data are seeded: this never flickers, it
+        # guards the estimator against a regression (the quietest 100 ms bins here give 1.5× or more).
         true = NOISE_RATE_HZ * subject_scene(0, int(subject[1:]), 0, (2_100_000, 2_600_000))[0].noise \
             * SENSOR[0] * SENSOR[1] / min(SENSOR) ** 2
         assert 0.95 < rate / true < 1.2, (subject, rate, true)
