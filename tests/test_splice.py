@@ -218,13 +218,16 @@ def test_bad_arguments_exit_2_with_one_line(dataset, tmp_path, capsys, extra, me
 
 
 def test_bad_datasets_exit_2_with_one_line(dataset, tmp_path, capsys):
+    inside = ["--out", str(dataset / "streams")]  # --out later on the line wins
     cases = [([str(tmp_path / "nowhere")], "does not exist"),
+             ([str(dataset), "--force", *inside], "is inside the input DIR"),
              ([str(only_train(dataset, tmp_path / "train_only"))], "the test split of"),
              ([str(dataset), "--format", "thu-eact-50"], "train.txt not found")]
     for argv, message in cases:
-        assert main(["data", "splice", *argv, "--out", str(tmp_path / "s"), "--no-progress"]) == 2
+        assert main(["data", "splice", "--out", str(tmp_path / "s"), "--no-progress", *argv]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err, err
+    assert not (dataset / "streams").exists() and not (tmp_path / "s").exists()
     with pytest.raises(SystemExit) as exc:  # argparse: usage line and the error
         main(["data", "splice", str(dataset), "--format", "aedat", "--out", str(tmp_path / "s")])
     assert exc.value.code == 2 and "invalid choice: 'aedat'" in capsys.readouterr().err
