@@ -82,3 +82,32 @@ def test_bad_names_and_intervals():
 def test_mean_membrane_still_importable_from_training():
     from eevact.train.training import cem_loss as cem_again, mean_membrane as again
     assert again is mean_membrane and cem_again is cem_loss
+
+
+# Stream windows: the losses see only steps starts[b] <= t < lengths[b] (the action part).
+STARTS = torch.tensor([2, 1])
+
+
+def test_cem_and_tet_from_each_start_by_hand():
+    # sample 0: steps 2, 3, 4 -> mean [(0+1+5)/3, (3+1+0)/3]; sample 1: steps 1, 2 -> [2.5, 0.5]
+    assert torch.allclose(mean_membrane(V, LENGTHS, STARTS), torch.tensor([[2.0, 4 / 3], [2.5, 0.5]]))
+    expected = (ce([2.0, 4 / 3], 1) + ce([2.5, 0.5], 0)) / 2
+    assert cem_loss(V, LABELS, LENGTHS, STARTS).item() == pytest.approx(expected, rel=1e-6)
+    # every = 2 counted from the start: sample 0 -> step 2 + 1 = 3 (5 is past T); sample 1 ->
+    # step 1 + 1 = 2
+    assert tet_steps(LENGTHS, 5, 2, starts=STARTS).T.tolist() == [[False, False, False, True, False],
+                                                                  [False, False, True, False, False]]
+    expected = (ce([1.0, 1.0], 1) + ce([4.0, 1.0], 0)) / 2
+    assert tet_loss(V, LABELS, LENGTHS, every=2, starts=STARTS).item() == pytest.approx(expected, rel=1e-6)
+    # every = 4: both have fewer than 4 steps from their start -> their last valid step
+    assert tet_steps(LENGTHS, 5, 4, starts=STARTS).T.tolist() == [[False, False, False, False, True],
+                                                                  [False, False, True, False, False]]
+    parts = make_loss("comb", 2)(V, LABELS, LENGTHS, STARTS)
+    assert parts["cem"].item() == pytest.approx(cem_loss(V, LABELS, LENGTHS, STARTS).item())
+
+
+def test_steps_before_the_start_get_no_gradient():
+    v = V.clone().requires_grad_(True)
+    (cem_loss(v, LABELS, LENGTHS, STARTS) + tet_loss(v, LABELS, LENGTHS, 1, STARTS)).backward()
+    assert torch.all(v.grad[:2, 0] == 0) and torch.all(v.grad[2:, 0] != 0)
+    assert torch.all(v.grad[0, 1] == 0) and torch.all(v.grad[1:3, 1] != 0) and torch.all(v.grad[3:, 1] == 0)
