@@ -234,8 +234,9 @@ def test_full_run_config_layout(tmp_path):
                     'tet_every = 5\nworkers = 2\n[eval]\nreadout = "last"\n[encoding]\nbin_us = 1000\n')
     assert load_train_config(path) == {"name": "Two-Path PLIF + EGRU", "preset": None, "network": {"fusion": 12},
                                        "train": {"loss": "comb", "tet_every": 5, "workers": 2},
-                                       "eval": {"readout": "last"}, "encoding": {"bin_us": 1000}}
-    for text, match in (("[eval]\nthreshold = 1\n", "threshold"), ("[eval]\nreadout = \"max\"\n", "max"),
+                                       "eval": {"readout": "last"}, "encoding": {"bin_us": 1000},
+                                       "streams": {}}
+    for text, match in (("[streams]\nwindow_ms = 3\n", "window_ms"), ("[eval]\nthreshold = 1\n", "threshold"), ("[eval]\nreadout = \"max\"\n", "max"),
                         ("[encoding]\nsensor_size = [1, 1]\n", "sensor_size"),
                         ("[train]\nloss = \"mse\"\n", "mse"), ("name = 3\n", "name"), ("seed = 3\n", "seed")):
         path.write_text(text)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 DESCRIPTION = ("Train a float two-stream SNN with the CEM, TET or Comb loss on a dataset's train "
                "split; writes RUN/model.pt, RUN/train_log.json and RUN/train_state.pt. Under "
@@ -38,12 +39,16 @@ RUN_FLAGS = (
 )
 
 
-def add_run_arguments(p: argparse.ArgumentParser, defaults: dict[str, tuple]) -> None:
+def add_run_arguments(p: argparse.ArgumentParser, defaults: dict[str, tuple],
+                      data_required: bool = True) -> None:
     """:data:`RUN_FLAGS` and ``--format``, added to ``p``; ``defaults`` maps each flag whose
-    help has a ``{}`` to ``(value, what --help says of it)``."""
+    help has a ``{}`` to ``(value, what --help says of it)``; ``data_required=False``: the
+    command has another source of data (``train --streams``) and checks for one itself."""
     from eevact.eventdata.cli import add_format_argument
 
     for flag, keywords, text in RUN_FLAGS:
+        if flag == "--data" and not data_required:
+            keywords, text = {**keywords, "required": False}, text + " (or --streams)"
         if "{}" in text:
             value, said = defaults[flag]
             keywords, text = {**keywords, "default": value}, text.format(said)
@@ -56,7 +61,23 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """The flags of ``eevact train``, added to ``p`` with ``func=run_train``."""
     add_run_arguments(p, {"--epochs": (None, "from preset"), "--batch-size": (None, "from preset"),
                           "--lr": (None, "from preset"), "--crop-ms": (None, "1000"),
-                          "--loss": (None, "cem"), "--workers": (None, "0")})
+                          "--loss": (None, "cem"), "--workers": (None, "0")}, data_required=False)
+    s = p.add_argument_group(
+        "training for the trigger (untrimmed streams; docs/design.md, 'Training for the trigger')")
+    s.add_argument("--streams", default=None, metavar="STREAMS",
+                   help="train on the train-split streams of this stream folder (eevact data synth "
+                        "--streams, eevact data splice) instead of --data's clips: windows of "
+                        "--crop-ms around each action's onset and in idle/background, the loss "
+                        "from each onset plus the rest objective")
+    s.add_argument("--rest", default=None, choices=("hinge", "background", "none"),
+                   help="objective of the non-action steps: hinge (every class membrane <= 0), "
+                        "background (an extra class, dropped when saved) or none (default hinge)")
+    s.add_argument("--rest-weight", type=float, default=None, metavar="W",
+                   help="weight of the hinge rest loss (default 1)")
+    s.add_argument("--rest-per-action", type=float, default=None, metavar="R",
+                   help="rest windows per action window (default 1)")
+    s.add_argument("--max-lead-ms", type=float, default=None, metavar="MS",
+                   help="most idle before the onset in an action window (default half of --crop-ms)")
     p.add_argument("--preset", default=None, help="network and training preset: tiny or paper (default: tiny)")
     p.add_argument("--config", default=None, metavar="TOML",
                    help="TOML file with name, preset, [network], [train], [eval], [encoding]")
@@ -94,11 +115,30 @@ def run_train(args: argparse.Namespace) -> int:
     from eevact.eventdata.formats import dataset_inputs
     from eevact.train.training import LOG_FILE, MODEL_FILE, STATE_FILE, load_train_config, train_model
 
-    check_output_dir(args.out, "--out", files=(MODEL_FILE, LOG_FILE, STATE_FILE),
-                     inputs=[("--config", args.config), *dataset_inputs("--data", args.data)])
+    from eevact.errors import InputError
+    from eevact.eventdata.streams import META_FILE
+    from eevact.train.stream_objective import StreamTraining
 
-    empty = {"name": None, "preset": None, "network": {}, "train": {}, "eval": {}, "encoding": {}}
+    if (args.data is None) == (args.streams is None):
+        raise InputError("give the training data as --data DIR (clips) or --streams STREAMS "
+                         "(untrimmed streams), one of them")
+    data = dataset_inputs("--data", args.data) if args.streams is None else \
+        [("--streams", Path(args.streams) / META_FILE)]
+    check_output_dir(args.out, "--out", files=(MODEL_FILE, LOG_FILE, STATE_FILE),
+                     inputs=[("--config", args.config), *data])
+
+    empty = {"name": None, "preset": None, "network": {}, "train": {}, "eval": {}, "encoding": {},
+             "streams": {}}
     file_cfg = load_train_config(args.config) if args.config else empty
+    streams = None
+    if args.streams is not None:
+        options = dict(file_cfg["streams"])
+        for key in ("max_lead_ms", "rest_per_action", "rest", "rest_weight"):
+            if getattr(args, key) is not None:
+                options[key] = getattr(args, key)
+        streams = StreamTraining(**options)
+    elif any(getattr(args, k) is not None for k in ("rest", "rest_weight", "rest_per_action", "max_lead_ms")):
+        raise InputError("--rest, --rest-weight, --rest-per-action and --max-lead-ms need --streams")
     preset = args.preset or file_cfg["preset"] or "tiny"
     train_cfg = dict(file_cfg["train"])
     for key in ("epochs", "batch_size", "lr", "crop_ms", "loss", "tet_every", "workers"):
@@ -113,9 +153,9 @@ def run_train(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(msg, file=sys.stderr)
 
-    path = train_model(args.data, preset=preset, out_dir=args.out, seed=args.seed,
+    path = train_model(args.data if streams is None else args.streams, preset=preset, out_dir=args.out, seed=args.seed,
                        network=file_cfg["network"], encoding=encoding, data_format=args.format,
                        device=args.device, threads=args.threads, resume=args.resume,
-                       log=log, progress=not args.quiet, **train_cfg)
+                       log=log, progress=not args.quiet, streams=streams, **train_cfg)
     print(path)
     return 0

@@ -175,6 +175,9 @@ def load_study(path: str | Path, *, preset: str | None = None) -> Study:
         if not config.is_file():
             raise InputError(f"{at}: row config file {config} does not exist")
         file_cfg = load_train_config(config)
+        if file_cfg.get("streams"):
+            raise InputError(f"{at}: {config} has a [streams] table, but a study trains its rows on "
+                             f"the dataset's clips (train --streams trains on streams)")
         inline = {t: _table(at, entry, t, {"train": train_keys, "encoding": ENCODING_KEYS,
                                             "eval": EVAL_KEYS}.get(t)) for t in TABLES}
         merged = {t: {**defaults[t], **dict(file_cfg.get(t) or {}), **inline[t]} for t in TABLES}

@@ -27,6 +27,7 @@ and shows the progress bar; the logged loss and accuracy are over all processes.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime
 import json
 import math
@@ -34,7 +35,6 @@ import os
 import random
 import time
 import tomllib
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -50,6 +50,8 @@ from eevact.eventdata.events import positive_int
 from eevact.train.losses import DEFAULT_TET_EVERY, LOSSES, cem_loss, make_loss, mean_membrane
 from eevact.train.network import TwoStreamNet, count_parameters, network_config, plain, save_checkpoint
 from eevact.early.synops import valid_steps
+from eevact.eventdata.stream_windows import StreamWindows
+from eevact.train.stream_objective import STREAM_KEYS, StreamTraining, drop_background, stream_loss
 
 __all__ = ["TRAIN_PRESETS", "TRAIN_KEYS", "EVAL_KEYS", "READOUTS", "ENCODING_KEYS", "EpochSampler",
            "calibrate_fusion", "calibration_batch", "cem_loss", "load_train_config",
@@ -68,7 +70,7 @@ EVAL_KEYS = ("readout",)
 READOUTS = ("mean", "last")
 #: Encoding fields a run may override on top of the dataset's encoding (``[encoding]``).
 ENCODING_KEYS = ("bin_us", "max_count", "crop_size", "downsample")
-CONFIG_KEYS = ("name", "preset", "network", "train", "eval", "encoding")
+CONFIG_KEYS = ("name", "preset", "network", "train", "eval", "encoding", "streams")
 GRAD_CLIP_NORM = 1.0
 #: Target std of the fusion layer's input current at init, in units of its threshold.
 FUSION_CURRENT_STD = 2.0
@@ -141,22 +143,63 @@ def clipped_step(parameters, optimizer: torch.optim.Optimizer, max_norm: float =
     return True
 
 
-def calibration_batch(dataset, batch_size: int):
+def calibration_batch(dataset, batch_size: int, collate=None):
     """The batch :func:`calibrate_fusion` sees: ``min(batch_size, N)`` items spread evenly
-    over the dataset, epoch 0's crops; ``(frames, labels, lengths)`` as :func:`collate_padded`."""
+    over the dataset, epoch 0's crops; ``collate`` (default :func:`collate_padded`'s
+    ``(frames, labels, lengths)``) batches them."""
     from eevact.eventdata.dataset import collate_padded
     dataset.set_epoch(0)
     spread = torch.linspace(0, len(dataset) - 1, min(batch_size, len(dataset))).long().tolist()
-    return collate_padded([dataset[i] for i in spread])
+    return (collate or collate_padded)([dataset[i] for i in spread])
+
+
+def _clip_batch(items):
+    """Clips as a training batch ``(frames, labels, lengths, starts = 0)``."""
+    from eevact.eventdata.dataset import collate_padded
+    frames, labels, lengths = collate_padded(items)
+    return frames, labels, lengths, torch.zeros_like(lengths)
+
+
+def _window_batch(items):
+    """Stream windows as a training batch ``(frames, labels, lengths = T, starts = onsets)``."""
+    from eevact.eventdata.stream_windows import collate_windows
+    frames, labels, onsets = collate_windows(items)
+    return frames, labels, torch.full_like(labels, frames.shape[0]), onsets
+
+
+class _StreamSource:
+    """What training reads of a stream folder: its classes, encoding and fingerprint (sha256
+    over ``streams.json`` and every segment list, names and bytes)."""
+
+    def __init__(self, root):
+        from eevact.eventdata.events import Encoding
+        from eevact.eventdata.streams import read_streams
+
+        self.root = Path(root)
+        meta, self.entries = read_streams(root)
+        self.class_names = list(meta["class_names"])
+        self.encoding = Encoding.from_dict(meta["encoding"])
+
+    def fingerprint(self) -> str:
+        import hashlib
+        from eevact.eventdata.streams import META_FILE
+        h = hashlib.sha256()
+        for p in [self.root / META_FILE, *(e["segments"] for e in self.entries)]:
+            h.update(Path(p).name.encode())
+            h.update(Path(p).read_bytes())
+        return h.hexdigest()
 
 
 def load_train_config(path: str | Path) -> dict:
-    """Reads a run config TOML into ``{"name", "preset", "network", "train", "eval", "encoding"}``.
+    """Reads a run config TOML into ``{"name", "preset", "network", "train", "eval", "encoding",
+    "streams"}``.
 
     ``name`` (str, a label such as the paper's "Two-Path PLIF + EGRU") and ``preset`` (str)
     are optional top-level keys (None when absent); ``[network]`` holds NetworkConfig
     fields (checked when the network is built), ``[train]`` :data:`TRAIN_KEYS`,
-    ``[eval]`` :data:`EVAL_KEYS`, ``[encoding]`` :data:`ENCODING_KEYS` (absent tables: {}).
+    ``[eval]`` :data:`EVAL_KEYS`, ``[encoding]`` :data:`ENCODING_KEYS`, ``[streams]``
+    :data:`~eevact.train.stream_objective.STREAM_KEYS` (how ``train --streams`` trains;
+    absent tables: {}).
     Unknown keys raise InputError naming the file.
     """
     path = Path(path)
@@ -175,7 +218,7 @@ def load_train_config(path: str | Path) -> dict:
             raise InputError(f"config file {path}: {key} must be a string")
     out = {"name": data.get("name"), "preset": data.get("preset")}
     for table, known in (("network", None), ("train", TRAIN_KEYS), ("eval", EVAL_KEYS),
-                         ("encoding", ENCODING_KEYS)):
+                         ("encoding", ENCODING_KEYS), ("streams", STREAM_KEYS)):
         value = data.get(table, {})
         if not isinstance(value, dict):
             raise InputError(f"config file {path}: [{table}] must be a table")
@@ -202,7 +245,7 @@ def _resolve_encoding(base, overrides: dict | None):
     return Encoding.from_dict({**base.to_dict(), **overrides})
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Start:
     """Fine-tuning instead of training from scratch: begin from the trained ``checkpoint``
     (its network, encoding, classes and weights; no calibration) and train the module that
@@ -223,7 +266,7 @@ def _check_positive(name: str, value, kind=int):
     return kind(value)
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class _Dist:
     """This process's place in a torchrun job (rank 0 of 1 outside one)."""
     rank: int = 0
@@ -373,7 +416,7 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
                 network: dict | None = None, encoding: dict | None = None, data_format: str = "folder",
                 device: str = "cpu", threads: int = 2, workers: int = 0, resume: bool = False,
                 log: Callable[[str], None] | None = None, progress: bool = True,
-                from_model: Start | None = None) -> Path:
+                from_model: Start | None = None, streams: "StreamTraining | None" = None) -> Path:
     """Trains a float model on the dataset's train split and writes ``out_dir/model.pt``.
 
     ``preset`` picks the network (:func:`eevact.train.network.network_config`, with the
@@ -396,6 +439,14 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
     rank 0 writes. Returns the path of ``model.pt``. ``from_model``: fine-tune a trained model
     (:class:`Start`; ``preset`` then only picks the optimisation defaults, and ``network`` /
     ``encoding`` overrides are refused: both come from the checkpoint).
+
+    ``streams`` (:class:`~eevact.train.stream_objective.StreamTraining`): ``data_dir`` is a
+    stream folder instead (``eevact data synth --streams``, ``eevact data splice``), and the
+    training items are windows of ``crop_ms`` cut from its train-split streams around each
+    action's onset and in its idle/background stretches
+    (:class:`~eevact.eventdata.stream_windows.StreamWindows`), trained with the paper's loss
+    from each onset plus the rest objective (:mod:`eevact.train.stream_objective`);
+    ``train_acc`` is then over the action windows, from their onsets.
     """
     from torch.utils.data import DataLoader
     from tqdm import tqdm
@@ -425,7 +476,12 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"output folder {out_dir} is a file")
-    source = open_dataset(data_dir, data_format)
+    if streams is not None:
+        if from_model is not None:
+            raise InputError("fine-tuning trains on clips: no --streams")
+        source = _StreamSource(data_dir)
+    else:
+        source = open_dataset(data_dir, data_format)
     fingerprint = source.fingerprint()
     start_net = None
     if from_model is not None:
@@ -449,6 +505,7 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
         frame_shape = tuple(enc.frame_shape)
         derived = {"in_channels": frame_shape[0], "input_size": list(frame_shape[1:]),
                    "n_classes": len(source.class_names)}
+        extra = 0 if streams is None else streams.check(crop_ms, enc.bin_us / 1000).extra_classes
         overrides = dict(network or {})
         for key, value in derived.items():
             given = overrides.get(key, value)
@@ -456,11 +513,14 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
                 raise InputError(f"network {key} = {given!r} contradicts the dataset {data_dir} "
                                  f"({value!r}); it is taken from the data")
         config = network_config(preset, {**overrides, **derived})
+        if extra:  # trained with the background class; saved without it (drop_background)
+            config = network_config(preset, {**overrides, **derived, "n_classes": len(source.class_names) + extra})
     settings = json.loads(json.dumps(plain({
         "preset": preset, "seed": seed, "epochs": epochs, "batch_size": batch_size, "lr": lr,
         "crop_ms": crop_ms, "loss": loss, "tet_every": tet_every, "network": config.to_dict(),
         "encoding": enc.to_dict(), "data_format": data_format, "dataset_sha256": fingerprint,
         "world_size": launch.world,
+        **({} if streams is None else {"streams": streams.to_dict()}),
         **({} if from_model is None else {"start": {"checkpoint_sha256": _sha256(from_model.checkpoint),
                                                **from_model.settings}})})))
     state_path = out_dir / STATE_FILE
@@ -474,14 +534,22 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
     with torch_settings(threads, dev), _process_group(launch, dev):
         torch.manual_seed(seed)
         net = (TwoStreamNet(config) if start_net is None else start_net).to(dev)
-        dataset = EventDataset(source, "train", enc, crop_us=int(round(crop_ms * 1000)),
-                               augment=True, seed=seed)
+        crop_us = int(round(crop_ms * 1000))
+        if streams is None:
+            dataset = EventDataset(source, "train", enc, crop_us=crop_us, augment=True, seed=seed)
+            collate, step_loss = _clip_batch, loss_fn
+        else:
+            dataset = StreamWindows(data_dir, "train", enc, window_us=crop_us,
+                                    max_lead_us=streams.lead_us(crop_us, enc.bin_us),
+                                    rest_per_action=streams.rest_windows, augment=True, seed=seed)
+            collate = _window_batch
+            step_loss = stream_loss(loss_fn, streams, len(source.class_names))
         if len(dataset) == 0:
             raise InputError(f"dataset {data_dir} has no recordings in its train split")
         if state is not None:
             net.load_state_dict(state["model"])
         elif from_model is None:
-            frames, _, lengths = calibration_batch(dataset, batch_size)
+            frames, _, lengths, _ = calibration_batch(dataset, batch_size, collate)
             calibrate_fusion(net, frames.to(dev), lengths.to(dev))
         if launch.rank > 0:
             torch.manual_seed(_rank_seed(seed, launch.rank))
@@ -494,7 +562,7 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
             model = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
         sampler = EpochSampler(dataset, num_replicas=launch.world, rank=launch.rank, shuffle=True, seed=seed)
         loader = DataLoader(_EpochItems(dataset), batch_size=batch_size, sampler=sampler,
-                            collate_fn=collate_padded, num_workers=workers, persistent_workers=workers > 0,
+                            collate_fn=collate, num_workers=workers, persistent_workers=workers > 0,
                             worker_init_fn=_seed_worker if workers else None,
                             generator=torch.Generator().manual_seed(seed), pin_memory=dev.type == "cuda")
         optimizer = torch.optim.Adam(net.parameters(), lr=lr)
@@ -509,19 +577,21 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
             say(f"resuming {state_path} after epoch {start}/{epochs}")
         say(f"{'training' if from_model is None else 'fine-tuning'} {preset if from_model is None else from_model.checkpoint} "
             f"({count_parameters(net):,} parameters, {loss} loss) on {len(dataset)} "
-            f"recordings, {epochs} epochs" + (f", {launch.world} processes" if launch.world > 1 else ""))
+            + ("recordings" if streams is None else
+               f"stream windows ({len(dataset.actions)} action, {dataset.n_rest} rest; rest "
+               f"objective {streams.rest})") + f", {epochs} epochs" + (f", {launch.world} processes" if launch.world > 1 else ""))
         for epoch in range(start, epochs):
             sampler.set_epoch(epoch)
             model.train()
             started = time.monotonic()
             sums: dict[str, float] = {}
-            correct, seen, skipped = 0, 0, 0
+            correct, seen, scored, skipped = 0, 0, 0, 0
             bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", unit="batch",
                        disable=not (progress and launch.main), leave=False)
-            for frames, labels, lengths in bar:
-                frames, labels, lengths = frames.to(dev), labels.to(dev), lengths.to(dev)
+            for frames, labels, lengths, starts in bar:
+                frames, labels, lengths, starts = (x.to(dev) for x in (frames, labels, lengths, starts))
                 v = model(frames.float())
-                parts = loss_fn(v, labels, lengths)
+                parts = step_loss(v, labels, lengths, starts)
                 optimizer.zero_grad(set_to_none=True)
                 parts["loss"].backward()
                 skipped += not clipped_step(net.parameters(), optimizer)
@@ -529,19 +599,22 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
                 n = labels.numel()
                 for key, value in parts.items():
                     sums[key] = sums.get(key, 0.0) + value.item() * n
-                correct += int((mean_membrane(v.detach(), lengths).argmax(dim=1) == labels).sum())
-                seen += n
-                bar.set_postfix(loss=f"{sums['loss'] / seen:.3f}", acc=f"{correct / seen:.3f}")
+                act = labels >= 0       # the action windows (every clip)
+                guess = mean_membrane(v.detach()[:, act], lengths[act], starts[act]).argmax(dim=1)
+                correct += int((guess == labels[act]).sum())
+                seen, scored = seen + n, scored + int(act.sum())
+                bar.set_postfix(loss=f"{sums['loss'] / seen:.3f}", acc=f"{correct / max(scored, 1):.3f}")
             seconds = time.monotonic() - started
-            ranks = _gather([sums, correct, seen, _rng_state(dev)], launch)
+            ranks = _gather([sums, correct, seen, _rng_state(dev), scored], launch)
             total = {key: sum(r[0][key] for r in ranks) for key in sums}
             correct, seen = sum(r[1] for r in ranks), sum(r[2] for r in ranks)
+            scored = sum(r[4] for r in ranks)
             if not math.isfinite(total["loss"]):
                 raise InputError(f"training diverged in epoch {epoch + 1} (loss {total['loss']}); "
                                  f"try a lower learning rate than {lr}")
             entry = {"epoch": epoch + 1, "loss": total["loss"] / seen}
             entry.update({key: total[key] / seen for key in total if key != "loss"})
-            entry.update({"train_acc": correct / seen, "lr": optimizer.param_groups[0]["lr"],
+            entry.update({"train_acc": correct / max(scored, 1), "lr": optimizer.param_groups[0]["lr"],
                           "seconds": round(seconds, 3), "samples": seen,
                           "samples_per_s": round(seen / seconds, 3) if seconds > 0 else None,
                           "samples_per_rank": [r[2] for r in ranks], "skipped_steps": skipped})
@@ -569,9 +642,16 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
                 "parameters": count_parameters(net), "data_dir": recorded_path(data_dir),
                 "dataset_sha256": fingerprint,
                 **({} if from_model is None else from_model.metadata),
+                **({} if streams is None else {"streams": {
+                    **streams.to_dict(), "action_windows": len(dataset.actions),
+                    "rest_windows": dataset.n_rest, "max_lead_us": dataset.max_lead_us}}),
             }
+            weights = {k: t.detach().cpu() for k, t in net.state_dict().items()}
+            if config.n_classes != len(source.class_names):
+                weights = drop_background(weights, len(source.class_names))
+                config = dataclasses.replace(config, n_classes=len(source.class_names))
             final = TwoStreamNet(config)
-            final.load_state_dict({k: t.detach().cpu() for k, t in net.state_dict().items()})
+            final.load_state_dict(weights)
             save_checkpoint(path, final, config, source.class_names, enc.to_dict(), metadata)
         _barrier(launch)
     return path
