@@ -4,7 +4,7 @@ VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.stack-installed
 OUT     ?= out
 
-.PHONY: venv browser test demo bench bench-lava bench-variants bench-kernels bench-train bench-report bench-targets bench-stream bench-netx stream-results resources-table report-artifact-results clean
+.PHONY: venv browser test demo bench bench-lava bench-variants bench-kernels bench-train bench-report bench-targets bench-stream bench-netx stream-results trigger-results resources-table report-artifact-results clean
 
 venv: $(STAMP)
 
@@ -68,6 +68,11 @@ bench-stream: venv
 # too (about 15 minutes) -> docs/results/stream-tiny
 stream-results: venv
 	$(VPY) benchmarks/stream_results.py --out docs/results/stream-tiny
+
+# the trigger trained for its task (train --streams), before and after, against issue 22's
+# targets; one stream on Lava too (about 90 minutes on 2 cores) -> docs/results/trigger-tiny
+trigger-results: venv
+	$(VPY) benchmarks/trigger_results.py --out docs/results/trigger-tiny
 
 # Loihi 2 resources (neurons, synapses, memory, neuro-cores, chips, measured SynOps/step) of
 # every variant, tiny and paper size (about 10 minutes) -> docs/results/loihi2-resources
