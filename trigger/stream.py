@@ -128,6 +128,16 @@ def frame_windows(chunks: Iterable[np.ndarray], encoding: Encoding, window_steps
         yield emit(n)
 
 
+def noting_first_bin(chunks: Iterable[np.ndarray], bin_us: int, holder: list) -> Iterator[np.ndarray]:
+    """``chunks`` passed on unchanged; as the first event passes, its bin's start
+    ``⌊t_first / bin⌋·bin`` (µs, where :func:`frame_windows` starts its bins by default) is
+    appended to ``holder``."""
+    for c in chunks:
+        if not holder and c.size:
+            holder.append(int(c["t"][0]) // bin_us * bin_us)
+        yield c
+
+
 def trigger_events(readout: dict, step0: int, t0_us: int, bin_us: int, class_names,
                    top_k: int, level: int) -> list[dict]:
     """The trigger events in one window of the readout (``v``, ``early``, ``mean`` int64
@@ -241,13 +251,8 @@ def stream_events(net, event_file, out: Path, *, backend: str = "reference",
         t0_holder.append(t0)
         steps = (last - t0) // bin_us + 1
 
-    def chunks():
-        for c in event_file.chunks():
-            if not t0_holder and c.size:
-                t0_holder.append(int(c["t"][0]) // bin_us * bin_us)
-            yield c
-
-    windows = frame_windows(chunks(), encoding, window_steps, result.stats,
+    windows = frame_windows(noting_first_bin(event_file.chunks(), bin_us, t0_holder), encoding,
+                            window_steps, result.stats,
                             t0_us=t0_holder[0] if t0_holder else None, steps=steps)
     trace = _TraceWriter(out, int(readout_node.n_classes), trace_every)
     bar = tqdm(total=steps, unit="step", desc=f"stream ({backend})", disable=not progress)

@@ -215,10 +215,15 @@ def step_labels(segments, steps: int, t0_us: int, bin_us: int) -> np.ndarray:
     labels = np.full(int(steps), -1, dtype=np.int64)
     for s in segments:
         if s.kind == "action":
-            first = max(0, -((t0_us - s.start_us) // bin_us))   # ⌈(start − t0)/bin⌉
-            last = max(0, -((t0_us - s.end_us) // bin_us))
-            labels[first:last] = s.label
+            labels[slice(*segment_steps(s, t0_us, bin_us))] = s.label
     return labels
+
+
+def segment_steps(segment, t0_us: int, bin_us: int) -> tuple[int, int]:
+    """``(first, last)``: the steps ``first ≤ k < last`` whose bin starts in the segment's
+    ``[start, end)``, ``first = max(0, ⌈(start − t0)/bin⌉)``, ``last = max(0, ⌈(end − t0)/bin⌉)``."""
+    return (max(0, -((t0_us - segment.start_us) // bin_us)),
+            max(0, -((t0_us - segment.end_us) // bin_us)))
 
 
 def per_step_map(scores: np.ndarray, labels: np.ndarray, class_names) -> dict:
