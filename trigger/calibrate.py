@@ -202,7 +202,7 @@ def calibrate(node: LIReadout, a: np.ndarray, labels: np.ndarray, lengths: np.nd
         return replay(with_levels(node, early, mean, early_on, mean_on, rest, latency, startup,
                                   int(mean) * int(window)), a)
 
-    result = {"rule": {**asdict(rule), "split": "train", "recordings": int(labels.size),
+    result = {"rule": {**asdict(rule), "split": "train", "source": "clips", "recordings": int(labels.size),
                        "candidates": CANDIDATES}, "rest_floor": rest_floor}
     valid = np.arange(a.shape[0])[:, None] < lengths[None, :]
     vth_max = (1 << VTH_BITS) - 1
@@ -294,47 +294,23 @@ def rest_floor_from_streams(net, root, split: str = "train", progress: bool = Tr
     """The :data:`IDLE_QUANTILE` quantile of the highest class membrane over the steps of the
     ``idle`` segments of the ``split`` streams in the stream folder ``root`` (``eevact data
     synth --streams``): sensor noise and nothing else, which the early level must exceed for
-    the trigger to rest between actions."""
-    from tqdm import tqdm
-
-    from eevact.eventdata.camera import open_event_file
+    the trigger to rest between actions (:func:`eevact.trigger.calibrate_streams.idle_floor`;
+    the streams binned and run as ``eevact stream`` runs them)."""
     from eevact.eventdata.events import Encoding
-    from eevact.eventdata.streams import read_segments, read_streams
-    from eevact.sim.reference import ReferenceStream
-    from eevact.trigger.stream import WINDOW_STEPS, frame_windows
+    from eevact.trigger.calibrate_streams import idle_floor, run_streams, stream_membranes, train_entries
 
-    meta, entries = read_streams(root)
-    if list(meta.get("class_names", [])) != list(net.class_names):
-        raise InputError(f"streams {root} have classes {meta.get('class_names')}, the network "
-                         f"{net.class_names}")
-    entries = [e for e in entries if e.get("split") == split]
-    if not entries:
-        raise InputError(f"the stream folder {root} holds no {split} streams")
-    encoding = Encoding.from_dict(net.encoding)
-    bin_us, levels = encoding.bin_us, []
-    for e in tqdm(entries, desc="rest floor (idle streams)", unit="stream", disable=not progress):
-        idle = [s for s in read_segments(e["segments"], len(net.class_names)) if s.kind == "idle"]
-        stream, t = ReferenceStream(net, 1, count_synops=False), 0
-        for frames in frame_windows(open_event_file(e["path"]).chunks(), encoding, WINDOW_STEPS * 10,
-                                    t0_us=0):
-            v = stream.feed(frames[:, None]).readout["v"][:, 0].numpy().max(axis=1)
-            for s in idle:  # steps wholly inside an idle segment, after the response settled
-                a = max(t, -(-(s.start_us + IDLE_SETTLE_US) // bin_us))
-                b = min(t + v.size, s.end_us // bin_us)
-                if a < b:
-                    levels.append(v[a - t:b - t])
-            t += v.size
-    if not levels:
-        raise InputError(f"the {split} streams of {root} have no idle segments")
-    levels = np.concatenate(levels)
-    return {"source": f"idle segments of the {split} streams", "streams": len(entries),
-            "steps": int(levels.size), "quantile": IDLE_QUANTILE, "settle_us": IDLE_SETTLE_US,
-            "v": int(np.quantile(levels, IDLE_QUANTILE, method="higher"))}
+    streams = run_streams(net, train_entries(net, root, split), progress)
+    node = net.nodes[net.output_name]
+    return idle_floor([stream_membranes(node, s).max(axis=1) for s in streams], streams,
+                      Encoding.from_dict(net.encoding).bin_us, split, root)
 
 
 def write_calibration_plot(trigger: dict, path) -> Path:
-    """Hit rate and coverage over the candidate levels, one panel per level, the chosen
-    level and the targets marked."""
+    """One panel per level over the candidates, the chosen level marked: for clips the hit
+    rate and coverage with their targets; for streams (``rule.source == "streams"``) the
+    false triggers per idle and per background minute with their budgets (left axis) and
+    the fraction of actions caught (right axis: early, with a trigger and with the class in
+    its Top-K set; final, with the right class; the final curve at the chosen window)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -344,26 +320,62 @@ def write_calibration_plot(trigger: dict, path) -> Path:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     rule = trigger["rule"]
-    for ax, key, title, target, chosen, unit in (
-            (axes[0], "early", f"early level (Top-{rule['top_k']} hit at the first crossing)",
-             rule["early_hit"], trigger["vth_early"], "vth_early (compared as << 6)"),
-            (axes[1], "final", "mean level (class of the first final trigger)",
-             rule["final_hit"], trigger["vth_mean"], "vth_mean (state units)")):
-        curve = trigger[key]["curve"]
-        if curve:
-            x = [r["level"] for r in curve]
-            ax.plot(x, [r["hit"] for r in curve], label="hit rate", color="tab:green")
-            ax.plot(x, [r["coverage"] for r in curve], label="coverage", color="tab:blue")
-        ax.axhline(target, color="tab:green", ls=":", lw=0.8)
-        ax.axhline(rule["coverage"], color="tab:blue", ls=":", lw=0.8)
+    panels = ((axes[0], "early", trigger["vth_early"], "vth_early (compared as << 6)"),
+              (axes[1], "final", trigger["vth_mean"], "vth_mean (state units)"))
+    for ax, key, chosen, unit in panels:
+        if rule.get("source") == "streams":
+            _stream_panel(ax, trigger, key)
+        else:
+            _clip_panel(ax, trigger, key)
         ax.axvline(chosen, color="k", lw=1, label=f"chosen {chosen} ({trigger[key]['chosen_by']})")
-        ax.set_ylim(0, 1.02)
         ax.set_xlabel(unit)
-        ax.set_title(title, fontsize=9)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
     return path
+
+
+def _clip_panel(ax, trigger: dict, key: str) -> None:
+    rule = trigger["rule"]
+    title = (f"early level (Top-{rule['top_k']} hit at the first crossing)" if key == "early"
+             else "mean level (class of the first final trigger)")
+    curve = trigger[key]["curve"]
+    if curve:
+        x = [r["level"] for r in curve]
+        ax.plot(x, [r["hit"] for r in curve], label="hit rate", color="tab:green")
+        ax.plot(x, [r["coverage"] for r in curve], label="coverage", color="tab:blue")
+    ax.axhline(rule["early_hit" if key == "early" else "final_hit"], color="tab:green", ls=":", lw=0.8)
+    ax.axhline(rule["coverage"], color="tab:blue", ls=":", lw=0.8)
+    ax.set_ylim(0, 1.02)
+    ax.set_title(title, fontsize=9)
+
+
+def _stream_panel(ax, trigger: dict, key: str) -> None:
+    rule = trigger["rule"]
+    budget = rule[f"max_false_{key}"]
+    curve = [r for r in trigger[key]["curve"]
+             if key == "early" or r["evidence_steps"] == trigger["evidence_steps"]]
+    right = ax.twinx()
+    if curve:
+        x = [r["level"] for r in curve]
+        ax.plot(x, [r["false_idle"] for r in curve], color="tab:red", label="false / idle min")
+        ax.plot(x, [r["false_background"] for r in curve], color="tab:orange",
+                label="false / background min")
+        caught = ((("detected", "with an early trigger"), ("hit", f"Top-{rule['top_k']} hit"))
+                  if key == "early" else (("detected", "with a final trigger"),
+                                          ("correct_rate", "right class")))
+        for (field, label), color in zip(caught, ("tab:blue", "tab:green")):
+            right.plot(x, [r[field] or 0.0 for r in curve], color=color, ls="--",
+                       label=f"actions {label}")
+    ax.axhline(budget["idle"], color="tab:red", ls=":", lw=0.8)
+    ax.axhline(budget["background"], color="tab:orange", ls=":", lw=0.8)
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(-4, 4))
+    ax.set_ylabel("false triggers per minute", fontsize=8)
+    right.set_ylim(0, 1.02)
+    right.set_ylabel("fraction of actions", fontsize=8)
+    right.legend(fontsize=7, loc="upper right")
+    ax.set_title("early level (final off)" if key == "early" else
+                 f"mean level (window {trigger['evidence_steps']} steps, both on)", fontsize=9)
