@@ -319,18 +319,25 @@ def test_a_trigger_survives_the_artifact_round_trip(tmp_path, active_tiny_model)
         (77, 5000, 9, 12345, 12345)
 
 
+def exported_with_streams(active_tiny_model, tmp_path, **streams):
+    """``tmp_path/net.h5``, the tiny model exported, and synthetic streams in
+    ``tmp_path/streams`` (``generate_streams(**streams)``, one test subject)."""
+    from eevact.eventdata.streams import generate_streams
+
+    plain = tmp_path / "net.h5"
+    assert export_lava_main([str(active_tiny_model[2]), "--out", str(plain)]) == 0
+    return plain, generate_streams(tmp_path / "streams", test_subjects=1, **streams)
+
+
 def test_calibrate_trigger_idle_takes_the_rest_floor_from_the_streams(active_tiny_model, tmp_path, capsys):
     """``--idle STREAMS``: the rest floor is the idle streams' (the function behind it is
     worked by hand above), recorded and printed as such, and the early level the command
     chooses lies above it."""
-    from eevact.eventdata.streams import generate_streams
     from eevact.trigger.calibrate import rest_floor_from_streams
 
-    _, data, model_path, _, _ = active_tiny_model
-    plain = tmp_path / "net.h5"
-    assert export_lava_main([str(model_path), "--out", str(plain)]) == 0
-    streams = generate_streams(tmp_path / "streams", seed=1, n_subjects=2, test_subjects=1,
-                               duration_s=10.0, gap_s=(1.0, 1.5))
+    data = active_tiny_model[1]
+    plain, streams = exported_with_streams(active_tiny_model, tmp_path, seed=1, n_subjects=2,
+                                           duration_s=10.0, gap_s=(1.0, 1.5))
     out = tmp_path / "trig.h5"
     assert main(["calibrate-trigger", str(plain), "--data", str(data), "--out", str(out),
                  "--idle", str(streams), "--rest-steps", "40"]) == 0

@@ -40,27 +40,46 @@ def _register_calibrate(sub) -> None:
     p = sub.add_parser(
         "calibrate-trigger", help="choose the readout's early and final trigger levels",
         description="Makes the readout of an exported network a trigger that re-arms: runs the "
-                    "integer reference over the training split, replays the readout exactly on "
-                    "its recorded input for candidate levels, and takes the lowest early level "
-                    "whose Top-K set at the first crossing holds the true class in --early-hit "
-                    "of the recordings that cross, and the lowest mean level whose first final "
-                    "trigger is right in --final-hit of those that trigger (each with at least "
-                    "--coverage of the recordings triggering); the early level is kept above the "
-                    "readout's idle level (--idle streams, else its zero-input level) so that "
-                    "it can rest. Writes a copy of the artifact with the levels, rest_steps and "
-                    "the calibration in its metadata (docs/design.md, 'The trigger').")
+                    "integer reference once over the training split, replays the readout exactly "
+                    "on its recorded input for candidate levels, and writes a copy of the "
+                    "artifact with the levels, rest_steps and the calibration in its metadata "
+                    "(docs/design.md, 'The trigger'). With --streams (untrimmed training streams, "
+                    "what a camera trigger is deployed on) the false-trigger budgets come first: "
+                    "the early level is the lowest whose false early triggers per idle and per "
+                    "background minute are within --max-false-early, the mean level and "
+                    "evidence window the pair within --max-false-final with the most actions "
+                    "whose final trigger has the right class (ties: lower median latency, then "
+                    "lower level). With --data (trimmed clips) the lowest early level whose Top-K "
+                    "set at the first crossing holds the true class in --early-hit of the "
+                    "recordings that cross, and the lowest mean level whose first final trigger is "
+                    "right in --final-hit of those that trigger (each with at least --coverage of "
+                    "the recordings triggering). Either way the early level is kept above the "
+                    "readout's idle level (the streams' idle segments: --streams or --idle; else "
+                    "its zero-input level) so that it can rest.")
     p.add_argument("artifact", type=Path, help="exported network (.h5, from export-lava)")
-    p.add_argument("--data", type=Path, required=True, help="dataset root (its train split is used)")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--streams", type=Path, default=None, metavar="STREAMS",
+                        help="calibrate on the train-split streams of this stream folder "
+                             "(streams.json, eevact data synth --streams or data splice)")
+    source.add_argument("--data", type=Path, default=None,
+                        help="calibrate on the trimmed clips of this dataset's train split")
     p.add_argument("--out", type=Path, required=True, help="artifact to write (.h5)")
     p.add_argument("--idle", type=Path, default=None, metavar="STREAMS",
-                   help="stream folder (eevact data synth --streams) whose train-split idle "
-                        "segments set the readout's resting level (default: its zero-input level)")
-    p.add_argument("--early-hit", type=float, default=0.8, metavar="P",
-                   help="fraction of first early crossings whose Top-K set must hold the class (default 0.8)")
-    p.add_argument("--final-hit", type=float, default=0.8, metavar="Q",
-                   help="fraction of first final triggers that must be right (default 0.8)")
-    p.add_argument("--coverage", type=float, default=0.5, metavar="C",
-                   help="fraction of training recordings that must trigger (default 0.5)")
+                   help="--data: stream folder whose train-split idle segments set the readout's "
+                        "resting level (default: its zero-input level); --streams uses its own")
+    p.add_argument("--max-false-early", type=float, nargs=2, default=None, metavar=("IDLE", "BG"),
+                   help="--streams: false early triggers allowed per idle and per background "
+                        "minute (default 1 3: an early trigger only wakes the next stage)")
+    p.add_argument("--max-false-final", type=float, nargs=2, default=None, metavar=("IDLE", "BG"),
+                   help="--streams: false final triggers allowed per idle and per background "
+                        "minute (default 0.1 0.5: a final trigger acts)")
+    p.add_argument("--early-hit", type=float, default=None, metavar="P",
+                   help="--data: fraction of first early crossings whose Top-K set must hold the "
+                        "class (default 0.8)")
+    p.add_argument("--final-hit", type=float, default=None, metavar="Q",
+                   help="--data: fraction of first final triggers that must be right (default 0.8)")
+    p.add_argument("--coverage", type=float, default=None, metavar="C",
+                   help="--data: fraction of training recordings that must trigger (default 0.5)")
     p.add_argument("--top-k", type=int, default=5, metavar="K", help="size of the early class set (default 5)")
     p.add_argument("--rest-steps", type=int, default=250, metavar="N",
                    help="quiet steps (no class above the early level) after which the trigger "
@@ -71,55 +90,128 @@ def _register_calibrate(sub) -> None:
                    help="use this mean level (state units) instead of calibrating it")
     p.add_argument("--evidence-steps", type=int, default=None, metavar="W",
                    help="the final trigger's evidence window: M restarts at vth_mean*W, so the mean "
-                        "counts W extra steps at 0 (default: the quickest of 0, 25, 50, 100, 200 "
-                        "that meets the targets)")
-    p.add_argument("--batch-size", type=int, default=16, help="recordings run together (default 16)")
+                        "counts W extra steps at 0 (default: chosen among 0, 25, 50, 100, 200 by "
+                        "the rule)")
+    p.add_argument("--batch-size", type=int, default=16,
+                   help="--data: recordings run together (default 16)")
     from eevact.eventdata.cli import add_format_argument
     add_format_argument(p)
     p.set_defaults(func=calibrate_command)
 
 
+#: options that belong to one source only (``calibrate-trigger``), by the source's flag
+_ONLY_FOR = {"--data": ("idle", "early_hit", "final_hit", "coverage"),
+             "--streams": ("max_false_early", "max_false_final")}
+
+
 def calibrate_command(args) -> int:
-    from eevact.deploy.artifact import read_report, write_artifact
-    from eevact.trigger.calibrate import (TriggerRule, apply_trigger, calibrate, collect_readout_input,
-                                          readout_context, rest_floor_from_streams, rest_floor_zero_input,
-                                          write_calibration_plot)
     from eevact.eventdata.formats import dataset_inputs
     from eevact.eventdata.streams import META_FILE as STREAMS_INDEX
-    from eevact.sim.evaluate_cli import open_test_split
 
+    used = "--streams" if args.streams is not None else "--data"
+    for flag, names in _ONLY_FOR.items():
+        given = [n for n in names if getattr(args, n) is not None]
+        if flag != used and given:
+            raise InputError(f"--{given[0].replace('_', '-')} applies to {flag} only, not {used}")
     if args.batch_size < 1:
         raise InputError(f"--batch-size must be positive, got {args.batch_size}")
+    if args.evidence_steps is not None and args.evidence_steps < 0:
+        raise InputError(f"--evidence-steps must be non-negative, got {args.evidence_steps}")
     inputs = [("ARTIFACT", args.artifact), *dataset_inputs("--data", args.data),
-              ("--idle", None if args.idle is None else args.idle / STREAMS_INDEX)]
+              ("--idle", None if args.idle is None else args.idle / STREAMS_INDEX),
+              ("--streams", None if args.streams is None else args.streams / STREAMS_INDEX)]
     check_output_file(args.out, "--out", inputs=inputs)
     check_output_file(args.out.with_suffix(CALIBRATION_PNG), "--out", inputs=inputs)
     net = _artifact(args.artifact)
-    rule = TriggerRule(args.early_hit, args.final_hit, args.coverage, args.top_k,
-                       args.rest_steps).check(len(net.class_names))
+    trigger = (_calibrate_streams if args.streams is not None else _calibrate_clips)(net, args)
+    return _write_trigger(net, trigger, args)
+
+
+def _calibrate_clips(net, args) -> dict:
+    from eevact.sim.evaluate_cli import open_test_split
+    from eevact.trigger.calibrate import (TriggerRule, calibrate, collect_readout_input, readout_context,
+                                          rest_floor_from_streams, rest_floor_zero_input)
+
+    defaults = TriggerRule()
+    rule = TriggerRule(*(defaults.early_hit if args.early_hit is None else args.early_hit,
+                         defaults.final_hit if args.final_hit is None else args.final_hit,
+                         defaults.coverage if args.coverage is None else args.coverage),
+                       args.top_k, args.rest_steps).check(len(net.class_names))
     dataset = open_test_split(net, args.data, args.format, source=args.artifact, split="train")
     floor = (rest_floor_from_streams(net, args.idle) if args.idle is not None
              else rest_floor_zero_input(net))
     a, labels, lengths = collect_readout_input(net, dataset, args.batch_size)
     node, latency, startup = readout_context(net)
-    if args.evidence_steps is not None and args.evidence_steps < 0:
-        raise InputError(f"--evidence-steps must be non-negative, got {args.evidence_steps}")
     trigger = calibrate(node, a, labels, lengths, rule, args.vth_early, args.vth_mean,
                         args.evidence_steps, latency=latency, startup=startup, rest_floor=floor)
     trigger["rule"]["data"] = recorded_path(args.data)
+    return trigger
+
+
+def _calibrate_streams(net, args) -> dict:
+    from eevact.eventdata.events import Encoding
+    from eevact.trigger.calibrate import readout_context
+    from eevact.trigger.calibrate_streams import (MAX_FALSE_EARLY, MAX_FALSE_FINAL, StreamRule,
+                                                  calibrate_streams, run_streams, train_entries)
+
+    rule = StreamRule(tuple(args.max_false_early or MAX_FALSE_EARLY),
+                      tuple(args.max_false_final or MAX_FALSE_FINAL), args.top_k,
+                      args.rest_steps).check(len(net.class_names))
+    streams = run_streams(net, train_entries(net, args.streams))
+    node, latency, startup = readout_context(net)
+    trigger = calibrate_streams(node, streams, net.class_names, Encoding.from_dict(net.encoding).bin_us,
+                                rule, args.vth_early, args.vth_mean, args.evidence_steps,
+                                latency=latency, startup=startup, progress=True)
+    trigger["rule"]["data"] = recorded_path(args.streams)
+    return trigger
+
+
+def _write_trigger(net, trigger: dict, args) -> int:
+    """The calibrated artifact and its plot written, one line per level and one for the rest."""
+    from eevact.deploy.artifact import read_report, write_artifact
+    from eevact.trigger.calibrate import apply_trigger, write_calibration_plot
+
     apply_trigger(net, trigger)
     write_artifact(args.out, net, report=read_report(args.artifact))
     plot = write_calibration_plot(trigger, args.out.with_suffix(CALIBRATION_PNG))
+    rule = trigger["rule"]
     for key, name in (("early", "early level"), ("final", "mean level")):
         c = trigger[key]
-        note = "" if c["met"] else "  (target not met: the best level found)"
         level = trigger["vth_early"] if key == "early" else trigger["vth_mean"]
-        print(f"{name} {level} ({c['chosen_by']}): hit {100 * c['hit']:.1f} %, "
-              f"coverage {100 * c['coverage']:.1f} %{note}")
+        if rule.get("source") == "streams":
+            print(f"{name} {level} ({c['chosen_by']}): {_stream_line(key, c['scores'], rule)}"
+                  f"{'' if c['met'] else '  (budget not met: the fewest false triggers found)'}")
+        else:
+            note = "" if c["met"] else "  (target not met: the best level found)"
+            print(f"{name} {level} ({c['chosen_by']}): hit {100 * c['hit']:.1f} %, "
+                  f"coverage {100 * c['coverage']:.1f} %{note}")
+    floor = trigger["rest_floor"]
     print(f"evidence window {trigger['evidence_steps']} steps (M_rest {trigger['M_rest']}); "
-          f"rest floor {floor['v']} ({floor['source']}); rest_steps {rule.rest_steps} "
+          f"rest floor {floor['v']} ({floor['source']}); rest_steps {rule['rest_steps']} "
           f"-> {args.out}, {plot}")
     return 0
+
+
+def _stream_line(key: str, s: dict, rule: dict) -> str:
+    """A level's stream scores in one line: false triggers per minute against the budget,
+    then the actions it catches (early: its own scores; final: the deployed trigger's)."""
+    trigger = "early" if key == "early" else "final"
+    rates = s["false_per_minute"]
+    budget = rule[f"max_false_{trigger}"]
+    line = (f"false {trigger} triggers {_rate(rates['idle'][trigger])}/idle min, "
+            f"{_rate(rates['background'][trigger])}/background min (budget {budget['idle']:g} / "
+            f"{budget['background']:g}); ")
+    if key == "early":
+        return line + (f"early trigger in {_pct(s['early_detection_rate'])} of {s['actions']} "
+                       f"actions, Top-{rule['top_k']} hit {_pct(s['early_topk_hit_rate'])}")
+    latency = s["latency_ms"]["final_correct"]
+    latency = "–" if latency is None else f"{latency['median']:.0f} ms"
+    return line + (f"right class in {_pct(s['correct_rate'])} of {s['actions']} actions, median "
+                   f"latency {latency}")
+
+
+def _rate(x) -> str:
+    return "–" if x is None else f"{x:.2f}"
 
 
 # --- stream -----------------------------------------------------------------------------------
