@@ -20,8 +20,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_output_paths import _fails_naming as _fails  # noqa: E402
 
 # --- the hand case ---------------------------------------------------------------------------
-# Two classes; the readout neither leaks (dv = 4095: keep 1, (|v|·1) >> 12 = 0 for |v| < 4096
-# ... and v never carries over at these sizes) nor has a bias: v = 64·a exactly, so class c
+# Two classes; the readout keeps 4096 − dv = 1 of v per step ((|v|·1) >> 12 = 0: every v
+# here is below 4096) and has no bias: v = 64·a exactly, so class c
 # crosses an early level L (compared with L << 6) when a_c > L. Bins of 100 ms, so that
 # 600 steps are a minute; t0 = 0, a step k is reported at (k + 1)·100 ms. Rest after 5
 # quiet steps, Top-1, grace 0.5 s.
