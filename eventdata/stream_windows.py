@@ -91,6 +91,10 @@ class StreamWindows(torch.utils.data.Dataset):
         """Selects the phases and rest windows of epoch ``epoch`` (call before each epoch)."""
         self.epoch = int(epoch)
 
+    def __getstate__(self):
+        # DataLoader workers map the streams themselves: a memory map pickles as a copy
+        return {**self.__dict__, "_events": {}}
+
     def stream_events(self, k: int) -> np.ndarray:
         """Stream ``k``'s events, memory-mapped (read as windows slice them)."""
         if k not in self._events:

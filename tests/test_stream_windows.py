@@ -142,3 +142,13 @@ def test_bad_settings_are_named(hand_folder, kwargs, problem):
 def test_a_split_without_streams_is_named(hand_folder):
     with pytest.raises(InputError, match="no stream of split 'test'"):
         StreamWindows(hand_folder, "test", window_us=8000, max_lead_us=0)
+
+
+def test_a_pickled_dataset_maps_its_streams_afresh(hand_folder):
+    import pickle
+    ds = StreamWindows(hand_folder, "train", window_us=8000, max_lead_us=6000, rest_per_action=0)
+    first = ds[0]
+    assert ds._events                                  # the stream is mapped now
+    again = pickle.loads(pickle.dumps(ds))
+    assert again._events == {}
+    assert all(torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b for a, b in zip(first, again[0]))
