@@ -8,6 +8,32 @@ the reference's timing probes choose between the event-driven and the dense conv
 run goes, so the blocks differ) and 160 under cProfile (the split by function: the event-driven conv ``kernels.scatter_conv``,
 torch's dense ``conv2d``, the PLIF kernel ``kernels.plif_chunk``, copies). Two threads, as
 the bench. It prints; nothing is written.
+
+**Expected gain of a channels-last scatter** (written before changing the kernel, from the
+shapes and firing rates of this run: the inputs of the nine convolutions, captured over 30
+windows, are 0.06–0.5 % non-zero). ``scatter_conv`` is 55 % of a step. Per item (one step) its
+work is three passes: scanning the input for non-zero values (``C·H·W`` values, 326 KiB over
+the nine layers), zeroing the output (``C'·H'·W'``: 464,000 values), and about 176,000
+multiply-adds for the events, each a strided write (``H'·W'`` apart). Writing the output
+``(N, H', W', C')`` makes the multiply-add loop contiguous (eight float32 lanes of AVX2, one
+cache line per tap instead of ``C'``): a 2–4× faster scatter at best. But what follows reads
+``(N, C', H', W')`` (the PLIF's neuron order, the recorded traces), so the output must be
+transposed back: one strided pass over all 464,000 output values, more than the 176,000 strided
+writes it saves, and the first conv (16 × 100 × 100 outputs, 13 events per step) pays the whole
+pass for almost no events. Expected: the kernel about as fast as now (0.7–1.3× per layer,
+faster only on the wide layers, 128 and 256 channels), so no gain in steps/s; kept
+channels-last through the network (no transpose) it could save at most the scatter's share,
+a third of the kernel (about 18 % of a step, 1.2× steps/s), at the price of changing every
+node's layout. A cheaper lever the shapes show: ``_any_nonzero`` reads a row by 64-bit words
+only when its length is a multiple of 8 values, and none of the paper preset's rows is (100,
+50, 25, 13 wide), so the scan compares byte by byte; scanning each item as one flat run of
+words would make the scan about 8× cheaper. In a single-threaded throwaway timing of the
+kernel alone the scan was a third of it, so expect the kernel about 1.5× faster and a step
+about 20 % faster (1.2× steps/s). (Not a blind forecast: before writing this, throwaway
+drafts of both were timed on the captured inputs, kernel alone, one thread, machine under
+load: channels-last with the transpose 0.97× the current kernel's time, the flat scan 0.35×,
+the flat scan with a channels-last buffer written back only where events landed 0.40×; the
+measured step-level A/B is in docs/design.md.)
 """
 from __future__ import annotations
 
