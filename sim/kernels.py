@@ -237,63 +237,60 @@ def sdn_chunk(a, kind, shift, bias, theta, relu, cum_error, state_exp, sigma, ac
 # these give bit for bit what the dense operator gives (tests/test_kernels.py).
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _any_nonzero(row):
-    """Whether the C-contiguous 1-D ``row`` (any integer or bool dtype) holds a non-zero
-    value; read as 64-bit words when its length allows (8 bool spikes per compare: at a
-    1 % firing rate most image rows are all zero)."""
-    per_word = 8 // row.itemsize
-    if row.shape[0] % per_word == 0:
-        words = row.view(np.uint64)
-        for j in range(words.shape[0]):
-            if words[j] != 0:
-                return True
-        return False
-    for f in range(row.shape[0]):
-        if row[f] != 0:
-            return True
-    return False
-
-
 @numba.njit(parallel=True, cache=True, nogil=True)
 def scatter_conv(x, w, sy, sx, py, px, out):
     """``out[n] = conv2d(x[n], w)`` (cross-correlation, stride ``(sy, sx)``, zero padding
-    ``(py, px)``) by scattering each non-zero ``x[n, c, y, x']`` into the outputs it reaches;
-    returns the number of non-zero inputs.
+    ``(py, px)``) by scattering each non-zero ``x[n, c, y, x']`` into the outputs it reaches,
+    ``out[n, o, (y + py − ky)/sy, (x' + px − kx)/sx] += x[n, c, y, x'] · w[c, ky, kx, o]``
+    where both quotients are whole and in range; returns the number of non-zero inputs.
 
-    ``x``: ``(N, C, H, W)`` C-contiguous (bool or integers), skipped a row at a time where a
-    row is all zero; ``w``: ``(C, kh, kw, C')``, the weights with the output channel last
-    (one contiguous row per input tap); ``out``: ``(N, C', H', W')`` float32 or int64,
-    overwritten (zeroed here, item by item, so that each item's output is in cache when its
-    events arrive: a few KiB, in L1 however it is strided)."""
+    ``x``: ``(N, C, H, W)`` C-contiguous (bool or integers); ``w``: ``(C, kh, kw, C')``, the
+    weights with the output channel last (one contiguous row per input tap); ``out``:
+    ``(N, C', H', W')`` float32 or int64, overwritten (zeroed here, item by item, so that each
+    item's output is in cache when its events arrive).
+
+    **Scan.** Each item's ``C·H·W`` values are read as one flat run of 64-bit words (8 bool
+    or uint8 values per compare, 1 int64), and only a non-zero word is looked into value by
+    value; the values after the last whole word are read one by one. At the 0.1–0.5 % firing
+    rates of the paper preset nearly every word is zero. (Per image row, as before, a row
+    whose length is not a multiple of 8 values — every row of the paper preset: 100, 50,
+    25, 13 wide — was read bytewise, a third of the kernel's time.) A non-zero value's
+    position ``f`` in the run is ``c·H·W + y·W + x'``."""
     n_items, channels, height, width = x.shape
     kh, kw = w.shape[1], w.shape[2]
     co, ho, wo = out.shape[1], out.shape[2], out.shape[3]
+    plane = height * width
+    size = channels * plane
+    per_word = 8 // x.itemsize
+    n_words = size // per_word
     nonzero = 0
     for n in numba.prange(n_items):
         out[n] = 0
-        for c in range(channels):
-            for y in range(height):
-                row = x[n, c, y]
-                if not _any_nonzero(row):
+        flat = x[n].reshape(size)
+        words = flat[:n_words * per_word].view(np.uint64)
+        for j in range(n_words + 1):  # the last: the values after the whole words
+            if j < n_words and words[j] == 0:
+                continue
+            for f in range(j * per_word, min(size, (j + 1) * per_word)):
+                value = flat[f]
+                if value == 0:
                     continue
-                for xx in range(width):
-                    value = row[xx]
-                    if value == 0:
+                nonzero += 1
+                c = f // plane
+                y = (f - c * plane) // width
+                xx = f - c * plane - y * width
+                for ky in range(kh):
+                    oy = y + py - ky
+                    if oy < 0 or oy % sy != 0 or oy // sy >= ho:
                         continue
-                    nonzero += 1
-                    for ky in range(kh):
-                        oy = y + py - ky
-                        if oy < 0 or oy % sy != 0 or oy // sy >= ho:
+                    oy //= sy
+                    for kx in range(kw):
+                        ox = xx + px - kx
+                        if ox < 0 or ox % sx != 0 or ox // sx >= wo:
                             continue
-                        oy //= sy
-                        for kx in range(kw):
-                            ox = xx + px - kx
-                            if ox < 0 or ox % sx != 0 or ox // sx >= wo:
-                                continue
-                            ox //= sx
-                            for o in range(co):
-                                out[n, o, oy, ox] += value * w[c, ky, kx, o]
+                        ox //= sx
+                        for o in range(co):
+                            out[n, o, oy, ox] += value * w[c, ky, kx, o]
     return nonzero
 
 

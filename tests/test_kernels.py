@@ -114,7 +114,9 @@ def _inputs(rng, shape, density, kind):
 @pytest.mark.parametrize("kind", ["spikes", "counts", "graded"])
 @pytest.mark.parametrize("kernel, stride, padding", [((3, 3), (1, 1), (1, 1)), ((3, 3), (2, 2), (1, 1)),
                                                      ((5, 3), (2, 1), (2, 0)), ((2, 2), (2, 2), (0, 0))])
-@pytest.mark.parametrize("in_shape", [(3, 11, 9), (2, 8, 8)])  # 1-byte rows read bytewise, by words
+# (3, 11, 9): 297 values per item, so items begin inside a word and end in a tail read value
+# by value; (2, 8, 8): whole words
+@pytest.mark.parametrize("in_shape", [(3, 11, 9), (2, 8, 8)])
 def test_scatter_conv_equals_the_dense_convolution(kind, kernel, stride, padding, in_shape):
     """Every non-zero input's taps land where ``conv2d`` reads them: padding on each side,
     strides that skip input rows or columns, non-square kernels; float32 and int64 sums,
@@ -132,6 +134,31 @@ def test_scatter_conv_equals_the_dense_convolution(kind, kernel, stride, padding
         nonzero = scatter_conv(x.numpy(), taps.numpy().astype(dtype), *stride, *padding, out)
         assert nonzero == int((x != 0).sum()) > 0
         assert np.array_equal(out.astype(np.int64), expected.numpy())
+
+
+@pytest.mark.parametrize("dtype", [torch.bool, torch.uint8, torch.int16, torch.int32, torch.int64])
+def test_scatter_conv_finds_every_value_of_the_word_scan(dtype):
+    """The scan reads each item as 64-bit words of 8, 4, 2 or 1 values and the values after
+    the last whole word one by one: non-zero values at an item's first and last position, on
+    both sides of word boundaries, and an all-zero item, with 3·5·7 = 105 values per item (a
+    multiple of no word for these dtypes but int64), each land where ``conv2d`` reads them."""
+    from eevact.sim.kernels import scatter_conv
+    x = torch.zeros((4, 3, 5, 7), dtype=torch.int64)
+    flat = x.view(4, -1)
+    flat[0, [0, 104]] = 1                      # first and last value: the tail for 1-4-byte values
+    flat[1, [7, 8, 15, 16, 63, 64]] = 1        # either side of word boundaries (8 per word)
+    flat[2, [1, 2, 3, 4, 101, 102, 103]] = 1   # 2 and 4 per word
+    # item 3 stays all zero
+    x = (x != 0) if dtype == torch.bool else x.to(dtype) * (-3 if dtype != torch.uint8 else 3)
+    rng = np.random.default_rng(11)
+    w = torch.from_numpy(rng.integers(-128, 128, (6, 3, 3, 3)))
+    expected = F_conv(x, w, (2, 1), (1, 1))
+    taps = w.permute(1, 2, 3, 0).contiguous().numpy()
+    for out_dtype in (np.float32, np.int64):
+        out = np.full(expected.shape, -5, out_dtype)
+        assert scatter_conv(x.numpy(), taps.astype(out_dtype), 2, 1, 1, 1, out) == 15
+        assert np.array_equal(out.astype(np.int64), expected.numpy())
+        assert not out[3].any()
 
 
 def F_conv(x, w, stride, padding):
