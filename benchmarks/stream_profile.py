@@ -9,6 +9,15 @@ run goes, so the blocks differ) and 160 under cProfile (the split by function: t
 torch's dense ``conv2d``, the PLIF kernel ``kernels.plif_chunk``, copies). Two threads, as
 the bench. It prints; nothing is written.
 
+``--baseline OTHER/sim/kernels.py``: an A/B of this checkout's compiled kernels against
+another's, in one process, for a machine whose load cannot be controlled: two streams on the
+same windows, one built and fed with the other file's kernels swapped into
+``eevact.sim.kernels`` (the reference imports them from there when it builds an operator or
+runs a node), blocks of :data:`AB_WINDOWS` windows alternating baseline, this, baseline,
+this, … (``--pairs``, 3 by default), each block's steps/s and the 1-minute load average, the
+ratio of each pair and their median; the two streams' readouts are checked equal (the
+kernels must give the same integers). No profile then.
+
 **Expected gain of a channels-last scatter** (written before changing the kernel, from the
 shapes and firing rates of this run: the inputs of the nine convolutions, captured over 30
 windows, are 0.06–0.5 % non-zero). ``scatter_conv`` is 55 % of a step. Per item (one step) its
@@ -37,8 +46,13 @@ measured step-level A/B is in docs/design.md.)
 """
 from __future__ import annotations
 
+import argparse
+import contextlib
 import cProfile
+import importlib.util
+import os
 import pstats
+import statistics
 import sys
 import tempfile
 import time
@@ -47,7 +61,72 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def main() -> int:
+#: windows (of 50 steps) per timed block of the A/B
+AB_WINDOWS = 30
+
+
+@contextlib.contextmanager
+def _kernels_of(path: Path | None):
+    """``eevact.sim.kernels`` with the compiled functions of the file ``path`` swapped in
+    (None: as it is), restored on exit."""
+    from eevact.sim import kernels
+    if path is None:
+        yield
+        return
+    spec = importlib.util.spec_from_file_location("baseline_kernels", path)
+    other = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(other)
+    names = [n for n in vars(kernels) if hasattr(vars(kernels)[n], "py_func") and hasattr(other, n)]
+    saved = {n: getattr(kernels, n) for n in names}
+    try:
+        for n in names:
+            setattr(kernels, n, getattr(other, n))
+        yield
+    finally:
+        for n, f in saved.items():
+            setattr(kernels, n, f)
+
+
+def _timed_block(stream, windows) -> tuple[float, list]:
+    """Steps/s of feeding ``windows`` to ``stream``, and their readouts."""
+    t0 = time.perf_counter()
+    readouts = [stream.feed(frames[:, None]).readout for frames in windows]
+    return sum(int(f.shape[0]) for f in windows) / (time.perf_counter() - t0), readouts
+
+
+def _ab(net, windows, baseline: Path, pairs: int) -> None:
+    import torch
+
+    from eevact.sim.reference import ReferenceStream
+    streams = {}
+    for way, path in (("baseline", baseline), ("this", None)):
+        with _kernels_of(path):
+            streams[way] = ReferenceStream(net, 1, count_synops=False)
+            for frames in windows[:20]:   # warm-up: compiles, and the engine's first choices
+                streams[way].feed(frames[:, None])
+    ratios, lo = [], 20
+    for pair in range(pairs):
+        block = [windows[(lo + i) % len(windows)] for i in range(AB_WINDOWS)]
+        lo += AB_WINDOWS
+        rates, readouts = {}, {}
+        for way, path in (("baseline", baseline), ("this", None)):
+            with _kernels_of(path):
+                rates[way], readouts[way] = _timed_block(streams[way], block)
+            print(f"pair {pair + 1} {way:8}: {rates[way]:7.0f} steps/s  (load average "
+                  f"{os.getloadavg()[0]:.2f})", flush=True)
+        assert all(torch.equal(a[k], b[k]) for a, b in zip(*readouts.values()) for k in a), \
+            "the two kernels' readouts differ"
+        ratios.append(rates["this"] / rates["baseline"])
+        print(f"pair {pair + 1}: this / baseline = {ratios[-1]:.2f}", flush=True)
+    print(f"median ratio over {pairs} pairs: {statistics.median(ratios):.2f} "
+          f"(readouts identical)")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--baseline", type=Path, help="another checkout's sim/kernels.py: A/B")
+    parser.add_argument("--pairs", type=int, default=3)
+    args = parser.parse_args(argv)
     import torch
 
     import bench
@@ -64,17 +143,15 @@ def main() -> int:
     enc = Encoding.from_dict(net.encoding)
     events, _ = render_stream(0, 11, 9, 20_000_000, enc.sensor_size)
     windows = list(frame_windows(iter([events]), enc, 50))
+    if args.baseline is not None:
+        _ab(net, windows, args.baseline, args.pairs)
+        return 0
     stream = ReferenceStream(net, 1, count_synops=False)
     for frames in windows[:20]:
         stream.feed(frames[:, None])
     for lo, hi in ((20, 100), (100, 180)):   # two blocks: the engine's choices settle
-        t0 = time.perf_counter()
-        for frames in windows[lo:hi]:
-            stream.feed(frames[:, None])
-        seconds = time.perf_counter() - t0
-        steps = sum(int(f.shape[0]) for f in windows[lo:hi])
-        print(f"windows {lo}-{hi}: {steps} steps in {seconds:.2f} s: {steps / seconds:.0f} steps/s "
-              f"(batch 1, no profiler)")
+        rate, _ = _timed_block(stream, windows[lo:hi])
+        print(f"windows {lo}-{hi}: {rate:.0f} steps/s (batch 1, no profiler)")
     profile = cProfile.Profile()
     profile.enable()
     for frames in windows[:160]:
