@@ -14,7 +14,16 @@ half show whether it trends with the stream's length or only moves within a band
 of a longer run meets the top of the band more often).
 
 Also measured: the reference at batch 1 and batch 32 on the paper preset (per sample, the
-same recording), the figure ``make bench`` reports as ``sample·steps/s``.
+same recording), the figure ``make bench`` reports as ``sample·steps/s``; and several
+cameras served by one process (``cameras``, :data:`CAMERAS`: 1, 2, 4): ``ReferenceStream(net,
+N)`` fed, window by window, the 50-step windows of N different 1-minute streams (each
+binned as ``eevact stream`` bins its file, inside the timed loop), so that one pass of every
+kernel serves all N; recorded are the steps/s per camera, the camera·steps/s in total
+(N × that) and whether N cameras at 2 ms bins keep up (500 steps/s each: four need 2,000
+camera·steps/s). What is not in it: the trigger's decisions and files, which
+``eevact stream`` adds per camera (the trigger rule itself runs in the readout kernel, so
+it is in). Batch item k of such a stream is stream k alone, bit for bit
+(``tests/test_stream_batch.py``).
 
 Expected before measuring (from throwaway timings on a quiet machine): tiny about
 7,000–8,000 steps/s, paper about 1,000 steps/s at batch 1 (target 500, aim 2,000), the
@@ -38,6 +47,8 @@ MODELS = ROOT / "docs/results/integer-tiny/models"
 TINY = {"plif": "e8d0f976", "plif+egu": "8df6dc83", "plif+egru": "ac179ecf",
         "adlif": "71dc10a5", "adlif+egu": "ee77e351", "adlif+egru": "c36712fc"}
 MINUTES = (1, 10)
+#: how many cameras one process serves in the ``cameras`` runs (1-minute streams each)
+CAMERAS = (1, 2, 4)
 BIN_US = 2000
 #: how often the resident memory is sampled while a stream runs (seconds)
 RSS_SAMPLE_S = 0.25
@@ -122,14 +133,44 @@ def _phase(artifact: Path, events: Path) -> dict:
             "peak_rss_mib": round(bench.peak_rss_mib(), 1)}
 
 
-def _write_stream(path: Path, minutes: int, sensor_size) -> Path:
+def _write_stream(path: Path, minutes: int, sensor_size, index: int = 0) -> Path:
+    """Synthetic stream ``index`` of subject 10 (the cameras' streams: 0, 1, 2, …)."""
     import numpy as np
 
     from eevact.eventdata.streams import render_stream
     if not path.is_file():
-        events, _ = render_stream(0, 10, 0, minutes * 60_000_000, sensor_size)
+        events, _ = render_stream(0, 10, index, minutes * 60_000_000, sensor_size)
         np.save(path, events)
     return path
+
+
+def _cameras_phase(artifact: Path, events: list[Path]) -> dict:
+    """``len(events)`` camera streams served by one ``ReferenceStream``: each window's
+    frames of every stream stacked on the batch axis ``(t, N, 2, H, W)`` (the streams are
+    equally long; a window is cut to the shortest of its N), binned inside the timed loop."""
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(2)
+    from eevact.deploy.artifact import read_artifact
+    from eevact.eventdata.events import Encoding
+    from eevact.sim.reference import ReferenceStream
+    from eevact.trigger.stream import frame_windows
+
+    net = read_artifact(artifact)
+    enc = Encoding.from_dict(net.encoding)
+    recordings = [np.load(path) for path in events]
+    stream = ReferenceStream(net, len(events), count_synops=False)
+    t0, steps = time.perf_counter(), 0
+    for windows in zip(*(frame_windows(iter([r]), enc, 50) for r in recordings)):
+        n = min(w.shape[0] for w in windows)
+        stream.feed(np.stack([w[:n] for w in windows], axis=1))
+        steps += n
+    seconds = time.perf_counter() - t0
+    return {"cameras": len(events), "steps": steps, "seconds": round(seconds, 2),
+            "steps_per_s_per_camera": round(steps / seconds, 1),
+            "camera_steps_per_s": round(len(events) * steps / seconds, 1),
+            "realtime_at_2ms": steps / seconds * BIN_US * 1e-6 >= 1}
 
 
 def _batch_phase(artifact: Path, data: Path, batch: int) -> dict:
@@ -170,12 +211,15 @@ def main(argv=None) -> int:
     parser.add_argument("--variants", nargs="+", default=[*TINY, "paper"])
     parser.add_argument("--phase", help=argparse.SUPPRESS)
     parser.add_argument("--artifact", type=Path, help=argparse.SUPPRESS)
-    parser.add_argument("--events", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--events", type=Path, nargs="+", help=argparse.SUPPRESS)
     parser.add_argument("--batch", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--data", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.phase == "stream":
-        print(json.dumps(_phase(args.artifact, args.events)))
+        print(json.dumps(_phase(args.artifact, args.events[0])))
+        return 0
+    if args.phase == "cameras":
+        print(json.dumps(_cameras_phase(args.artifact, args.events)))
         return 0
     if args.phase == "batch":
         print(json.dumps(_batch_phase(args.artifact, args.data, args.batch)))
@@ -211,11 +255,18 @@ def main(argv=None) -> int:
                 entry["batch"] = {f"b{b}": _run("--phase", "batch", "--artifact", artifact, "--data", data,
                                                 "--batch", b) for b in (1, 32)}
                 print(f"stream bench: paper batches: {entry['batch']}", flush=True)
+                streams = [_write_stream(tmp / f"camera-{k}-1min-{sensor[0]}x{sensor[1]}.npy", 1,
+                                         sensor, index=k) for k in range(max(CAMERAS))]
+                entry["cameras"] = {f"n{n}": _run("--phase", "cameras", "--artifact", artifact,
+                                                  "--events", *streams[:n]) for n in CAMERAS}
+                entry["four_cameras_at_2ms"] = entry["cameras"]["n4"]["realtime_at_2ms"]
+                print(f"stream bench: paper cameras: {entry['cameras']}", flush=True)
             results[variant] = entry
     payload = {"name": "stream", "command": "make bench-stream", "bin_us": BIN_US,
                "window_steps": 50, "backend": "reference", "targets": {
                    "paper_b1_steps_per_s": 500, "paper_b1_aim": 2000,
-                   "paper_b32_per_sample_faster_than_b1": True, "memory": "flat"},
+                   "paper_b32_per_sample_faster_than_b1": True, "memory": "flat",
+                   "paper_cameras_aim": "4 cameras at 2 ms bins in one process: 2000 camera-steps/s"},
                "variants": results, "machine": bench._machine()}
     path = args.out / "stream.json"
     write_text(path, json.dumps(payload, indent=1) + "\n")
