@@ -16,7 +16,10 @@ same windows, one built and fed with the other file's kernels swapped into
 runs a node), blocks of :data:`AB_WINDOWS` windows alternating baseline, this, baseline,
 this, … (``--pairs``, 3 by default), each block's steps/s and the 1-minute load average, the
 ratio of each pair and their median; the two streams' readouts are checked equal (the
-kernels must give the same integers). No profile then.
+kernels must give the same integers). Every synapse operator runs event-driven in both
+(``force``: the reference's timing probes, noisy under load, would otherwise choose
+differently in the two streams; at these firing rates they choose the events anyway). No
+profile then.
 
 **Expected gain of a channels-last scatter** (written before changing the kernel, from the
 shapes and firing rates of this run: the inputs of the nine convolutions, captured over 30
@@ -62,7 +65,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 #: windows (of 50 steps) per timed block of the A/B
-AB_WINDOWS = 30
+AB_WINDOWS = 20
 
 
 @contextlib.contextmanager
@@ -75,6 +78,7 @@ def _kernels_of(path: Path | None):
         return
     spec = importlib.util.spec_from_file_location("baseline_kernels", path)
     other = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = other   # numba's cache looks the module up by name
     spec.loader.exec_module(other)
     names = [n for n in vars(kernels) if hasattr(vars(kernels)[n], "py_func") and hasattr(other, n)]
     saved = {n: getattr(kernels, n) for n in names}
@@ -102,6 +106,9 @@ def _ab(net, windows, baseline: Path, pairs: int) -> None:
     for way, path in (("baseline", baseline), ("this", None)):
         with _kernels_of(path):
             streams[way] = ReferenceStream(net, 1, count_synops=False)
+            for op in streams[way].program.ops.values():
+                if hasattr(op, "force"):
+                    op.force = "events"
             for frames in windows[:20]:   # warm-up: compiles, and the engine's first choices
                 streams[way].feed(frames[:, None])
     ratios, lo = [], 20
