@@ -147,7 +147,8 @@ def _write_stream(path: Path, minutes: int, sensor_size, index: int = 0) -> Path
 def _cameras_phase(artifact: Path, events: list[Path]) -> dict:
     """``len(events)`` camera streams served by one ``ReferenceStream``: each window's
     frames of every stream stacked on the batch axis ``(t, N, 2, H, W)`` (the streams are
-    equally long; a window is cut to the shortest of its N), binned inside the timed loop."""
+    equally long; a window is cut to the shortest of its N), binned inside the timed loop,
+    which starts after the first window."""
     import numpy as np
     import torch
 
@@ -161,11 +162,14 @@ def _cameras_phase(artifact: Path, events: list[Path]) -> dict:
     enc = Encoding.from_dict(net.encoding)
     recordings = [np.load(path) for path in events]
     stream = ReferenceStream(net, len(events), count_synops=False)
-    t0, steps = time.perf_counter(), 0
+    t0, steps = None, 0
     for windows in zip(*(frame_windows(iter([r]), enc, 50) for r in recordings)):
         n = min(w.shape[0] for w in windows)
         stream.feed(np.stack([w[:n] for w in windows], axis=1))
-        steps += n
+        if t0 is None:   # the first window untimed: it loads the compiled kernels
+            t0 = time.perf_counter()
+        else:
+            steps += n
     seconds = time.perf_counter() - t0
     return {"cameras": len(events), "steps": steps, "seconds": round(seconds, 2),
             "steps_per_s_per_camera": round(steps / seconds, 1),
