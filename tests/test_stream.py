@@ -427,6 +427,23 @@ def test_stream_window_steps_flag_changes_the_windows_not_the_triggers(hand, tmp
             str(tmp_path / "w0"), "--window-steps", "0"], tmp_path, capsys, "--window-steps must be positive")
 
 
+def test_stream_threads_flag_sets_the_pools_not_the_triggers(hand, tmp_path, capsys):
+    import numba
+    import torch
+
+    before = (numba.get_num_threads(), torch.get_num_threads())
+    try:
+        lines1, v1, _ = _stream_cli(hand, tmp_path / "t1", "--threads", "1")
+        assert (numba.get_num_threads(), torch.get_num_threads()) == (1, 1)
+    finally:
+        numba.set_num_threads(before[0])
+        torch.set_num_threads(before[1])
+    assert schedule(lines1) == TEST_SCHEDULE and np.array_equal(v1, hand_membranes(TEST_BURSTS, TEST_STEPS)[::10])
+    capsys.readouterr()
+    _fails(["stream", str(hand / "trig.h5"), "--events", str(hand / "s.npy"), "--out",
+            str(tmp_path / "t0"), "--threads", "0"], tmp_path, capsys, "--threads must be in 1..")
+
+
 def test_stream_segments_flag_draws_the_segments_given(hand, tmp_path, capsys):
     import shutil
 

@@ -34,6 +34,28 @@ def _artifact(path: Path):
     return read_artifact(path)
 
 
+def add_threads_argument(p) -> None:
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="CPU threads of the reference's compiled kernels and of torch (default: "
+                        "every core); several streams on one machine: --threads 1 in each process, "
+                        "whose thread pools would otherwise spin waiting for each other "
+                        "(docs/design.md, 'Performance of the integer reference')")
+
+
+def use_threads(n: int | None) -> None:
+    """``--threads``: numba's and torch's thread counts for this process (None: left)."""
+    if n is None:
+        return
+    import numba
+    import torch
+
+    if isinstance(n, bool) or not 1 <= n <= numba.config.NUMBA_NUM_THREADS:
+        raise InputError(f"--threads must be in 1..{numba.config.NUMBA_NUM_THREADS} (this machine's "
+                         f"cores), got {n}")
+    numba.set_num_threads(n)
+    torch.set_num_threads(n)
+
+
 # --- calibrate-trigger ----------------------------------------------------------------------
 
 def _register_calibrate(sub) -> None:
@@ -96,6 +118,7 @@ def _register_calibrate(sub) -> None:
                    help="--data: recordings run together (default 16)")
     from eevact.eventdata.cli import add_format_argument
     add_format_argument(p)
+    add_threads_argument(p)
     p.set_defaults(func=calibrate_command)
 
 
@@ -105,6 +128,7 @@ _ONLY_FOR = {"--data": ("idle", "early_hit", "final_hit", "coverage"),
 
 
 def calibrate_command(args) -> int:
+    use_threads(args.threads)
     from eevact.eventdata.formats import dataset_inputs
     from eevact.eventdata.streams import META_FILE as STREAMS_INDEX
 
@@ -243,6 +267,7 @@ def _register_stream(sub) -> None:
                         "a trigger is reported at most N steps after its step")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no line per trigger")
     add_device_argument(p)
+    add_threads_argument(p)
     p.set_defaults(func=stream_command)
 
 
@@ -256,6 +281,7 @@ def _segments_for(events: Path, given: Path | None, n_classes: int):
 
 
 def stream_command(args) -> int:
+    use_threads(args.threads)
     from eevact.eventdata.camera import open_event_file
     from eevact.eventdata.events import Encoding
     from eevact.trigger.stream import OUTPUT_FILES, SUMMARY_FILE, stream_events
@@ -321,10 +347,12 @@ def _register_evaluate(sub) -> None:
                         f"{' '.join(f'{o:g}' for o in START_OFFSETS_S)})")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N streams")
     add_device_argument(p)
+    add_threads_argument(p)
     p.set_defaults(func=evaluate_streams_command)
 
 
 def evaluate_streams_command(args) -> int:
+    use_threads(args.threads)
     import numpy as np
 
     from eevact.atomic import write_text
