@@ -68,46 +68,54 @@ def main(argv=None) -> int:
                                "steps_per_s_before": before})
         return 0
 
-    # one test stream, cut to LAVA_STREAM_S seconds, on both backends
+    check = lava_check(trig, streams, out / "lava", LAVA_STREAM_S)
+    summary = json.loads((out / "streams" / "streams.json").read_text())
+    trigger = json.loads(json.dumps(summary["trigger"]))
+    write_readme(out, summary, trigger, check)
+    print(json.dumps(check, indent=1))
+    return 0 if check["identical_trigger_events"] and check["identical_readout_membranes"] else 1
+
+
+def lava_check(trig: Path, streams: Path, out: Path, seconds: float) -> dict:
+    """The first ``seconds`` of the first test stream of ``streams`` through the calibrated
+    ``trig`` on both backends (``eevact stream``, reference and Lava); writes ``out/``
+    (``reference/``, ``lava/``, ``check.json``) and returns the comparison: whether the
+    trigger events (JSON lines) and the decimated readout membranes are identical."""
     import numpy as np
+    from dataclasses import replace
 
     from eevact.eventdata.streams import read_segments, read_streams, segments_path, write_segments
     meta, entries = read_streams(streams)
     entry = next(e for e in entries if e["split"] == "test")
     events = np.load(entry["path"])
-    cut = events[events["t"] < LAVA_STREAM_S * 1_000_000]
-    clip = out / "lava" / "stream.npy"
-    clip.parent.mkdir(exist_ok=True)
+    cut = events[events["t"] < seconds * 1_000_000]
+    out.mkdir(parents=True, exist_ok=True)
+    clip = out / "stream.npy"
     np.save(clip, cut)
-    segs = [s for s in read_segments(entry["segments"]) if s.start_us < LAVA_STREAM_S * 1_000_000]
-    from dataclasses import replace
+    segs = [s for s in read_segments(entry["segments"]) if s.start_us < seconds * 1_000_000]
     segs[-1] = replace(segs[-1], end_us=min(segs[-1].end_us, int(cut["t"].max()) + 1))
     write_segments(segments_path(clip), segs)
     timings = {}
     for backend in ("reference", "lava"):
         started = time.monotonic()
-        eevact("stream", str(trig), "--events", str(clip), "--out", str(out / "lava" / backend),
+        eevact("stream", str(trig), "--events", str(clip), "--out", str(out / backend),
                "--backend", backend, "--quiet")
         timings[backend] = round(time.monotonic() - started, 1)
     clip.unlink()
-    ref = np.load(out / "lava" / "reference" / "readout.npz")
-    lav = np.load(out / "lava" / "lava" / "readout.npz")
-    same_triggers = ((out / "lava" / "reference" / "triggers.jsonl").read_text()
-                     == (out / "lava" / "lava" / "triggers.jsonl").read_text())
-    lines = (out / "lava" / "reference" / "triggers.jsonl").read_text().splitlines()
-    check = {"stream": Path(entry["path"]).name, "seconds": LAVA_STREAM_S,
-             "steps": json.loads((out / "lava" / "lava" / "stream.json").read_text())["steps"],
+    ref = np.load(out / "reference" / "readout.npz")
+    lav = np.load(out / "lava" / "readout.npz")
+    same_triggers = ((out / "reference" / "triggers.jsonl").read_text()
+                     == (out / "lava" / "triggers.jsonl").read_text())
+    lines = (out / "reference" / "triggers.jsonl").read_text().splitlines()
+    check = {"stream": Path(entry["path"]).name, "seconds": seconds,
+             "steps": json.loads((out / "lava" / "stream.json").read_text())["steps"],
              "trigger_events": len(lines),
              "early": sum('"early"' in x for x in lines), "final": sum('"final"' in x for x in lines),
              "identical_trigger_events": same_triggers,
              "identical_readout_membranes": bool(np.array_equal(ref["v"], lav["v"])),
              "membranes_compared": int(ref["v"].size), "wall_s": timings}
-    (out / "lava" / "check.json").write_text(json.dumps(check, indent=1) + "\n")
-    summary = json.loads((out / "streams" / "streams.json").read_text())
-    trigger = json.loads(json.dumps(summary["trigger"]))
-    write_readme(out, summary, trigger, check)
-    print(json.dumps(check, indent=1))
-    return 0 if same_triggers and check["identical_readout_membranes"] else 1
+    (out / "check.json").write_text(json.dumps(check, indent=1) + "\n")
+    return check
 
 
 def write_readme(out: Path, s: dict, trigger: dict, check: dict, rescored: dict | None = None) -> None:
