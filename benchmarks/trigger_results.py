@@ -70,6 +70,22 @@ RUNS = (
 )
 #: The run whose trigger is checked on Lava.
 LAVA_RUN = "plif-egu-hinge"
+#: The after runs: their calibrated artifact and one stream's readout plot are kept (the
+#: other runs keep their numbers; ``make trigger-results`` makes the rest again).
+KEPT = ("plif-egu-hinge", "adlif-egu-hinge")
+
+
+def prune(out: Path) -> None:
+    """What is committed: no artifact or readout plot but those of :data:`KEPT` (and there
+    the first test stream's plot only), no Lava-side plots (``check.json`` compares)."""
+    for folder in (p for p in out.iterdir() if p.is_dir() and (p / "summary.json").is_file()):
+        plots = sorted((folder / "streams").glob("*/readout.png"))
+        for plot in plots[1:] if folder.name in KEPT else plots:
+            plot.unlink()
+        if folder.name not in KEPT:
+            (folder / "trigger.h5").unlink(missing_ok=True)
+    for plot in (out / "lava").glob("*/readout.png"):
+        plot.unlink()
 
 
 def model_path(run: Run, out: Path, streams_train: Path) -> Path:
@@ -209,6 +225,7 @@ def main(argv=None) -> int:
         lava_check(args.out / LAVA_RUN / "trigger.h5", args.streams, args.out / "lava", args.lava_seconds)
     all_rows = [json.loads((args.out / r.name / "summary.json").read_text()) for r in RUNS
                 if (args.out / r.name / "summary.json").is_file()]
+    prune(args.out)
     (args.out / "README.md").write_text(readme(all_rows, json.loads(check.read_text()) if check.is_file() else None))
     print(json.dumps(rows, indent=1))
     return 0
@@ -220,6 +237,29 @@ def _pct(x) -> str:
 
 def _mark(ok: bool) -> str:
     return "✓" if ok else "✗"
+
+
+def limits(r: dict) -> list[str]:
+    """For a kept run, each missed target and the measured quantity that limits it."""
+    t, out = r["targets"], []
+    ot = r.get("class_over_time") or {}
+    if not t["class_right"] and ot:
+        fin = r["final_latency_ms"]
+        near = min(ot, key=lambda d: abs(float(d) * 1000 - (fin or 0)))
+        best = max(ot, key=lambda d: ot[d]["mean_top1"])
+        out.append(f"class right {_pct(r['correct_rate'])} < offline {_pct(r['offline_top1_at_2s'])}: the final "
+                   f"trigger fires a median {fin:.0f} ms after the onset; about then ({near} s) the readout's mean "
+                   f"since the onset names the class for {_pct(ot[near]['mean_top1'])} of the actions, at "
+                   f"{best} s for {_pct(ot[best]['mean_top1'])}: the level is crossed before the readout is sure")
+    if not t["early_top5"]:
+        out.append(f"early Top-5 {_pct(r['early_top5'])} of the actions (early trigger for "
+                   f"{_pct(r['early_detection_rate'])})")
+    if not t["early_latency"]:
+        out.append(f"onset → early median {r['early_latency_ms']} ms")
+    fp = r["false_per_minute"]
+    if not (t["false_final_idle"] and t["false_final_background"]):
+        out.append(f"false finals {fp['idle']['final']} / idle min, {fp['background']['final']} / background min")
+    return out
 
 
 def readme(rows: list[dict], check: dict | None) -> str:
@@ -235,6 +275,18 @@ def readme(rows: list[dict], check: dict | None) -> str:
             f"{_mark(t['false_final_idle'])} | {fp['background']['final'] or 0:.2f} "
             f"{_mark(t['false_final_background'])} | {_pct(r['early_top5'])} {_mark(t['early_top5'])} | "
             f"{lat} {_mark(t['early_latency'])} | {_pct(r['pmap_final'][-1])} | {_pct(r['per_step_map'])} |")
+    over = ["| run | final trigger, median after onset | " + " | ".join(f"{d:g} s: v / mean" for d in OVER_TIME_S)
+            + " |", "|" + "---|" * (2 + len(OVER_TIME_S))]
+    for r in rows:
+        ot = r.get("class_over_time")
+        if not ot:
+            continue
+        fin = "–" if r["final_latency_ms"] is None else f"{r['final_latency_ms']:.0f} ms"
+        over.append(f"| `{r['run']}` | {fin} | " + " | ".join(
+            f"{_pct(ot[f'{d:g}']['v_top1'])} / {_pct(ot[f'{d:g}']['mean_top1'])}" if f"{d:g}" in ot else "–"
+            for d in OVER_TIME_S) + " |")
+    missed = [f"* `{r['run']}`: " + "; ".join(limits(r)) + "." for r in rows if r["run"] in KEPT and limits(r)]
+    missed = missed or ["* none"]
     lava = "Not run yet." if check is None else (
         f"The first {check['seconds']:g} s of test stream `{check['stream']}` ({check['steps']} steps) through "
         f"`{LAVA_RUN}/trigger.h5` with `eevact stream --backend lava` (Lava's CPU simulator) and "
@@ -260,6 +312,17 @@ background minute; early Top-5 set holding the class for ≥ {100 * TARGETS['ear
 of actions; median onset → early ≤ {TARGETS['early_latency_ms']:.0f} ms. ✓ met, ✗ missed.
 
 {chr(10).join(lines)}
+
+What limits the class a final trigger names: the fraction of the test actions whose readout
+names the class at a time after the onset, by the highest membrane `v` then and by the
+highest mean of `v` since the onset (the quantity the running-mean trigger compares;
+`class_over_time` in `summary.json`, from `evaluate-streams`' traces, every 10th step):
+
+{chr(10).join(over)}
+
+Missed targets of the after runs, and what limits each (measured above):
+
+{chr(10).join(missed)}
 
 Per run: `<run>/summary.json`, `<run>/streams/streams.md` (per stream and class),
 `<run>/streams/latency.png`, `<run>/streams/<stream>/readout.png`.
