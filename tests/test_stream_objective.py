@@ -80,3 +80,15 @@ def test_settings_checked():
         StreamTraining(max_lead_ms=999).check(1000, 2)
     assert StreamTraining().lead_us(1_000_000, 2000) == 500_000
     assert StreamTraining(max_lead_ms=120).lead_us(1_000_000, 2000) == 120_000
+
+
+def test_train_cli_offers_every_rest_objective():
+    import argparse
+
+    from eevact.train.cli import add_train_arguments
+    from eevact.train.stream_objective import REST_OBJECTIVES
+
+    p = argparse.ArgumentParser()
+    add_train_arguments(p)
+    rest = next(a for a in p._actions if a.dest == "rest")
+    assert tuple(rest.choices) == REST_OBJECTIVES

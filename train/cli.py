@@ -69,6 +69,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
                         "--streams, eevact data splice) instead of --data's clips: windows of "
                         "--crop-ms around each action's onset and in idle/background, the loss "
                         "from each onset plus the rest objective")
+    # stream_objective.REST_OBJECTIVES, named here so that --help imports no torch (tested equal)
     s.add_argument("--rest", default=None, choices=("hinge", "background", "none"),
                    help="objective of the non-action steps: hinge (every class membrane <= 0), "
                         "background (an extra class, dropped when saved) or none (default hinge)")
@@ -117,7 +118,7 @@ def run_train(args: argparse.Namespace) -> int:
 
     from eevact.errors import InputError
     from eevact.eventdata.streams import META_FILE
-    from eevact.train.stream_objective import StreamTraining
+    from eevact.train.stream_objective import STREAM_KEYS, StreamTraining
 
     if (args.data is None) == (args.streams is None):
         raise InputError("give the training data as --data DIR (clips) or --streams STREAMS "
@@ -133,11 +134,11 @@ def run_train(args: argparse.Namespace) -> int:
     streams = None
     if args.streams is not None:
         options = dict(file_cfg["streams"])
-        for key in ("max_lead_ms", "rest_per_action", "rest", "rest_weight"):
+        for key in STREAM_KEYS:
             if getattr(args, key) is not None:
                 options[key] = getattr(args, key)
         streams = StreamTraining(**options)
-    elif any(getattr(args, k) is not None for k in ("rest", "rest_weight", "rest_per_action", "max_lead_ms")):
+    elif any(getattr(args, k) is not None for k in STREAM_KEYS):
         raise InputError("--rest, --rest-weight, --rest-per-action and --max-lead-ms need --streams")
     preset = args.preset or file_cfg["preset"] or "tiny"
     train_cfg = dict(file_cfg["train"])

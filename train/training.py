@@ -505,6 +505,7 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
         frame_shape = tuple(enc.frame_shape)
         derived = {"in_channels": frame_shape[0], "input_size": list(frame_shape[1:]),
                    "n_classes": len(source.class_names)}
+        # trained with the background class, if any; saved without it (drop_background)
         extra = 0 if streams is None else streams.check(crop_ms, enc.bin_us / 1000).extra_classes
         overrides = dict(network or {})
         for key, value in derived.items():
@@ -512,9 +513,8 @@ def train_model(data_dir: str | Path, *, preset: str = "tiny", out_dir: str | Pa
             if (list(given) if isinstance(given, (list, tuple)) else given) != value:
                 raise InputError(f"network {key} = {given!r} contradicts the dataset {data_dir} "
                                  f"({value!r}); it is taken from the data")
-        config = network_config(preset, {**overrides, **derived})
-        if extra:  # trained with the background class; saved without it (drop_background)
-            config = network_config(preset, {**overrides, **derived, "n_classes": len(source.class_names) + extra})
+        config = network_config(preset, {**overrides, **derived,
+                                         "n_classes": len(source.class_names) + extra})
     settings = json.loads(json.dumps(plain({
         "preset": preset, "seed": seed, "epochs": epochs, "batch_size": batch_size, "lr": lr,
         "crop_ms": crop_ms, "loss": loss, "tet_every": tet_every, "network": config.to_dict(),
