@@ -148,17 +148,23 @@ def class_over_time(streams: Path, scored: Path) -> dict:
             for d, h in hits.items() if h[2]}
 
 
+def score(trig: Path, streams: Path, folder: Path) -> dict:
+    """``evaluate-streams`` of ``trig`` into ``folder/streams`` and the class over time from
+    its traces, which are then deleted (180 kB per stream; the plots and triggers stay)."""
+    eevact("evaluate-streams", str(trig), "--streams", str(streams), "--out", str(folder / "streams"))
+    over_time = class_over_time(streams, folder / "streams")
+    for trace in (folder / "streams").glob("*/readout.npz"):
+        trace.unlink()
+    return over_time
+
+
 def measure(run: Run, out: Path, data: Path, streams: Path, streams_train: Path) -> dict:
     folder = out / run.name
     summary_path = folder / "summary.json"
     if summary_path.is_file():
         row = json.loads(summary_path.read_text())
         if "class_over_time" not in row:        # a summary from before this measurement
-            eevact("evaluate-streams", str(folder / "trigger.h5"), "--streams", str(streams),
-                   "--out", str(folder / "streams"))
-            row["class_over_time"] = class_over_time(streams, folder / "streams")
-            for trace in (folder / "streams").glob("*/readout.npz"):
-                trace.unlink()
+            row["class_over_time"] = score(folder / "trigger.h5", streams, folder)
             summary_path.write_text(json.dumps(row, indent=1) + "\n")
         return row
     folder.mkdir(parents=True, exist_ok=True)
@@ -173,10 +179,7 @@ def measure(run: Run, out: Path, data: Path, streams: Path, streams_train: Path)
         source = (["--data", str(data), "--idle", str(streams)] if run.calibration == "clips"
                   else ["--streams", str(streams)])
         eevact("calibrate-trigger", str(plain), *source, "--out", str(trig))
-    eevact("evaluate-streams", str(trig), "--streams", str(streams), "--out", str(folder / "streams"))
-    over_time = class_over_time(streams, folder / "streams")
-    for trace in (folder / "streams").glob("*/readout.npz"):
-        trace.unlink()                      # 180 kB per stream; the plots and triggers stay
+    over_time = score(trig, streams, folder)
     s = json.loads((folder / "streams" / "streams.json").read_text())
     fp, lat = s["false_per_minute"], s["latency_ms"]["early"]
     row = {"run": run.name, "variant": run.variant, "calibration": run.calibration,
